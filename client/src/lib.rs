@@ -1,0 +1,440 @@
+//! Typed async client for the gpmpc planning service (`gpmpc.v1.Planner`) and the `gpmpc`
+//! command-line tool.
+//!
+//! [`GpmpcClient`] wraps the generated [`proto::planner_client::PlannerClient`] over one
+//! [`tonic::transport::Channel`]. It is cheap to [`Clone`]: every clone multiplexes its calls
+//! over the same HTTP/2 connection, which is how the [`load`] generator drives many concurrent
+//! callers.
+//!
+//! ```no_run
+//! use std::time::Duration;
+//! use gpmpc_client::{GpmpcClient, SessionSpec, proto};
+//!
+//! # async fn demo() -> Result<(), Box<dyn std::error::Error>> {
+//! let mut client = GpmpcClient::connect("http://127.0.0.1:50051").await?;
+//! let session = client
+//!     .create_session(SessionSpec {
+//!         name: "pendulum-0".into(),
+//!         observation_dim: 3,
+//!         action_dim: 1,
+//!         action_low: vec![-2.0],
+//!         action_high: vec![2.0],
+//!         seed: 1,
+//!         config: None, // the documented defaults
+//!     })
+//!     .await?;
+//!
+//! // One control step: plan, act, report the transition.
+//! let obs = [1.0_f32, 0.0, 0.0];
+//! let plan = client.plan(&session.session_id, &obs, true, true).await?;
+//! println!("action {:?} (model v{})", plan.action, plan.model_version);
+//!
+//! let transitions = client.open_transition_stream();
+//! transitions
+//!     .send(proto::Transition {
+//!         session_id: session.session_id.clone(),
+//!         episode: 0,
+//!         step: 0,
+//!         observation: obs.to_vec(),
+//!         action: plan.action.clone(),
+//!         reward: -1.0,
+//!         next_observation: vec![0.99, 0.1, 0.2],
+//!         terminated: false,
+//!         truncated: false,
+//!     })
+//!     .await?;
+//! let summary = transitions.finish().await?;
+//! assert_eq!(summary.accepted, 1);
+//!
+//! // A plan with a 50 ms gRPC deadline: DEADLINE_EXCEEDED if it cannot finish in time.
+//! let req = proto::PlanRequest {
+//!     session_id: session.session_id.clone(),
+//!     observation: obs.to_vec(),
+//!     ..Default::default()
+//! };
+//! let _ = client.plan_with(req, Some(Duration::from_millis(50))).await;
+//! # Ok(())
+//! # }
+//! ```
+
+use std::time::Duration;
+
+use tokio::sync::mpsc;
+use tokio::task::JoinHandle;
+use tonic::transport::{Channel, Endpoint};
+use tonic::{Code, Status};
+
+pub mod load;
+
+/// The generated `gpmpc.v1` types and stubs.
+pub use gpmpc_proto::v1 as proto;
+
+use proto::planner_client::PlannerClient;
+use proto::{
+    AgentConfig, CreateSessionRequest, DeleteSessionRequest, EffectiveConfig, GetStatusRequest,
+    ListSessionsRequest, PlanRequest, PlanResponse, SessionStatus, SessionSummary,
+    StreamTransitionsResponse, Transition,
+};
+
+/// Connect timeout used by [`GpmpcClient::connect`].
+pub const DEFAULT_CONNECT_TIMEOUT: Duration = Duration::from_secs(5);
+
+/// Buffer (in transitions) of the channel behind [`GpmpcClient::open_transition_stream`].
+pub const DEFAULT_TRANSITION_BUFFER: usize = 1024;
+
+/// Errors of the client that are not a gRPC status returned by the server.
+#[derive(Debug, thiserror::Error)]
+pub enum ClientError {
+    /// The server URL could not be parsed.
+    #[error("invalid server URL {url:?}: {reason}")]
+    InvalidUrl { url: String, reason: String },
+    /// Connecting to the server failed (refused, timed out, ...).
+    #[error("transport error: {0}")]
+    Transport(#[from] tonic::transport::Error),
+    /// The transition stream ended (the server answered or the call failed) before this
+    /// transition could be sent; [`TransitionSender::finish`] gives the server's answer.
+    #[error("transition stream closed")]
+    StreamClosed,
+    /// A call returned a gRPC error status.
+    #[error("{}: {}", code_name(.0.code()), .0.message())]
+    Rpc(#[from] Status),
+    /// A client-side argument was invalid (e.g. a load run with zero concurrency).
+    #[error("invalid argument: {0}")]
+    InvalidArgument(String),
+}
+
+/// What [`GpmpcClient::create_session`] sends: one agent for one environment.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct SessionSpec {
+    /// 1-128 chars of `[A-Za-z0-9._-]`; sessions are idempotent by name.
+    pub name: String,
+    pub observation_dim: u32,
+    pub action_dim: u32,
+    /// One bound per action dimension, `low < high`, finite.
+    pub action_low: Vec<f32>,
+    pub action_high: Vec<f32>,
+    pub seed: u64,
+    /// `None`: the documented defaults (the GP-TD-MPC reference configuration).
+    pub config: Option<AgentConfig>,
+}
+
+impl From<SessionSpec> for CreateSessionRequest {
+    fn from(s: SessionSpec) -> Self {
+        CreateSessionRequest {
+            name: s.name,
+            observation_dim: s.observation_dim,
+            action_dim: s.action_dim,
+            action_low: s.action_low,
+            action_high: s.action_high,
+            seed: s.seed,
+            config: s.config,
+        }
+    }
+}
+
+/// The answer of [`GpmpcClient::create_session`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct CreatedSession {
+    pub session_id: String,
+    /// `false`: an existing session with the same name and spec was returned.
+    pub created: bool,
+    /// The configuration the session runs, every default filled in.
+    pub config: Option<EffectiveConfig>,
+}
+
+/// A typed client of the `gpmpc.v1.Planner` service. Clones share one channel.
+#[derive(Debug, Clone)]
+pub struct GpmpcClient {
+    inner: PlannerClient<Channel>,
+}
+
+impl GpmpcClient {
+    /// Connects to `url` (e.g. `http://127.0.0.1:50051`; a URL without a scheme gets
+    /// `http://`), with a [`DEFAULT_CONNECT_TIMEOUT`] and TCP_NODELAY.
+    pub async fn connect(url: impl Into<String>) -> Result<Self, ClientError> {
+        Self::connect_with_timeout(url, DEFAULT_CONNECT_TIMEOUT).await
+    }
+
+    /// [`connect`](Self::connect) with another connect timeout.
+    pub async fn connect_with_timeout(
+        url: impl Into<String>,
+        connect_timeout: Duration,
+    ) -> Result<Self, ClientError> {
+        let endpoint = endpoint(url)?
+            .connect_timeout(connect_timeout)
+            .tcp_nodelay(true);
+        let channel = endpoint.connect().await?;
+        Ok(Self::from_channel(channel))
+    }
+
+    /// Wraps an existing channel (e.g. one built with [`Endpoint::connect_lazy`]).
+    pub fn from_channel(channel: Channel) -> Self {
+        GpmpcClient { inner: PlannerClient::new(channel) }
+    }
+
+    /// The generated client, for calls this wrapper does not cover.
+    pub fn inner(&mut self) -> &mut PlannerClient<Channel> {
+        &mut self.inner
+    }
+
+    pub fn into_inner(self) -> PlannerClient<Channel> {
+        self.inner
+    }
+
+    /// Creates (or, same name and spec, returns) a session.
+    pub async fn create_session(&mut self, spec: SessionSpec) -> Result<CreatedSession, Status> {
+        let r = self
+            .inner
+            .create_session(CreateSessionRequest::from(spec))
+            .await?
+            .into_inner();
+        Ok(CreatedSession { session_id: r.session_id, created: r.created, config: r.config })
+    }
+
+    /// Plans one action for `observation`, without a deadline.
+    pub async fn plan(
+        &mut self,
+        session_id: &str,
+        observation: &[f32],
+        episode_start: bool,
+        explore: bool,
+    ) -> Result<PlanResponse, Status> {
+        let req = PlanRequest {
+            session_id: session_id.to_owned(),
+            observation: observation.to_vec(),
+            episode_start,
+            explore,
+            wait_for_transitions: None,
+        };
+        self.plan_with(req, None).await
+    }
+
+    /// Plans with a full request and an optional gRPC deadline (`grpc-timeout`).
+    ///
+    /// When the deadline passes, tonic's client-side timer reports `CANCELLED "Timeout
+    /// expired"` if it fires before the server's `DEADLINE_EXCEEDED` arrives; both are
+    /// returned as `DEADLINE_EXCEEDED` here so that callers see one code for one cause.
+    pub async fn plan_with(
+        &mut self,
+        req: PlanRequest,
+        timeout: Option<Duration>,
+    ) -> Result<PlanResponse, Status> {
+        let mut request = tonic::Request::new(req);
+        if let Some(t) = timeout {
+            request.set_timeout(t);
+        }
+        match self.inner.plan(request).await {
+            Ok(r) => Ok(r.into_inner()),
+            Err(s) if timeout.is_some() => Err(normalize_deadline(s)),
+            Err(s) => Err(s),
+        }
+    }
+
+    /// Streams `transitions` in one client-streaming call and returns the server's tally.
+    pub async fn stream_transitions(
+        &mut self,
+        transitions: impl IntoIterator<Item = Transition>,
+    ) -> Result<StreamTransitionsResponse, Status> {
+        let batch: Vec<Transition> = transitions.into_iter().collect();
+        Ok(self
+            .inner
+            .stream_transitions(tokio_stream::iter(batch))
+            .await?
+            .into_inner())
+    }
+
+    /// Opens a long-lived transition stream: the call runs in a spawned task fed by a
+    /// bounded channel ([`DEFAULT_TRANSITION_BUFFER`]). Must be called inside a tokio runtime.
+    pub fn open_transition_stream(&self) -> TransitionSender {
+        self.open_transition_stream_with_buffer(DEFAULT_TRANSITION_BUFFER)
+    }
+
+    /// [`open_transition_stream`](Self::open_transition_stream) with another buffer size
+    /// (at least 1).
+    pub fn open_transition_stream_with_buffer(&self, buffer: usize) -> TransitionSender {
+        let (tx, rx) = mpsc::channel(buffer.max(1));
+        let mut inner = self.inner.clone();
+        let task = tokio::spawn(async move {
+            inner
+                .stream_transitions(tokio_stream::wrappers::ReceiverStream::new(rx))
+                .await
+                .map(tonic::Response::into_inner)
+        });
+        TransitionSender { tx, task }
+    }
+
+    /// The status of one session.
+    pub async fn status(&mut self, session_id: &str) -> Result<SessionStatus, Status> {
+        Ok(self
+            .inner
+            .get_status(GetStatusRequest { session_id: session_id.to_owned() })
+            .await?
+            .into_inner())
+    }
+
+    /// All sessions of the server.
+    pub async fn list_sessions(&mut self) -> Result<Vec<SessionSummary>, Status> {
+        Ok(self.inner.list_sessions(ListSessionsRequest {}).await?.into_inner().sessions)
+    }
+
+    /// Deletes one session.
+    pub async fn delete_session(&mut self, session_id: &str) -> Result<(), Status> {
+        self.inner
+            .delete_session(DeleteSessionRequest { session_id: session_id.to_owned() })
+            .await?;
+        Ok(())
+    }
+}
+
+/// The sending half of a transition stream opened by
+/// [`GpmpcClient::open_transition_stream`].
+///
+/// Dropping it without [`finish`](Self::finish) still ends the stream cleanly (every
+/// transition already sent is delivered), but the server's tally is lost.
+#[derive(Debug)]
+pub struct TransitionSender {
+    tx: mpsc::Sender<Transition>,
+    task: JoinHandle<Result<StreamTransitionsResponse, Status>>,
+}
+
+impl TransitionSender {
+    /// Queues one transition; waits while the buffer is full. [`ClientError::StreamClosed`]
+    /// when the call has already ended; [`finish`](Self::finish) then says why.
+    pub async fn send(&self, transition: Transition) -> Result<(), ClientError> {
+        self.tx.send(transition).await.map_err(|_| ClientError::StreamClosed)
+    }
+
+    /// Ends the stream and waits for the server's tally.
+    pub async fn finish(self) -> Result<StreamTransitionsResponse, Status> {
+        let TransitionSender { tx, task } = self;
+        drop(tx);
+        match task.await {
+            Ok(r) => r,
+            Err(e) => Err(Status::internal(format!("transition stream task failed: {e}"))),
+        }
+    }
+}
+
+/// Builds the endpoint for `url`, adding `http://` when no scheme is given.
+fn endpoint(url: impl Into<String>) -> Result<Endpoint, ClientError> {
+    let url = url.into();
+    let trimmed = url.trim();
+    if trimmed.is_empty() {
+        return Err(ClientError::InvalidUrl { url, reason: "empty".into() });
+    }
+    let full = if trimmed.contains("://") || trimmed.starts_with("unix:") {
+        trimmed.to_owned()
+    } else {
+        format!("http://{trimmed}")
+    };
+    let endpoint = Endpoint::from_shared(full).map_err(|e| ClientError::InvalidUrl {
+        url: url.clone(),
+        reason: error_chain(&e),
+    })?;
+    if endpoint.uri().host().is_none() && !url.trim().starts_with("unix:") {
+        return Err(ClientError::InvalidUrl { url, reason: "no host".into() });
+    }
+    Ok(endpoint)
+}
+
+fn error_chain(e: &dyn std::error::Error) -> String {
+    let mut s = e.to_string();
+    let mut src = e.source();
+    while let Some(inner) = src {
+        s.push_str(": ");
+        s.push_str(&inner.to_string());
+        src = inner.source();
+    }
+    s
+}
+
+/// tonic's client-side deadline timer answers `CANCELLED "Timeout expired"`; map it to the
+/// `DEADLINE_EXCEEDED` the server would have sent.
+fn normalize_deadline(s: Status) -> Status {
+    if s.code() == Code::Cancelled && s.message() == "Timeout expired" {
+        Status::deadline_exceeded("deadline exceeded (client-side timer)")
+    } else {
+        s
+    }
+}
+
+/// The canonical upper-case name of a gRPC code (`DEADLINE_EXCEEDED`).
+pub fn code_name(code: Code) -> &'static str {
+    #[allow(unreachable_patterns)]
+    match code {
+        Code::Ok => "OK",
+        Code::Cancelled => "CANCELLED",
+        Code::Unknown => "UNKNOWN",
+        Code::InvalidArgument => "INVALID_ARGUMENT",
+        Code::DeadlineExceeded => "DEADLINE_EXCEEDED",
+        Code::NotFound => "NOT_FOUND",
+        Code::AlreadyExists => "ALREADY_EXISTS",
+        Code::PermissionDenied => "PERMISSION_DENIED",
+        Code::ResourceExhausted => "RESOURCE_EXHAUSTED",
+        Code::FailedPrecondition => "FAILED_PRECONDITION",
+        Code::Aborted => "ABORTED",
+        Code::OutOfRange => "OUT_OF_RANGE",
+        Code::Unimplemented => "UNIMPLEMENTED",
+        Code::Internal => "INTERNAL",
+        Code::Unavailable => "UNAVAILABLE",
+        Code::DataLoss => "DATA_LOSS",
+        Code::Unauthenticated => "UNAUTHENTICATED",
+        _ => "UNKNOWN",
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn endpoint_adds_scheme() {
+        let e = endpoint("127.0.0.1:50051").unwrap();
+        assert_eq!(e.uri().scheme_str(), Some("http"));
+        assert_eq!(e.uri().port_u16(), Some(50051));
+        let e = endpoint("http://localhost:1").unwrap();
+        assert_eq!(e.uri().host(), Some("localhost"));
+    }
+
+    #[test]
+    fn endpoint_rejects_garbage() {
+        assert!(matches!(endpoint(""), Err(ClientError::InvalidUrl { .. })));
+        assert!(matches!(endpoint("http://exa mple:1"), Err(ClientError::InvalidUrl { .. })));
+    }
+
+    #[test]
+    fn deadline_normalisation() {
+        let s = normalize_deadline(Status::cancelled("Timeout expired"));
+        assert_eq!(s.code(), Code::DeadlineExceeded);
+        let s = normalize_deadline(Status::cancelled("other"));
+        assert_eq!(s.code(), Code::Cancelled);
+    }
+
+    #[test]
+    fn code_names() {
+        assert_eq!(code_name(Code::DeadlineExceeded), "DEADLINE_EXCEEDED");
+        assert_eq!(code_name(Code::Unavailable), "UNAVAILABLE");
+    }
+
+    #[test]
+    fn spec_into_request() {
+        let r = CreateSessionRequest::from(SessionSpec {
+            name: "a".into(),
+            observation_dim: 3,
+            action_dim: 1,
+            action_low: vec![-2.0],
+            action_high: vec![2.0],
+            seed: 7,
+            config: None,
+        });
+        assert_eq!((r.name.as_str(), r.observation_dim, r.action_dim, r.seed), ("a", 3, 1, 7));
+    }
+
+    #[tokio::test]
+    async fn connect_refused_is_transport_error() {
+        // Port 1 on localhost: nothing listens there.
+        let r = GpmpcClient::connect_with_timeout("http://127.0.0.1:1", Duration::from_millis(500))
+            .await;
+        assert!(matches!(r, Err(ClientError::Transport(_))), "{r:?}");
+    }
+}

@@ -1,0 +1,259 @@
+//! A closed-loop load generator for `Plan`.
+//!
+//! [`run`] starts [`LoadConfig::concurrency`] tokio tasks, each on a clone of the client (all
+//! clones share one channel), that send `Plan` requests back to back with uniformly random
+//! observations in `[-1, 1]` of the session's observation dimension, until
+//! [`LoadConfig::duration`] has passed. A call still in flight when the window closes is
+//! abandoned (cancelled) and not counted, so a run never lasts much longer than its duration.
+
+use std::collections::BTreeMap;
+use std::time::Duration;
+
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+use serde::Serialize;
+use tokio::task::JoinSet;
+use tokio::time::Instant;
+
+use crate::proto::PlanRequest;
+use crate::{code_name, ClientError, GpmpcClient};
+
+/// What to run.
+#[derive(Debug, Clone)]
+pub struct LoadConfig {
+    pub session_id: String,
+    /// Concurrent callers (at least 1).
+    pub concurrency: usize,
+    /// Length of the measurement window (more than zero).
+    pub duration: Duration,
+    /// gRPC deadline of every call; `None`: no deadline.
+    pub timeout: Option<Duration>,
+    /// Seed of the observations; caller `i` uses a stream derived from `seed` and `i`.
+    pub seed: u64,
+}
+
+/// The outcome of a run. Latencies are client-side wall times of the calls that succeeded,
+/// in microseconds; percentiles are nearest-rank.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct LoadReport {
+    /// Calls that completed inside the window, successful or not.
+    pub calls: u64,
+    /// Calls that succeeded.
+    pub ok: u64,
+    /// Failed calls by canonical gRPC code name (`DEADLINE_EXCEEDED`, ...).
+    pub errors_by_code: BTreeMap<String, u64>,
+    pub p50_us: u64,
+    pub p90_us: u64,
+    pub p99_us: u64,
+    pub max_us: u64,
+    pub mean_us: f64,
+    /// Successful calls per second of the run.
+    pub throughput_per_s: f64,
+    /// Wall time of the run, in seconds.
+    pub duration_s: f64,
+}
+
+impl LoadReport {
+    /// Builds a report from the latencies of the successful calls (any order), the error
+    /// counts and the wall time of the run.
+    pub fn from_samples(
+        mut latencies_us: Vec<u64>,
+        errors_by_code: BTreeMap<String, u64>,
+        elapsed: Duration,
+    ) -> Self {
+        latencies_us.sort_unstable();
+        let ok = latencies_us.len() as u64;
+        let errors: u64 = errors_by_code.values().sum();
+        let duration_s = elapsed.as_secs_f64();
+        let mean_us = if latencies_us.is_empty() {
+            0.0
+        } else {
+            latencies_us.iter().map(|&x| x as f64).sum::<f64>() / latencies_us.len() as f64
+        };
+        LoadReport {
+            calls: ok + errors,
+            ok,
+            errors_by_code,
+            p50_us: percentile(&latencies_us, 50.0),
+            p90_us: percentile(&latencies_us, 90.0),
+            p99_us: percentile(&latencies_us, 99.0),
+            max_us: latencies_us.last().copied().unwrap_or(0),
+            mean_us,
+            throughput_per_s: if duration_s > 0.0 { ok as f64 / duration_s } else { 0.0 },
+            duration_s,
+        }
+    }
+}
+
+/// Nearest-rank percentile of an ascending slice: the smallest value with at least `p`% of
+/// the samples at or below it. `0` for an empty slice; `p` is clamped to `[0, 100]`.
+pub fn percentile(sorted: &[u64], p: f64) -> u64 {
+    if sorted.is_empty() {
+        return 0;
+    }
+    let p = if p.is_nan() { 0.0 } else { p.clamp(0.0, 100.0) };
+    let rank = ((p / 100.0) * sorted.len() as f64).ceil() as usize;
+    sorted[rank.clamp(1, sorted.len()) - 1]
+}
+
+/// What one caller measured.
+#[derive(Default)]
+struct Samples {
+    latencies_us: Vec<u64>,
+    errors_by_code: BTreeMap<String, u64>,
+}
+
+/// Runs the load described by `config` against `client` (which is cloned, not used).
+/// Fails before any load is sent when the config is invalid or `GetStatus` of the session
+/// fails.
+pub async fn run(client: &GpmpcClient, config: &LoadConfig) -> Result<LoadReport, ClientError> {
+    if config.concurrency == 0 {
+        return Err(ClientError::InvalidArgument("concurrency must be at least 1".into()));
+    }
+    if config.duration.is_zero() {
+        return Err(ClientError::InvalidArgument("duration must be more than zero".into()));
+    }
+    let mut probe = client.clone();
+    let status = probe.status(&config.session_id).await?;
+    let dim = status.observation_dim as usize;
+
+    let start = Instant::now();
+    let deadline = start + config.duration;
+    let mut tasks = JoinSet::new();
+    for i in 0..config.concurrency {
+        let client = client.clone();
+        let session_id = config.session_id.clone();
+        let timeout = config.timeout;
+        let seed = mix_seed(config.seed, i as u64);
+        tasks.spawn(caller(client, session_id, dim, deadline, timeout, seed));
+    }
+
+    let mut latencies_us = Vec::new();
+    let mut errors_by_code = BTreeMap::new();
+    while let Some(joined) = tasks.join_next().await {
+        let samples = joined.map_err(|e| {
+            ClientError::Rpc(tonic::Status::internal(format!("load task failed: {e}")))
+        })?;
+        latencies_us.extend(samples.latencies_us);
+        for (code, n) in samples.errors_by_code {
+            *errors_by_code.entry(code).or_insert(0) += n;
+        }
+    }
+    Ok(LoadReport::from_samples(latencies_us, errors_by_code, start.elapsed()))
+}
+
+async fn caller(
+    mut client: GpmpcClient,
+    session_id: String,
+    dim: usize,
+    deadline: Instant,
+    timeout: Option<Duration>,
+    seed: u64,
+) -> Samples {
+    let mut rng = StdRng::seed_from_u64(seed);
+    let mut samples = Samples::default();
+    while Instant::now() < deadline {
+        let observation: Vec<f32> = (0..dim).map(|_| rng.random_range(-1.0f32..=1.0)).collect();
+        let req = PlanRequest {
+            session_id: session_id.clone(),
+            observation,
+            episode_start: false,
+            explore: false,
+            wait_for_transitions: None,
+        };
+        let t0 = Instant::now();
+        let result = tokio::select! {
+            r = client.plan_with(req, timeout) => r,
+            _ = tokio::time::sleep_until(deadline) => break,
+        };
+        let us = u64::try_from(t0.elapsed().as_micros()).unwrap_or(u64::MAX);
+        match result {
+            Ok(_) => samples.latencies_us.push(us),
+            Err(s) => *samples.errors_by_code.entry(code_name(s.code()).to_owned()).or_insert(0) += 1,
+        }
+    }
+    samples
+}
+
+/// SplitMix64 of `seed + index`: independent-looking streams for neighbouring callers.
+fn mix_seed(seed: u64, index: u64) -> u64 {
+    let mut z = seed.wrapping_add(index.wrapping_mul(0x9E37_79B9_7F4A_7C15));
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn nearest_rank() {
+        let v: Vec<u64> = (1..=100).collect();
+        assert_eq!(percentile(&v, 50.0), 50);
+        assert_eq!(percentile(&v, 90.0), 90);
+        assert_eq!(percentile(&v, 99.0), 99);
+        assert_eq!(percentile(&v, 100.0), 100);
+        assert_eq!(percentile(&v, 0.0), 1);
+        // Wikipedia's example: 15, 20, 35, 40, 50.
+        let w = [15, 20, 35, 40, 50];
+        assert_eq!(percentile(&w, 5.0), 15);
+        assert_eq!(percentile(&w, 30.0), 20);
+        assert_eq!(percentile(&w, 40.0), 20);
+        assert_eq!(percentile(&w, 50.0), 35);
+        assert_eq!(percentile(&w, 100.0), 50);
+        assert_eq!(percentile(&[], 50.0), 0);
+        assert_eq!(percentile(&[7], 99.0), 7);
+        assert_eq!(percentile(&[7], f64::NAN), 7);
+    }
+
+    #[test]
+    fn report_from_samples() {
+        let mut errors = BTreeMap::new();
+        errors.insert("DEADLINE_EXCEEDED".to_owned(), 3);
+        let r = LoadReport::from_samples(vec![300, 100, 200, 400], errors, Duration::from_secs(2));
+        assert_eq!((r.calls, r.ok), (7, 4));
+        assert_eq!((r.p50_us, r.p90_us, r.p99_us, r.max_us), (200, 400, 400, 400));
+        assert_eq!(r.mean_us, 250.0);
+        assert_eq!(r.throughput_per_s, 2.0);
+        let json = serde_json::to_value(&r).unwrap();
+        assert_eq!(json["errors_by_code"]["DEADLINE_EXCEEDED"], 3);
+        assert_eq!(json["p99_us"], 400);
+    }
+
+    #[test]
+    fn empty_report() {
+        let r = LoadReport::from_samples(vec![], BTreeMap::new(), Duration::ZERO);
+        assert_eq!((r.calls, r.p50_us, r.max_us), (0, 0, 0));
+        assert_eq!((r.mean_us, r.throughput_per_s), (0.0, 0.0));
+    }
+
+    #[test]
+    fn seeds_differ() {
+        assert_ne!(mix_seed(0, 0), mix_seed(0, 1));
+        assert_eq!(mix_seed(5, 3), mix_seed(5, 3));
+    }
+
+    #[tokio::test]
+    async fn rejects_bad_config() {
+        let channel = tonic::transport::Endpoint::from_static("http://127.0.0.1:1").connect_lazy();
+        let client = GpmpcClient::from_channel(channel);
+        let mut cfg = LoadConfig {
+            session_id: "s".into(),
+            concurrency: 0,
+            duration: Duration::from_millis(10),
+            timeout: None,
+            seed: 0,
+        };
+        assert!(matches!(run(&client, &cfg).await, Err(ClientError::InvalidArgument(_))));
+        cfg.concurrency = 1;
+        cfg.duration = Duration::ZERO;
+        assert!(matches!(run(&client, &cfg).await, Err(ClientError::InvalidArgument(_))));
+        // No server: GetStatus fails with UNAVAILABLE before any load.
+        cfg.duration = Duration::from_millis(10);
+        match run(&client, &cfg).await {
+            Err(ClientError::Rpc(s)) => assert_eq!(s.code(), tonic::Code::Unavailable),
+            other => panic!("{other:?}"),
+        }
+    }
+}

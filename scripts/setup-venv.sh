@@ -1,0 +1,28 @@
+#!/usr/bin/env bash
+# Creates <repo>/.venv with the exact Gymnasium/MuJoCo versions the parity tests compare against.
+# Idempotent: a venv whose gymnasium already imports at the pinned version is left alone, so
+# the integration tests can call this on every run at almost no cost.
+set -euo pipefail
+
+GYM_VERSION="1.4.0"
+MUJOCO_VERSION="3.17.0"
+
+ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+VENV="$ROOT/.venv"
+PY="$VENV/bin/python"
+
+if [ ! -x "$PY" ]; then
+    python3 -m venv "$VENV" || { echo "setup-venv: python3 -m venv $VENV failed" >&2; exit 1; }
+fi
+
+have="$("$PY" -c 'import gymnasium, mujoco; print(gymnasium.__version__, mujoco.__version__)' 2>/dev/null || true)"
+if [ "$have" != "$GYM_VERSION $MUJOCO_VERSION" ]; then
+    "$PY" -m pip install --quiet --disable-pip-version-check \
+        "gymnasium==$GYM_VERSION" "mujoco==$MUJOCO_VERSION" numpy \
+        || { echo "setup-venv: pip install into $VENV failed" >&2; exit 1; }
+    have="$("$PY" -c 'import gymnasium, mujoco; print(gymnasium.__version__, mujoco.__version__)' 2>/dev/null || true)"
+    if [ "$have" != "$GYM_VERSION $MUJOCO_VERSION" ]; then
+        echo "setup-venv: after install got '$have', wanted '$GYM_VERSION $MUJOCO_VERSION'" >&2
+        exit 1
+    fi
+fi

@@ -1,0 +1,66 @@
+//! The `gpmpc-server` binary: configuration file plus flags, tracing logs, graceful shutdown
+//! on SIGINT and SIGTERM.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+
+use clap::Parser;
+use gpmpc_server::server::{self, ServerConfig};
+
+#[derive(Parser, Debug)]
+#[command(name = "gpmpc-server", version, about = "GP-TD-MPC planning service over gRPC")]
+struct Args {
+    /// TOML configuration file (see deploy/server.toml).
+    #[arg(long, short)]
+    config: Option<PathBuf>,
+    /// Address to listen on (overrides the file); default 127.0.0.1:50051.
+    #[arg(long)]
+    listen: Option<SocketAddr>,
+    /// Threads of the planning pool (overrides the file).
+    #[arg(long)]
+    plan_threads: Option<usize>,
+    /// Print the address actually bound (useful with port 0) as the first stdout line.
+    #[arg(long)]
+    print_addr: bool,
+}
+
+fn main() -> anyhow::Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
+        .with_writer(std::io::stderr)
+        .init();
+    let args = Args::parse();
+    let mut config = match &args.config {
+        Some(path) => {
+            let text = std::fs::read_to_string(path).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+            ServerConfig::from_toml(&text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?
+        }
+        None => ServerConfig::default(),
+    };
+    if let Some(l) = args.listen {
+        config.listen = l;
+    }
+    if let Some(n) = args.plan_threads {
+        anyhow::ensure!(n >= 1, "--plan-threads must be at least 1");
+        config.plan_threads = n;
+    }
+    let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
+    runtime.block_on(async move {
+        let running = server::start(config).await?;
+        if args.print_addr {
+            println!("{}", running.addr);
+        }
+        running.serve_until(shutdown_signal()).await?;
+        tracing::info!("gpmpc server stopped");
+        Ok(())
+    })
+}
+
+async fn shutdown_signal() {
+    use tokio::signal::unix::{signal, SignalKind};
+    let mut term = signal(SignalKind::terminate()).expect("installing a SIGTERM handler");
+    tokio::select! {
+        _ = tokio::signal::ctrl_c() => tracing::info!("SIGINT: shutting down"),
+        _ = term.recv() => tracing::info!("SIGTERM: shutting down"),
+    }
+}

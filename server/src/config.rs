@@ -1,0 +1,387 @@
+//! Agent configuration: the reference's defaults, validation with field-named errors, and the
+//! conversions to and from the wire types.
+
+use gpmpc_proto::v1 as pb;
+use serde::{Deserialize, Serialize};
+
+/// A configuration value the server refuses, with the dotted name of the offending field.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{field}: {reason}")]
+pub struct ConfigError {
+    pub field: String,
+    pub reason: String,
+}
+
+impl ConfigError {
+    pub fn new(field: impl Into<String>, reason: impl Into<String>) -> Self {
+        Self { field: field.into(), reason: reason.into() }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum Mode {
+    /// Training runs freely; plans never wait for it.
+    #[default]
+    Realtime,
+    /// A plan waits until every update due for the transitions received so far is done.
+    Lockstep,
+}
+
+/// MPPI settings. Std values are in half-ranges of the action bounds: the planner works in
+/// actions normalised to [-1, 1] and maps to the true bounds only at its edge.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PlannerConfig {
+    pub iterations: u32,
+    pub num_samples: u32,
+    pub num_policy_trajectories: u32,
+    pub num_elites: u32,
+    pub temperature: f32,
+    pub momentum: f32,
+    pub horizon: u32,
+    pub max_std: f32,
+    pub min_std: f32,
+    pub std_schedule_start: f32,
+    pub std_schedule_end: f32,
+    pub std_schedule_steps: u32,
+    pub discount: f32,
+}
+
+impl Default for PlannerConfig {
+    fn default() -> Self {
+        Self {
+            iterations: 6,
+            num_samples: 512,
+            num_policy_trajectories: 25,
+            num_elites: 64,
+            temperature: 0.5,
+            momentum: 0.1,
+            horizon: 5,
+            max_std: 2.0,
+            min_std: 0.05,
+            std_schedule_start: 0.5,
+            std_schedule_end: 0.05,
+            std_schedule_steps: 2000,
+            discount: 0.99,
+        }
+    }
+}
+
+impl PlannerConfig {
+    /// Lower clamp of the MPPI std after `env_steps` steps: the reference's linear schedule.
+    pub fn std_floor(&self, env_steps: u64) -> f32 {
+        let frac = if self.std_schedule_steps == 0 {
+            1.0
+        } else {
+            (env_steps as f64 / self.std_schedule_steps as f64).min(1.0) as f32
+        };
+        self.std_schedule_start + (self.std_schedule_end - self.std_schedule_start) * frac
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ModelConfig {
+    pub hidden_dim: u32,
+}
+
+impl Default for ModelConfig {
+    fn default() -> Self {
+        Self { hidden_dim: 256 }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrainingConfig {
+    pub batch_size: u32,
+    pub learning_rate: f32,
+    pub grad_clip_norm: f32,
+    pub tau: f32,
+    pub rho: f32,
+    pub reward_coef: f32,
+    pub value_coef: f32,
+    pub consistency_coef: f32,
+    pub per_alpha: f32,
+    pub per_beta: f32,
+    pub seed_steps: u32,
+    /// Updates due the moment seeding ends; `None` means "as many as seed steps".
+    pub initial_updates: Option<u32>,
+    pub updates_per_step: f32,
+    pub replay_capacity: u32,
+}
+
+impl Default for TrainingConfig {
+    fn default() -> Self {
+        Self {
+            batch_size: 256,
+            learning_rate: 1e-3,
+            grad_clip_norm: 10.0,
+            tau: 0.01,
+            rho: 0.5,
+            reward_coef: 0.5,
+            value_coef: 0.1,
+            consistency_coef: 2.0,
+            per_alpha: 0.6,
+            per_beta: 0.4,
+            seed_steps: 800,
+            initial_updates: None,
+            updates_per_step: 1.0,
+            replay_capacity: 1_000_000,
+        }
+    }
+}
+
+impl TrainingConfig {
+    pub fn initial_updates(&self) -> u32 {
+        self.initial_updates.unwrap_or(self.seed_steps)
+    }
+
+    /// Gradient updates due once `stored` transitions have arrived: none while seeding, the
+    /// initial block when seeding ends, then `updates_per_step` per further step (the
+    /// reference's schedule, counted per step instead of per episode block).
+    pub fn updates_due(&self, stored: u64) -> u64 {
+        let seed = self.seed_steps as u64;
+        if stored < seed.max(1) {
+            return 0;
+        }
+        self.initial_updates() as u64 + ((stored - seed) as f64 * self.updates_per_step as f64).floor() as u64
+    }
+}
+
+/// Everything one session's agent runs with.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(default, deny_unknown_fields)]
+pub struct AgentConfig {
+    pub planner: PlannerConfig,
+    pub model: ModelConfig,
+    pub training: TrainingConfig,
+    pub mode: Mode,
+}
+
+fn check(ok: bool, field: &str, reason: impl Into<String>) -> Result<(), ConfigError> {
+    if ok {
+        Ok(())
+    } else {
+        Err(ConfigError::new(field, reason))
+    }
+}
+
+fn finite_in(v: f32, lo: f32, hi: f32, field: &str) -> Result<(), ConfigError> {
+    check(v.is_finite() && v >= lo && v <= hi, field, format!("must be a finite number in [{lo}, {hi}], got {v}"))
+}
+
+impl AgentConfig {
+    /// Checks every field; the error names the first offending one as `section.field`.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let p = &self.planner;
+        check((1..=64).contains(&p.iterations), "planner.iterations", format!("must be in 1..=64, got {}", p.iterations))?;
+        check((1..=65_536).contains(&p.num_samples), "planner.num_samples", format!("must be in 1..=65536, got {}", p.num_samples))?;
+        check(p.num_policy_trajectories <= 65_536, "planner.num_policy_trajectories", "must be at most 65536")?;
+        check(
+            p.num_elites >= 1 && p.num_elites <= p.num_samples + p.num_policy_trajectories,
+            "planner.num_elites",
+            format!("must be in 1..=num_samples+num_policy_trajectories, got {}", p.num_elites),
+        )?;
+        finite_in(p.temperature, 1e-6, 1e6, "planner.temperature")?;
+        finite_in(p.momentum, 0.0, 0.999, "planner.momentum")?;
+        check((1..=64).contains(&p.horizon), "planner.horizon", format!("must be in 1..=64, got {}", p.horizon))?;
+        finite_in(p.max_std, 1e-4, 100.0, "planner.max_std")?;
+        finite_in(p.min_std, 0.0, 100.0, "planner.min_std")?;
+        finite_in(p.std_schedule_start, 0.0, p.max_std, "planner.std_schedule_start")?;
+        finite_in(p.std_schedule_end, 0.0, p.max_std, "planner.std_schedule_end")?;
+        finite_in(p.discount, 0.0, 1.0, "planner.discount")?;
+        check((8..=4096).contains(&self.model.hidden_dim), "model.hidden_dim", format!("must be in 8..=4096, got {}", self.model.hidden_dim))?;
+        let t = &self.training;
+        check((1..=65_536).contains(&t.batch_size), "training.batch_size", format!("must be in 1..=65536, got {}", t.batch_size))?;
+        finite_in(t.learning_rate, 1e-9, 1.0, "training.learning_rate")?;
+        finite_in(t.grad_clip_norm, 1e-6, 1e9, "training.grad_clip_norm")?;
+        finite_in(t.tau, 0.0, 1.0, "training.tau")?;
+        finite_in(t.rho, 0.0, 1.0, "training.rho")?;
+        finite_in(t.reward_coef, 0.0, 1e6, "training.reward_coef")?;
+        finite_in(t.value_coef, 0.0, 1e6, "training.value_coef")?;
+        finite_in(t.consistency_coef, 0.0, 1e6, "training.consistency_coef")?;
+        finite_in(t.per_alpha, 0.0, 1.0, "training.per_alpha")?;
+        finite_in(t.per_beta, 0.0, 1.0, "training.per_beta")?;
+        finite_in(t.updates_per_step, 0.0, 1000.0, "training.updates_per_step")?;
+        check(
+            t.replay_capacity as u64 >= (p.horizon as u64 + 1) && t.replay_capacity <= 100_000_000,
+            "training.replay_capacity",
+            format!("must be in horizon+1..=100000000, got {}", t.replay_capacity),
+        )?;
+        Ok(())
+    }
+
+    /// Reads a TOML agent configuration (the files under `configs/`).
+    pub fn from_toml(text: &str) -> Result<Self, ConfigError> {
+        let cfg: AgentConfig = toml::from_str(text).map_err(|e| {
+            ConfigError::new("config", e.to_string().lines().collect::<Vec<_>>().join(" "))
+        })?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// Applies the fields set in a request over the defaults.
+    pub fn from_proto(c: Option<&pb::AgentConfig>) -> Result<Self, ConfigError> {
+        let mut cfg = AgentConfig::default();
+        if let Some(c) = c {
+            if let Some(p) = &c.planner {
+                let d = &mut cfg.planner;
+                macro_rules! set { ($($f:ident),*) => { $( if let Some(v) = p.$f { d.$f = v; } )* } }
+                set!(iterations, num_samples, num_policy_trajectories, num_elites, temperature, momentum,
+                     horizon, max_std, min_std, std_schedule_start, std_schedule_end, std_schedule_steps, discount);
+            }
+            if let Some(m) = &c.model {
+                if let Some(v) = m.hidden_dim {
+                    cfg.model.hidden_dim = v;
+                }
+            }
+            if let Some(t) = &c.training {
+                let d = &mut cfg.training;
+                macro_rules! set { ($($f:ident),*) => { $( if let Some(v) = t.$f { d.$f = v; } )* } }
+                set!(batch_size, learning_rate, grad_clip_norm, tau, rho, reward_coef, value_coef,
+                     consistency_coef, per_alpha, per_beta, seed_steps, updates_per_step, replay_capacity);
+                if t.initial_updates.is_some() {
+                    d.initial_updates = t.initial_updates;
+                }
+            }
+            cfg.mode = match pb::Mode::try_from(c.mode) {
+                Ok(pb::Mode::Unspecified) | Ok(pb::Mode::Realtime) => Mode::Realtime,
+                Ok(pb::Mode::Lockstep) => Mode::Lockstep,
+                Err(_) => return Err(ConfigError::new("config.mode", format!("unknown mode {}", c.mode))),
+            };
+        }
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// The request form of this configuration, every field set (what a client sends).
+    pub fn to_proto(&self) -> pb::AgentConfig {
+        let p = &self.planner;
+        let t = &self.training;
+        pb::AgentConfig {
+            planner: Some(pb::PlannerConfig {
+                iterations: Some(p.iterations),
+                num_samples: Some(p.num_samples),
+                num_policy_trajectories: Some(p.num_policy_trajectories),
+                num_elites: Some(p.num_elites),
+                temperature: Some(p.temperature),
+                momentum: Some(p.momentum),
+                horizon: Some(p.horizon),
+                max_std: Some(p.max_std),
+                min_std: Some(p.min_std),
+                std_schedule_start: Some(p.std_schedule_start),
+                std_schedule_end: Some(p.std_schedule_end),
+                std_schedule_steps: Some(p.std_schedule_steps),
+                discount: Some(p.discount),
+            }),
+            model: Some(pb::ModelConfig { hidden_dim: Some(self.model.hidden_dim) }),
+            training: Some(pb::TrainingConfig {
+                batch_size: Some(t.batch_size),
+                learning_rate: Some(t.learning_rate),
+                grad_clip_norm: Some(t.grad_clip_norm),
+                tau: Some(t.tau),
+                rho: Some(t.rho),
+                reward_coef: Some(t.reward_coef),
+                value_coef: Some(t.value_coef),
+                consistency_coef: Some(t.consistency_coef),
+                per_alpha: Some(t.per_alpha),
+                per_beta: Some(t.per_beta),
+                seed_steps: Some(t.seed_steps),
+                initial_updates: Some(t.initial_updates()),
+                updates_per_step: Some(t.updates_per_step),
+                replay_capacity: Some(t.replay_capacity),
+            }),
+            mode: self.mode_proto() as i32,
+        }
+    }
+
+    pub fn mode_proto(&self) -> pb::Mode {
+        match self.mode {
+            Mode::Realtime => pb::Mode::Realtime,
+            Mode::Lockstep => pb::Mode::Lockstep,
+        }
+    }
+
+    pub fn to_effective(&self) -> pb::EffectiveConfig {
+        let p = &self.planner;
+        let t = &self.training;
+        pb::EffectiveConfig {
+            iterations: p.iterations,
+            num_samples: p.num_samples,
+            num_policy_trajectories: p.num_policy_trajectories,
+            num_elites: p.num_elites,
+            temperature: p.temperature,
+            momentum: p.momentum,
+            horizon: p.horizon,
+            max_std: p.max_std,
+            min_std: p.min_std,
+            std_schedule_start: p.std_schedule_start,
+            std_schedule_end: p.std_schedule_end,
+            std_schedule_steps: p.std_schedule_steps,
+            discount: p.discount,
+            hidden_dim: self.model.hidden_dim,
+            batch_size: t.batch_size,
+            learning_rate: t.learning_rate,
+            grad_clip_norm: t.grad_clip_norm,
+            tau: t.tau,
+            rho: t.rho,
+            reward_coef: t.reward_coef,
+            value_coef: t.value_coef,
+            consistency_coef: t.consistency_coef,
+            per_alpha: t.per_alpha,
+            per_beta: t.per_beta,
+            seed_steps: t.seed_steps,
+            initial_updates: t.initial_updates(),
+            updates_per_step: t.updates_per_step,
+            replay_capacity: t.replay_capacity,
+            mode: self.mode_proto() as i32,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_the_reference_configuration_and_valid() {
+        let c = AgentConfig::default();
+        c.validate().unwrap();
+        assert_eq!((c.planner.iterations, c.planner.num_samples, c.planner.num_elites), (6, 512, 64));
+        assert_eq!(c.training.seed_steps, 800);
+        assert!((c.planner.std_floor(0) - 0.5).abs() < 1e-7);
+        assert!((c.planner.std_floor(1000) - 0.275).abs() < 1e-6);
+        assert!((c.planner.std_floor(5000) - 0.05).abs() < 1e-7);
+    }
+
+    #[test]
+    fn update_schedule_matches_the_reference_block_counts() {
+        let t = TrainingConfig::default();
+        assert_eq!(t.updates_due(799), 0);
+        assert_eq!(t.updates_due(800), 800);
+        // Pendulum: 16 episodes of 200 steps -> 3000 updates by the last episode's start.
+        assert_eq!(t.updates_due(3000), 3000);
+        let reacher = TrainingConfig { seed_steps: 100, initial_updates: Some(400), updates_per_step: 2.0, ..t };
+        assert_eq!(reacher.updates_due(150), 500);
+    }
+
+    #[test]
+    fn proto_round_trip_and_field_named_errors() {
+        let mut c = AgentConfig::default();
+        c.mode = Mode::Lockstep;
+        c.planner.horizon = 7;
+        let back = AgentConfig::from_proto(Some(&c.to_proto())).unwrap();
+        assert_eq!(back.planner.horizon, 7);
+        assert_eq!(back.mode, Mode::Lockstep);
+        let mut bad = c.to_proto();
+        bad.planner.as_mut().unwrap().temperature = Some(f32::NAN);
+        let err = AgentConfig::from_proto(Some(&bad)).unwrap_err();
+        assert_eq!(err.field, "planner.temperature");
+        let err = AgentConfig::from_toml("[planner]\nhorizon = 0\n").unwrap_err();
+        assert_eq!(err.field, "planner.horizon");
+        let err = AgentConfig::from_toml("[planner]\nhorizn = 3\n").unwrap_err();
+        assert!(err.reason.contains("horizn"), "{err}");
+    }
+}

@@ -1,0 +1,18 @@
+//! gpmpc-server: a GP-TD-MPC planning service.
+//!
+//! The learning core knows nothing of networking:
+//! - [`world`]: the TD-MPC world model (candle training, faer inference snapshots),
+//! - [`plan`]: MPPI over a snapshot,
+//! - [`train`]: the replay buffer and the background trainer,
+//! - [`session`]: one controller's agent, and the registry of all of them.
+//!
+//! [`rpc`] is the thin tonic layer over them and [`server`] assembles the process.
+
+pub mod config;
+pub mod plan;
+pub mod rpc;
+pub mod server;
+pub mod session;
+pub mod simd;
+pub mod train;
+pub mod world;

@@ -1,0 +1,326 @@
+//! MPPI over the world model (TD-MPC's planner): Gaussian action sequences mixed with
+//! policy-prior trajectories, returns estimated with the learned reward and a twin-Q terminal
+//! value, elite reweighting, momentum, and a warm start from the previous plan.
+//!
+//! The planner works on actions normalised to [-1, 1]; the session maps to and from the true
+//! bounds. Everything is batched over the whole population (`num_samples +
+//! num_policy_trajectories` rows), so each rollout step is a handful of matrix products.
+
+use std::time::Instant;
+
+use faer::Mat;
+use rand::Rng;
+use rand_distr::StandardNormal;
+
+use crate::config::PlannerConfig;
+use crate::world::infer::{InferenceMlp, MlpScratch};
+use crate::world::Snapshot;
+
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum PlanError {
+    #[error("the plan could not finish before its deadline")]
+    DeadlineExceeded,
+}
+
+/// What the planner needs besides the model.
+pub struct PlanRequest<'a> {
+    pub observation: &'a [f32],
+    /// The previous plan's mean sequence (`horizon × act_dim`), to be shifted by one step.
+    pub warm_start: Option<&'a [f32]>,
+    /// Lower clamp of the sample std (the exploration schedule).
+    pub std_floor: f32,
+    /// Sample the output from the elites and add exploration noise (training behaviour).
+    pub explore: bool,
+    pub deadline: Option<Instant>,
+}
+
+#[derive(Debug, Clone)]
+pub struct PlanOutcome {
+    /// First action of the chosen sequence, normalised, inside [-1, 1].
+    pub action: Vec<f32>,
+    /// Final mean sequence (`horizon × act_dim`): the next plan's warm start.
+    pub mean: Vec<f32>,
+    /// Estimated return of the chosen sequence.
+    pub value: f32,
+}
+
+/// Evaluates one network pair on the same input, in parallel on the current rayon pool.
+fn forward_pair(a: &InferenceMlp, b: &InferenceMlp, x: &Mat<f32>, sa: &mut MlpScratch, sb: &mut MlpScratch) -> (Mat<f32>, Mat<f32>) {
+    rayon::join(|| a.forward(x.as_ref(), sa), || b.forward(x.as_ref(), sb))
+}
+
+/// Per-plan working memory.
+#[derive(Default)]
+struct Scratch {
+    a: MlpScratch,
+    b: MlpScratch,
+}
+
+/// Fills rows of `x` (`rows × (obs+act)`) with `[z, actions]`.
+fn state_action(z: &Mat<f32>, actions: &Mat<f32>) -> Mat<f32> {
+    let (rows, ds, da) = (z.nrows(), z.ncols(), actions.ncols());
+    let mut x = Mat::zeros(rows, ds + da);
+    for j in 0..ds {
+        x.col_as_slice_mut(j).copy_from_slice(z.col_as_slice(j));
+    }
+    for j in 0..da {
+        x.col_as_slice_mut(ds + j).copy_from_slice(actions.col_as_slice(j));
+    }
+    x
+}
+
+fn policy_actions(model: &Snapshot, z: &Mat<f32>, noise_std: f32, scratch: &mut MlpScratch, rng: &mut impl Rng) -> Mat<f32> {
+    let mut a = model.policy.forward(z.as_ref(), scratch);
+    if noise_std > 0.0 {
+        for j in 0..a.ncols() {
+            for v in a.col_as_slice_mut(j) {
+                *v = (*v + noise_std * rng.sample::<f32, _>(StandardNormal)).clamp(-1.0, 1.0);
+            }
+        }
+    }
+    a
+}
+
+/// Discounted return of each row's action sequence from the observation:
+/// `Σ_t γ^t R(z_t, a_t) + γ^H min(Q1, Q2)(z_H, π(z_H))`.
+fn estimate_returns(
+    model: &Snapshot,
+    cfg: &PlannerConfig,
+    z0: &Mat<f32>,
+    actions: &[Mat<f32>],
+    scratch: &mut Scratch,
+    rng: &mut impl Rng,
+    deadline: Option<Instant>,
+) -> Result<Vec<f32>, PlanError> {
+    let rows = z0.nrows();
+    let mut returns = vec![0.0f32; rows];
+    let mut z = z0.clone();
+    let mut discount = 1.0f32;
+    for a in actions {
+        if deadline.is_some_and(|d| Instant::now() >= d) {
+            return Err(PlanError::DeadlineExceeded);
+        }
+        let x = state_action(&z, a);
+        let (next, r) = forward_pair(&model.dynamics, &model.reward, &x, &mut scratch.a, &mut scratch.b);
+        for (g, r) in returns.iter_mut().zip(r.col_as_slice(0)) {
+            *g += discount * r;
+        }
+        discount *= cfg.discount;
+        z = next;
+    }
+    let a_h = policy_actions(model, &z, cfg.min_std, &mut scratch.a, rng);
+    let x = state_action(&z, &a_h);
+    let (q1, q2) = forward_pair(&model.q1, &model.q2, &x, &mut scratch.a, &mut scratch.b);
+    for ((g, a), b) in returns.iter_mut().zip(q1.col_as_slice(0)).zip(q2.col_as_slice(0)) {
+        *g += discount * a.min(*b);
+    }
+    Ok(returns)
+}
+
+/// Runs MPPI for one observation.
+pub fn plan(model: &Snapshot, cfg: &PlannerConfig, req: &PlanRequest<'_>, rng: &mut impl Rng) -> Result<PlanOutcome, PlanError> {
+    let (ds, da, h) = (model.obs_dim, model.act_dim, cfg.horizon as usize);
+    let (n_gauss, n_pi) = (cfg.num_samples as usize, cfg.num_policy_trajectories as usize);
+    let pop = n_gauss + n_pi;
+    let mut scratch = Scratch::default();
+
+    // Policy-prior trajectories: rolled once with the policy plus small noise.
+    let mut pi_actions: Vec<Mat<f32>> = Vec::with_capacity(h);
+    if n_pi > 0 {
+        let mut z = Mat::from_fn(n_pi, ds, |_, j| req.observation[j]);
+        for t in 0..h {
+            let a = policy_actions(model, &z, cfg.min_std, &mut scratch.a, rng);
+            if t + 1 < h {
+                z = model.dynamics.forward(state_action(&z, &a).as_ref(), &mut scratch.a);
+            }
+            pi_actions.push(a);
+        }
+    }
+
+    // mean and std: `h × da`, row-major by step.
+    let mut mean = vec![0.0f32; h * da];
+    if let Some(prev) = req.warm_start {
+        if prev.len() == h * da {
+            mean[..(h - 1) * da].copy_from_slice(&prev[da..]);
+        }
+    }
+    let mut std = vec![cfg.max_std; h * da];
+    let z0 = Mat::from_fn(pop, ds, |_, j| req.observation[j]);
+    let k = (cfg.num_elites as usize).min(pop);
+    let mut actions: Vec<Mat<f32>> = (0..h).map(|_| Mat::zeros(pop, da)).collect();
+    let mut elite_idx: Vec<usize> = Vec::new();
+    let mut scores: Vec<f32> = Vec::new();
+    let mut elite_returns: Vec<f32> = Vec::new();
+
+    for _ in 0..cfg.iterations {
+        for (t, a) in actions.iter_mut().enumerate() {
+            for j in 0..da {
+                let (m, s) = (mean[t * da + j], std[t * da + j]);
+                let col = a.col_as_slice_mut(j);
+                for v in col[..n_gauss].iter_mut() {
+                    *v = (m + s * rng.sample::<f32, _>(StandardNormal)).clamp(-1.0, 1.0);
+                }
+                if n_pi > 0 {
+                    col[n_gauss..].copy_from_slice(pi_actions[t].col_as_slice(j));
+                }
+            }
+        }
+        let returns = estimate_returns(model, cfg, &z0, &actions, &mut scratch, rng, req.deadline)?;
+
+        // Elites: the k best returns; a non-finite return never becomes one.
+        let key = |i: usize| if returns[i].is_finite() { returns[i] } else { f32::NEG_INFINITY };
+        let mut order: Vec<usize> = (0..pop).collect();
+        order.select_nth_unstable_by(k - 1, |&a, &b| key(b).total_cmp(&key(a)));
+        elite_idx = order[..k].to_vec();
+        elite_returns = elite_idx.iter().map(|&i| key(i)).collect();
+        let best = elite_returns.iter().cloned().fold(f32::NEG_INFINITY, f32::max);
+        scores = elite_returns
+            .iter()
+            .map(|&g| if g.is_finite() { (cfg.temperature * (g - best)).exp() } else { 0.0 })
+            .collect();
+        let total: f32 = scores.iter().sum();
+        if !(total > 0.0) {
+            scores = vec![1.0 / k as f32; k];
+        } else {
+            scores.iter_mut().for_each(|s| *s /= total);
+        }
+
+        for (t, a) in actions.iter().enumerate() {
+            for j in 0..da {
+                let col = a.col_as_slice(j);
+                let m: f32 = elite_idx.iter().zip(&scores).map(|(&i, &w)| w * col[i]).sum();
+                let var: f32 = elite_idx.iter().zip(&scores).map(|(&i, &w)| w * (col[i] - m) * (col[i] - m)).sum();
+                let idx = t * da + j;
+                std[idx] = var.sqrt().clamp(req.std_floor, cfg.max_std);
+                mean[idx] = cfg.momentum * mean[idx] + (1.0 - cfg.momentum) * m;
+            }
+        }
+    }
+
+    // The output: one elite sequence, drawn by score when exploring, else the best one.
+    let pick = if req.explore {
+        let mut u: f32 = rng.random();
+        let mut chosen = k - 1;
+        for (e, s) in scores.iter().enumerate() {
+            if u < *s {
+                chosen = e;
+                break;
+            }
+            u -= s;
+        }
+        chosen
+    } else {
+        (0..k).max_by(|&a, &b| elite_returns[a].total_cmp(&elite_returns[b])).unwrap_or(0)
+    };
+    let row = elite_idx[pick];
+    let action: Vec<f32> = (0..da)
+        .map(|j| {
+            let a = actions[0][(row, j)];
+            let noise = if req.explore { std[j] * rng.sample::<f32, _>(StandardNormal) } else { 0.0 };
+            (a + noise).clamp(-1.0, 1.0)
+        })
+        .collect();
+    Ok(PlanOutcome { action, mean, value: elite_returns[pick] })
+}
+
+/// Floating-point operations of the matrix products one plan performs (the machine's limit
+/// for a plan is this count over its GEMM throughput).
+pub fn plan_matmul_flops(model: &Snapshot, cfg: &PlannerConfig) -> f64 {
+    let (h, pop, n_pi) = (cfg.horizon as f64, (cfg.num_samples + cfg.num_policy_trajectories) as f64, cfg.num_policy_trajectories as f64);
+    let per_row = |m: &InferenceMlp| m.flops_per_row() as f64;
+    let rollout = h * (per_row(&model.dynamics) + per_row(&model.reward)) + per_row(&model.policy) + per_row(&model.q1) + per_row(&model.q2);
+    let prior = n_pi * (h * per_row(&model.policy) + (h - 1.0) * per_row(&model.dynamics));
+    cfg.iterations as f64 * pop * rollout + prior
+}
+
+/// Performs only the matrix products of one plan, with the same shapes and in the same
+/// order, and nothing else: the floor that activations, sampling and bookkeeping add to.
+pub fn matmul_floor(model: &Snapshot, cfg: &PlannerConfig) {
+    use faer::linalg::matmul::matmul;
+    use faer::{Accum, Par};
+    let pop = (cfg.num_samples + cfg.num_policy_trajectories) as usize;
+    let n_pi = cfg.num_policy_trajectories as usize;
+    let run = |m: &InferenceMlp, rows: usize| {
+        let mut x = Mat::<f32>::zeros(rows, m.in_dim());
+        for layer in &m.layers {
+            let mut y = Mat::<f32>::zeros(rows, layer.out_dim());
+            matmul(y.as_mut(), Accum::Replace, x.as_ref(), layer.weight_t.as_ref(), 1.0f32, Par::Seq);
+            x = y;
+        }
+        std::hint::black_box(&x);
+    };
+    for _ in 0..cfg.horizon {
+        run(&model.policy, n_pi);
+        run(&model.dynamics, n_pi);
+    }
+    for _ in 0..cfg.iterations {
+        for _ in 0..cfg.horizon {
+            rayon::join(|| run(&model.dynamics, pop), || run(&model.reward, pop));
+        }
+        run(&model.policy, pop);
+        rayon::join(|| run(&model.q1, pop), || run(&model.q2, pop));
+    }
+    crate::simd::clear_upper_state();
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::AgentConfig;
+    use crate::world::infer::{DenseLayer, Post};
+    use rand::SeedableRng;
+
+    fn linear(out: usize, inp: usize, w: impl Fn(usize, usize) -> f32, post: Post) -> DenseLayer {
+        let data: Vec<f32> = (0..out * inp).map(|k| w(k / inp, k % inp)).collect();
+        DenseLayer::from_row_major(&data, out, inp, vec![0.0; out], post)
+    }
+
+    /// A hand-built linear model: s' = s, r = a, Q = 0, π = 0. The best sequence is all +1.
+    fn toy_model() -> Snapshot {
+        let id = || linear(2, 2, |o, i| if o == i { 1.0 } else { 0.0 }, Post::Identity);
+        let pick = |col: usize| linear(1, 2, move |_, i| if i == col { 1.0 } else { 0.0 }, Post::Identity);
+        let zero = || linear(1, 2, |_, _| 0.0, Post::Identity);
+        let mlp = |last: DenseLayer| InferenceMlp { layers: vec![id(), id(), last] };
+        Snapshot {
+            version: 1,
+            updates: 0,
+            obs_dim: 1,
+            act_dim: 1,
+            dynamics: mlp(pick(0)),
+            reward: mlp(pick(1)),
+            q1: mlp(zero()),
+            q2: mlp(zero()),
+            policy: InferenceMlp { layers: vec![linear(1, 1, |_, _| 0.0, Post::Tanh)] },
+        }
+    }
+
+    #[test]
+    fn mppi_finds_the_rewarding_action_and_respects_bounds() {
+        let model = toy_model();
+        let cfg = AgentConfig::default().planner;
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(11);
+        let obs = [0.3f32];
+        let req = PlanRequest { observation: &obs, warm_start: None, std_floor: 0.05, explore: false, deadline: None };
+        let out = plan(&model, &cfg, &req, &mut rng).unwrap();
+        assert!(out.action[0] > 0.9, "{:?}", out.action);
+        assert!(out.mean.iter().all(|m| *m > 0.8), "{:?}", out.mean);
+        // Return of all-ones over 5 steps with discount 0.99.
+        let best: f32 = (0..5).map(|t| 0.99f32.powi(t)).sum();
+        assert!(out.value <= best + 1e-4 && out.value > 0.9 * best, "{}", out.value);
+        let noisy = PlanRequest { explore: true, warm_start: Some(&out.mean), ..req };
+        for _ in 0..20 {
+            let o = plan(&model, &cfg, &noisy, &mut rng).unwrap();
+            assert!(o.action.iter().all(|a| (-1.0..=1.0).contains(a)));
+        }
+    }
+
+    #[test]
+    fn an_expired_deadline_is_reported_not_ignored() {
+        let model = toy_model();
+        let cfg = AgentConfig::default().planner;
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(1);
+        let obs = [0.0f32];
+        let req = PlanRequest { observation: &obs, warm_start: None, std_floor: 0.05, explore: true, deadline: Some(Instant::now()) };
+        assert_eq!(plan(&model, &cfg, &req, &mut rng).unwrap_err(), PlanError::DeadlineExceeded);
+    }
+}

@@ -1,0 +1,264 @@
+//! The gRPC layer: the `gpmpc.v1.Planner` service. It validates, finds the session, and hands
+//! the work to the learning core; plans run on the compute pool, never on tokio's workers.
+
+pub mod validate;
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use gpmpc_proto::v1 as pb;
+use gpmpc_proto::v1::planner_server::Planner;
+use tokio_stream::StreamExt;
+use tonic::{Request, Response, Status, Streaming};
+
+use crate::config::{AgentConfig, Mode};
+use crate::plan::PlanError;
+use crate::server::Limits;
+use crate::session::{Registry, RegistryError, Session, SessionSpec};
+use crate::train::replay::StoredTransition;
+
+/// Margin kept before the caller's deadline, so our DEADLINE_EXCEEDED reaches the client
+/// before tonic's own timeout layer cancels the call.
+const DEADLINE_MARGIN: Duration = Duration::from_millis(2);
+
+pub struct PlannerService {
+    registry: Arc<Registry>,
+    pool: Arc<rayon::ThreadPool>,
+    limits: Limits,
+}
+
+impl PlannerService {
+    pub fn new(registry: Arc<Registry>, pool: Arc<rayon::ThreadPool>, limits: Limits) -> Self {
+        Self { registry, pool, limits }
+    }
+
+    fn session(&self, id: &str) -> Result<Arc<Session>, Status> {
+        validate::session_id(id)?;
+        self.registry.get(id).ok_or_else(|| Status::not_found(format!("session_id: no session {id:?}")))
+    }
+}
+
+/// The caller's deadline, from the `grpc-timeout` header.
+fn deadline_of<T>(req: &Request<T>, received: Instant) -> Option<Instant> {
+    let header = req.metadata().get("grpc-timeout")?.to_str().ok()?;
+    let (digits, unit) = header.split_at(header.len().checked_sub(1)?);
+    let n: u64 = digits.parse().ok()?;
+    let d = match unit {
+        "H" => Duration::from_secs(n * 3600),
+        "M" => Duration::from_secs(n * 60),
+        "S" => Duration::from_secs(n),
+        "m" => Duration::from_millis(n),
+        "u" => Duration::from_micros(n),
+        "n" => Duration::from_nanos(n),
+        _ => return None,
+    };
+    Some(received + d.saturating_sub(DEADLINE_MARGIN))
+}
+
+fn deadline_exceeded(what: &str) -> Status {
+    Status::deadline_exceeded(format!("{what} could not finish before the request deadline"))
+}
+
+fn to_stored(session: &Session, t: &pb::Transition) -> Result<StoredTransition, String> {
+    let (ds, da) = (session.spec.obs_dim, session.spec.act_dim);
+    let check = |field: &str, v: &[f32], n: usize| validate::finite_vector(field, v, n).map_err(|s| s.message().to_string());
+    check("observation", &t.observation, ds)?;
+    check("action", &t.action, da)?;
+    check("next_observation", &t.next_observation, ds)?;
+    if !t.reward.is_finite() || t.reward.abs() > f32::MAX as f64 {
+        return Err(format!("reward: must be a finite f32, got {}", t.reward));
+    }
+    Ok(StoredTransition {
+        episode: t.episode,
+        step: t.step,
+        obs: t.observation.clone(),
+        action: session.normalize_action(&t.action),
+        reward: t.reward as f32,
+        next_obs: t.next_observation.clone(),
+        terminated: t.terminated,
+    })
+}
+
+#[tonic::async_trait]
+impl Planner for PlannerService {
+    async fn create_session(&self, request: Request<pb::CreateSessionRequest>) -> Result<Response<pb::CreateSessionResponse>, Status> {
+        let r = request.into_inner();
+        validate::session_name(&r.name)?;
+        let obs_dim = validate::observation_dim(r.observation_dim, &self.limits)?;
+        let act_dim = validate::action_dim(r.action_dim, &self.limits)?;
+        validate::bounds(&r.action_low, &r.action_high, act_dim)?;
+        let config = AgentConfig::from_proto(r.config.as_ref()).map_err(|e| validate::invalid(&format!("config.{}", e.field), e.reason))?;
+        if config.training.replay_capacity as usize > self.limits.max_replay_capacity {
+            return Err(validate::invalid(
+                "config.training.replay_capacity",
+                format!("exceeds this server's limit of {}", self.limits.max_replay_capacity),
+            ));
+        }
+        let spec = SessionSpec { name: r.name, obs_dim, act_dim, action_low: r.action_low, action_high: r.action_high, seed: r.seed, config };
+        let registry = self.registry.clone();
+        let created = tokio::task::spawn_blocking(move || registry.create(spec))
+            .await
+            .map_err(|e| Status::internal(format!("session start panicked: {e}")))?;
+        match created {
+            Ok((session, created)) => {
+                if created {
+                    tracing::info!(session = %session.id, name = %session.spec.name, obs_dim, act_dim, "session created");
+                }
+                Ok(Response::new(pb::CreateSessionResponse {
+                    session_id: session.id.clone(),
+                    created,
+                    config: Some(session.config().to_effective()),
+                }))
+            }
+            Err(RegistryError::AlreadyExists(name)) => {
+                Err(Status::already_exists(format!("name: a session named {name:?} exists with a different spec")))
+            }
+            Err(RegistryError::Full(n)) => Err(Status::resource_exhausted(format!("sessions: the server holds its maximum of {n}"))),
+            Err(e @ RegistryError::Start(_)) => Err(Status::internal(e.to_string())),
+        }
+    }
+
+    async fn plan(&self, request: Request<pb::PlanRequest>) -> Result<Response<pb::PlanResponse>, Status> {
+        let received = Instant::now();
+        let deadline = deadline_of(&request, received);
+        let r = request.into_inner();
+        let session = self.session(&r.session_id)?;
+        validate::finite_vector("observation", &r.observation, session.spec.obs_dim)?;
+
+        if session.config().mode != Mode::Lockstep && r.wait_for_transitions.is_some() {
+            return Err(Status::failed_precondition("wait_for_transitions: only lockstep sessions wait for transitions"));
+        }
+        if session.config().mode == Mode::Lockstep {
+            let wait_until = deadline.unwrap_or(received + self.limits.lockstep_wait_limit);
+            let mut progress = session.progress();
+            let want = r.wait_for_transitions.unwrap_or(0);
+            let caught_up = progress.wait_for(|p| p.stored >= want && (p.starved || p.updates_done >= session.updates_due_for(p.stored)));
+            let waited = tokio::time::timeout_at(wait_until.into(), caught_up).await.map(|r| r.is_ok());
+            match waited {
+                Ok(true) => {}
+                Ok(false) => return Err(Status::not_found(format!("session_id: session {:?} was deleted", r.session_id))),
+                Err(_) => return Err(deadline_exceeded("waiting for the lockstep trainer")),
+            }
+        }
+
+        let (tx, rx) = tokio::sync::oneshot::channel();
+        let job_session = session.clone();
+        let obs = r.observation;
+        let (episode_start, explore) = (r.episode_start, r.explore);
+        self.pool.spawn(move || {
+            let _ = tx.send(job_session.plan(&obs, episode_start, explore, deadline));
+        });
+        let outcome = match deadline {
+            Some(d) => match tokio::time::timeout_at(d.into(), rx).await {
+                Ok(r) => r,
+                Err(_) => return Err(deadline_exceeded("the plan")),
+            },
+            None => rx.await,
+        };
+        match outcome {
+            Ok(Ok(p)) => Ok(Response::new(pb::PlanResponse {
+                action: p.action,
+                model_version: p.model_version,
+                planning_time_us: p.planning_time.as_micros() as u64,
+                value_estimate: p.value,
+                random: p.random,
+            })),
+            Ok(Err(PlanError::DeadlineExceeded)) => Err(deadline_exceeded("the plan")),
+            Err(_) => Err(Status::internal("the planner dropped the request")),
+        }
+    }
+
+    async fn stream_transitions(&self, request: Request<Streaming<pb::Transition>>) -> Result<Response<pb::StreamTransitionsResponse>, Status> {
+        let mut stream = request.into_inner();
+        let (mut accepted, mut rejected) = (0u64, 0u64);
+        let mut first_rejection = String::new();
+        let mut reject = |why: String, rejected: &mut u64| {
+            *rejected += 1;
+            if first_rejection.is_empty() {
+                first_rejection = why;
+            }
+        };
+        while let Some(item) = stream.next().await {
+            let t = match item {
+                Ok(t) => t,
+                // A malformed or oversized frame ends the stream: what came before is kept.
+                Err(status) => {
+                    reject(format!("stream: {}", status.message()), &mut rejected);
+                    break;
+                }
+            };
+            let session = match self.session(&t.session_id) {
+                Ok(s) => s,
+                Err(status) => {
+                    reject(status.message().to_string(), &mut rejected);
+                    continue;
+                }
+            };
+            match to_stored(&session, &t) {
+                Ok(stored) => {
+                    session.store(std::iter::once(stored));
+                    accepted += 1;
+                }
+                Err(why) => reject(format!("transition {} (episode {}, step {}): {why}", accepted + rejected, t.episode, t.step), &mut rejected),
+            }
+        }
+        Ok(Response::new(pb::StreamTransitionsResponse { accepted, rejected, first_rejection }))
+    }
+
+    async fn get_status(&self, request: Request<pb::GetStatusRequest>) -> Result<Response<pb::SessionStatus>, Status> {
+        let session = self.session(&request.into_inner().session_id)?;
+        let s = session.status();
+        Ok(Response::new(pb::SessionStatus {
+            session_id: session.id.clone(),
+            name: session.spec.name.clone(),
+            model_version: s.model_version,
+            transitions_stored: s.transitions_stored,
+            updates_done: s.updates_done,
+            updates_due: s.updates_due,
+            latest_losses: Some(pb::Losses { reward: s.losses.reward, value: s.losses.value, dynamics: s.losses.dynamics, policy: s.losses.policy }),
+            plan_latency_p50_us: s.plan_p50_us,
+            plan_latency_p99_us: s.plan_p99_us,
+            plans_served: s.plans_served,
+            mode: session.config().mode_proto() as i32,
+            observation_dim: session.spec.obs_dim as u32,
+            action_dim: session.spec.act_dim as u32,
+            trainer_state: s.trainer_state,
+        }))
+    }
+
+    async fn list_sessions(&self, _request: Request<pb::ListSessionsRequest>) -> Result<Response<pb::ListSessionsResponse>, Status> {
+        let sessions = self
+            .registry
+            .list()
+            .iter()
+            .map(|s| {
+                let st = s.status();
+                pb::SessionSummary {
+                    session_id: s.id.clone(),
+                    name: s.spec.name.clone(),
+                    observation_dim: s.spec.obs_dim as u32,
+                    action_dim: s.spec.act_dim as u32,
+                    model_version: st.model_version,
+                    transitions_stored: st.transitions_stored,
+                }
+            })
+            .collect();
+        Ok(Response::new(pb::ListSessionsResponse { sessions }))
+    }
+
+    async fn delete_session(&self, request: Request<pb::DeleteSessionRequest>) -> Result<Response<pb::DeleteSessionResponse>, Status> {
+        let id = request.into_inner().session_id;
+        validate::session_id(&id)?;
+        let registry = self.registry.clone();
+        let removed = tokio::task::spawn_blocking(move || registry.remove(&id).map(|s| s.id.clone()))
+            .await
+            .map_err(|e| Status::internal(format!("delete panicked: {e}")))?;
+        match removed {
+            Some(id) => {
+                tracing::info!(session = %id, "session deleted");
+                Ok(Response::new(pb::DeleteSessionResponse {}))
+            }
+            None => Err(Status::not_found("session_id: no such session")),
+        }
+    }
+}

@@ -1,0 +1,179 @@
+//! Vectorised elementwise math for the planning hot path: exp, ELU, tanh over f32 slices.
+//!
+//! Hand-written because candle's CPU activations are scalar libm calls (ELU at 537×256 costs
+//! as much as the 256×256 product it follows, see DESIGN.md) and no crate offers a
+//! branch-free f32 exp that LLVM vectorises. The loops below are plain Rust that LLVM turns
+//! into AVX2/FMA code inside `#[target_feature]` functions chosen at run time, so the binary
+//! still runs on any x86-64 (and on other targets through the portable path).
+
+/// e^x with a relative error below 2e-7 on [-87, 88]; saturates outside.
+#[inline(always)]
+fn exp_approx(x: f32) -> f32 {
+    // Cephes expf: range reduction x = n ln2 + r, |r| <= ln2/2, degree-6 polynomial in r.
+    const LOG2E: f32 = std::f32::consts::LOG2_E;
+    const LN2_HI: f32 = 0.693_359_4;
+    const LN2_LO: f32 = -2.121_944_4e-4;
+    let x = x.clamp(-87.0, 88.0);
+    let n = (x * LOG2E + 0.5).floor();
+    let r = x - n * LN2_HI - n * LN2_LO;
+    let mut p = 1.987_569_1e-4_f32;
+    p = p * r + 1.398_199_9e-3;
+    p = p * r + 8.333_452e-3;
+    p = p * r + 4.166_579_6e-2;
+    p = p * r + 1.666_666_5e-1;
+    p = p * r + 5.000_000_1e-1;
+    let p = p * r * r + r + 1.0;
+    // 2^n through the exponent bits; n is in [-126, 127] after the clamp.
+    let scale = f32::from_bits(((n as i32 + 127) as u32) << 23);
+    p * scale
+}
+
+#[inline(always)]
+fn elu_one(x: f32) -> f32 {
+    if x > 0.0 {
+        x
+    } else {
+        exp_approx(x) - 1.0
+    }
+}
+
+#[inline(always)]
+fn tanh_one(x: f32) -> f32 {
+    // tanh x = 1 - 2 / (e^{2x} + 1): saturates cleanly to ±1 through the clamp in exp.
+    1.0 - 2.0 / (exp_approx(2.0 * x) + 1.0)
+}
+
+macro_rules! dispatch {
+    ($name:ident, $portable:ident, $avx2:ident, $body:expr) => {
+        fn $portable(xs: &mut [f32], bias: f32) {
+            let f = $body;
+            for x in xs.iter_mut() {
+                *x = f(*x + bias);
+            }
+        }
+
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = "avx2,fma")]
+        unsafe fn $avx2(xs: &mut [f32], bias: f32) {
+            let f = $body;
+            for x in xs.iter_mut() {
+                *x = f(*x + bias);
+            }
+        }
+
+        /// Adds `bias` to every element, then applies the activation in place.
+        pub fn $name(xs: &mut [f32], bias: f32) {
+            #[cfg(target_arch = "x86_64")]
+            {
+                if has_avx2_fma() {
+                    // SAFETY: the CPU supports the features the function was compiled for.
+                    unsafe { $avx2(xs, bias) };
+                    return;
+                }
+            }
+            $portable(xs, bias)
+        }
+    };
+}
+
+dispatch!(bias_elu, bias_elu_portable, bias_elu_avx2, elu_one);
+dispatch!(bias_tanh, bias_tanh_portable, bias_tanh_avx2, tanh_one);
+dispatch!(bias_identity, bias_identity_portable, bias_identity_avx2, |x: f32| x);
+
+/// In-place `e^x` over a slice (used by tests and by the GP kernels to come).
+pub fn exp_in_place(xs: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if has_avx2_fma() {
+            #[target_feature(enable = "avx2,fma")]
+            unsafe fn run(xs: &mut [f32]) {
+                for x in xs.iter_mut() {
+                    *x = exp_approx(*x);
+                }
+            }
+            // SAFETY: feature presence checked above.
+            unsafe { run(xs) };
+            return;
+        }
+    }
+    for x in xs.iter_mut() {
+        *x = exp_approx(*x);
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+fn has_avx2_fma() -> bool {
+    use std::sync::OnceLock;
+    static HAS: OnceLock<bool> = OnceLock::new();
+    *HAS.get_or_init(|| is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma"))
+}
+
+/// Clears the upper halves of the vector registers after an AVX-512 matrix product.
+///
+/// faer's AVX-512 kernels leave the upper state dirty; on this machine, legacy-SSE code that
+/// runs next on the same thread (libm, formatting, our portable fallbacks) was measured ~50×
+/// slower until `vzeroupper` ran (DESIGN.md).
+#[inline(always)]
+pub fn clear_upper_state() {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if has_avx2_fma() {
+            // SAFETY: AVX is present (implied by AVX2).
+            unsafe { std::arch::x86_64::_mm256_zeroupper() };
+        }
+    }
+}
+
+/// Sets flush-to-zero and denormals-are-zero for the calling thread's SSE/AVX unit.
+///
+/// Subnormals appear in kernel values far from the data (the Python reference lost ~20% to
+/// them); the planner's worker threads run with them flushed.
+pub fn flush_denormals() {
+    #[cfg(target_arch = "x86_64")]
+    {
+        // MXCSR bit 15 = FTZ, bit 6 = DAZ. `_mm_setcsr` is deprecated in favour of inline asm.
+        let mut csr: u32 = 0;
+        // SAFETY: stmxcsr/ldmxcsr only read and write the thread's MXCSR register.
+        unsafe {
+            std::arch::asm!("stmxcsr [{}]", in(reg) &mut csr, options(nostack));
+            csr |= (1 << 15) | (1 << 6);
+            std::arch::asm!("ldmxcsr [{}]", in(reg) &csr, options(nostack));
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn exp_matches_libm_to_float_precision() {
+        let mut worst = 0.0f64;
+        let mut xs: Vec<f32> = (-8000..=8000).map(|i| i as f32 * 0.01).collect();
+        let reference: Vec<f64> = xs.iter().map(|&x| (x as f64).exp()).collect();
+        exp_in_place(&mut xs);
+        for (got, want) in xs.iter().zip(&reference) {
+            worst = worst.max(((*got as f64) - want).abs() / want);
+        }
+        assert!(worst < 3e-7, "worst relative error {worst}");
+    }
+
+    #[test]
+    fn elu_and_tanh_match_closed_forms() {
+        let xs: Vec<f32> = (-3000..=3000).map(|i| i as f32 * 0.005).collect();
+        let mut elu = xs.clone();
+        bias_elu(&mut elu, 0.25);
+        let mut th = xs.clone();
+        bias_tanh(&mut th, -0.5);
+        for ((x, e), t) in xs.iter().zip(&elu).zip(&th) {
+            let xe = (*x + 0.25) as f64;
+            let want_e = if xe > 0.0 { xe } else { xe.exp_m1() };
+            assert!((*e as f64 - want_e).abs() < 1e-6, "elu({xe}) = {e}, want {want_e}");
+            let want_t = ((*x - 0.5) as f64).tanh();
+            assert!((*t as f64 - want_t).abs() < 1e-6, "tanh = {t}, want {want_t}");
+        }
+        let mut big = vec![100.0f32, -100.0];
+        bias_tanh(&mut big, 0.0);
+        assert_eq!(big, vec![1.0, -1.0]);
+    }
+}

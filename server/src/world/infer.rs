@@ -1,0 +1,210 @@
+//! The planner's forward pass: immutable copies of the trained weights, evaluated with faer
+//! products and the vectorised activations of [`crate::simd`].
+//!
+//! Activations are column-major `batch × features` matrices, so every feature column is
+//! contiguous over the batch: bias, activation and LayerNorm statistics all run as long
+//! unit-stride loops.
+
+use faer::linalg::matmul::matmul;
+use faer::{Accum, Mat, MatRef, Par};
+
+use crate::simd;
+
+/// What follows a layer's affine map.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Post {
+    Identity,
+    Elu,
+    Tanh,
+    /// LayerNorm over the features (eps 1e-5, affine) and then tanh: the Q networks' first layer.
+    LayerNormTanh { gamma: Vec<f32>, beta: Vec<f32> },
+}
+
+#[derive(Debug, Clone)]
+pub struct DenseLayer {
+    /// Transposed weight, `in × out` (PyTorch's `out × in` row-major buffer read column-major).
+    pub weight_t: Mat<f32>,
+    pub bias: Vec<f32>,
+    pub post: Post,
+}
+
+impl DenseLayer {
+    /// Builds a layer from a row-major `out × in` weight buffer, as candle and PyTorch store it.
+    pub fn from_row_major(weight: &[f32], out_dim: usize, in_dim: usize, bias: Vec<f32>, post: Post) -> Self {
+        assert_eq!(weight.len(), out_dim * in_dim);
+        assert_eq!(bias.len(), out_dim);
+        let weight_t = MatRef::from_column_major_slice(weight, in_dim, out_dim).to_owned();
+        Self { weight_t, bias, post }
+    }
+
+    pub fn in_dim(&self) -> usize {
+        self.weight_t.nrows()
+    }
+
+    pub fn out_dim(&self) -> usize {
+        self.weight_t.ncols()
+    }
+
+    pub fn is_finite(&self) -> bool {
+        let post_ok = match &self.post {
+            Post::LayerNormTanh { gamma, beta } => gamma.iter().chain(beta).all(|v| v.is_finite()),
+            _ => true,
+        };
+        post_ok
+            && self.bias.iter().all(|v| v.is_finite())
+            && (0..self.weight_t.ncols()).all(|j| self.weight_t.col_as_slice(j).iter().all(|v| v.is_finite()))
+    }
+
+    fn forward_into(&self, x: MatRef<'_, f32>, out: &mut Mat<f32>) {
+        let rows = x.nrows();
+        if out.nrows() != rows || out.ncols() != self.out_dim() {
+            *out = Mat::zeros(rows, self.out_dim());
+        }
+        matmul(out.as_mut(), Accum::Replace, x, self.weight_t.as_ref(), 1.0f32, Par::Seq);
+        simd::clear_upper_state();
+        match &self.post {
+            Post::Identity => (0..out.ncols()).for_each(|j| simd::bias_identity(out.col_as_slice_mut(j), self.bias[j])),
+            Post::Elu => (0..out.ncols()).for_each(|j| simd::bias_elu(out.col_as_slice_mut(j), self.bias[j])),
+            Post::Tanh => (0..out.ncols()).for_each(|j| simd::bias_tanh(out.col_as_slice_mut(j), self.bias[j])),
+            Post::LayerNormTanh { gamma, beta } => layer_norm_tanh(out, &self.bias, gamma, beta),
+        }
+    }
+}
+
+fn layer_norm_tanh(out: &mut Mat<f32>, bias: &[f32], gamma: &[f32], beta: &[f32]) {
+    let (rows, cols) = (out.nrows(), out.ncols());
+    let mut mean = vec![0.0f32; rows];
+    let mut sq = vec![0.0f32; rows];
+    for j in 0..cols {
+        let b = bias[j];
+        for (i, v) in out.col_as_slice_mut(j).iter_mut().enumerate() {
+            *v += b;
+            mean[i] += *v;
+        }
+    }
+    let inv_n = 1.0 / cols as f32;
+    mean.iter_mut().for_each(|m| *m *= inv_n);
+    for j in 0..cols {
+        for (i, v) in out.col_as_slice(j).iter().enumerate() {
+            let d = *v - mean[i];
+            sq[i] += d * d;
+        }
+    }
+    // Biased variance and eps 1e-5, as torch.nn.LayerNorm.
+    let inv_std: Vec<f32> = sq.iter().map(|s| 1.0 / (s * inv_n + 1e-5).sqrt()).collect();
+    for j in 0..cols {
+        let (g, be) = (gamma[j], beta[j]);
+        let col = out.col_as_slice_mut(j);
+        for i in 0..rows {
+            col[i] = (col[i] - mean[i]) * inv_std[i] * g;
+        }
+        simd::bias_tanh(col, be);
+    }
+}
+
+/// A feed-forward network as a list of dense layers.
+#[derive(Debug, Clone)]
+pub struct InferenceMlp {
+    pub layers: Vec<DenseLayer>,
+}
+
+impl InferenceMlp {
+    pub fn in_dim(&self) -> usize {
+        self.layers[0].in_dim()
+    }
+
+    pub fn out_dim(&self) -> usize {
+        self.layers.last().expect("an MLP has layers").out_dim()
+    }
+
+    pub fn is_finite(&self) -> bool {
+        self.layers.iter().all(DenseLayer::is_finite)
+    }
+
+    /// Evaluates the network on `x` (`batch × in`), reusing `scratch` between calls.
+    pub fn forward(&self, x: MatRef<'_, f32>, scratch: &mut MlpScratch) -> Mat<f32> {
+        debug_assert_eq!(x.ncols(), self.in_dim());
+        let n = self.layers.len();
+        if scratch.buffers.len() < 2 {
+            scratch.buffers.resize_with(2, || Mat::zeros(0, 0));
+        }
+        let mut out = Mat::zeros(0, 0);
+        for (l, layer) in self.layers.iter().enumerate() {
+            let (a, b) = scratch.buffers.split_at_mut(1);
+            let (src, dst) = if l % 2 == 0 { (&a[0], &mut b[0]) } else { (&b[0], &mut a[0]) };
+            let input = if l == 0 { x } else { src.as_ref() };
+            if l + 1 == n {
+                layer.forward_into(input, &mut out);
+            } else {
+                layer.forward_into(input, dst);
+            }
+        }
+        out
+    }
+
+    /// Multiply-adds of one forward pass per batch row.
+    pub fn flops_per_row(&self) -> usize {
+        self.layers.iter().map(|l| 2 * l.in_dim() * l.out_dim()).sum()
+    }
+}
+
+/// Reusable activation buffers for [`InferenceMlp::forward`].
+#[derive(Default)]
+pub struct MlpScratch {
+    buffers: Vec<Mat<f32>>,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn naive(layer: &DenseLayer, x: &[Vec<f32>]) -> Vec<Vec<f32>> {
+        x.iter()
+            .map(|row| {
+                let mut y: Vec<f32> = (0..layer.out_dim())
+                    .map(|o| layer.bias[o] + (0..layer.in_dim()).map(|i| row[i] * layer.weight_t[(i, o)]).sum::<f32>())
+                    .collect();
+                match &layer.post {
+                    Post::Identity => {}
+                    Post::Elu => y.iter_mut().for_each(|v| *v = if *v > 0.0 { *v } else { v.exp_m1() }),
+                    Post::Tanh => y.iter_mut().for_each(|v| *v = v.tanh()),
+                    Post::LayerNormTanh { gamma, beta } => {
+                        let n = y.len() as f32;
+                        let m = y.iter().sum::<f32>() / n;
+                        let var = y.iter().map(|v| (v - m) * (v - m)).sum::<f32>() / n;
+                        for (k, v) in y.iter_mut().enumerate() {
+                            *v = ((*v - m) / (var + 1e-5).sqrt() * gamma[k] + beta[k]).tanh();
+                        }
+                    }
+                }
+                y
+            })
+            .collect()
+    }
+
+    #[test]
+    fn forward_matches_a_naive_evaluation() {
+        let (i, h, o, rows) = (5usize, 16usize, 3usize, 37usize);
+        let w = |n: usize, s: f32| (0..n).map(|k| ((k as f32 * 0.37 + s).sin()) * 0.4).collect::<Vec<f32>>();
+        let l0 = DenseLayer::from_row_major(
+            &w(h * i, 0.1),
+            h,
+            i,
+            w(h, 0.2),
+            Post::LayerNormTanh { gamma: w(h, 0.3).iter().map(|g| 1.0 + g).collect(), beta: w(h, 0.4) },
+        );
+        let l1 = DenseLayer::from_row_major(&w(h * h, 0.5), h, h, w(h, 0.6), Post::Elu);
+        let l2 = DenseLayer::from_row_major(&w(o * h, 0.7), o, h, w(o, 0.8), Post::Identity);
+        let mlp = InferenceMlp { layers: vec![l0.clone(), l1.clone(), l2.clone()] };
+        let rows_data: Vec<Vec<f32>> = (0..rows).map(|r| w(i, r as f32)).collect();
+        let x = Mat::from_fn(rows, i, |r, c| rows_data[r][c]);
+        let got = mlp.forward(x.as_ref(), &mut MlpScratch::default());
+        let want = naive(&l2, &naive(&l1, &naive(&l0, &rows_data)));
+        for r in 0..rows {
+            for c in 0..o {
+                assert!((got[(r, c)] - want[r][c]).abs() < 1e-5, "({r},{c}): {} vs {}", got[(r, c)], want[r][c]);
+            }
+        }
+        assert!(mlp.is_finite());
+    }
+}

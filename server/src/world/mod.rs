@@ -1,0 +1,37 @@
+//! The TD-MPC world model without encoder: dynamics (s,a)→s', reward (s,a)→r, twin Q with
+//! Polyak-averaged targets, and a deterministic policy, trained with candle (report §3.1).
+//!
+//! Training lives here ([`WorldModel::update`]); planning never touches candle: each
+//! published [`Snapshot`] carries plain copies of the weights for the faer forward pass in
+//! [`infer`].
+
+pub mod infer;
+mod nets;
+
+pub use nets::{Batch, Losses, UpdateOutcome, WorldModel};
+
+use infer::InferenceMlp;
+
+/// One immutable published model. Planners hold an `Arc` of it for the whole plan; the
+/// trainer replaces the session's current one atomically.
+#[derive(Debug, Clone)]
+pub struct Snapshot {
+    /// 0 for the untrained initial model, then +1 per publication.
+    pub version: u64,
+    /// Gradient updates behind these weights.
+    pub updates: u64,
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    pub dynamics: InferenceMlp,
+    pub reward: InferenceMlp,
+    pub q1: InferenceMlp,
+    pub q2: InferenceMlp,
+    pub policy: InferenceMlp,
+}
+
+impl Snapshot {
+    /// Whether every weight is finite (a model that is not is never published).
+    pub fn is_finite(&self) -> bool {
+        [&self.dynamics, &self.reward, &self.q1, &self.q2, &self.policy].iter().all(|m| m.is_finite())
+    }
+}

@@ -1,0 +1,329 @@
+//! `sim-bridge`: steps Gymnasium-exact environments and drives a gpmpc server with them,
+//! episode after episode — against a server URL, or an embedded server in this process.
+
+mod report;
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{bail, Context};
+use clap::{Parser, Subcommand, ValueEnum};
+use gpmpc_client::{proto, GpmpcClient, SessionSpec};
+use gpmpc_server::config::{AgentConfig, Mode};
+use gpmpc_server::server::{self, ServerConfig};
+use indicatif::{ProgressBar, ProgressStyle};
+use serde::Deserialize;
+
+use report::{CsvWriter, EpisodeRow};
+
+#[derive(Parser)]
+#[command(name = "sim-bridge", version, about = "Gymnasium-exact simulators driving a gpmpc server")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Clone, Copy, ValueEnum, PartialEq, Debug)]
+enum ResetProtocol {
+    /// Every episode resets with the run's seed: all start from the same state (the reference).
+    SameSeed,
+    /// The first reset is seeded, later ones continue the stream: a fresh state each episode.
+    Fresh,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Run training episodes through the planning service.
+    Run(RunArgs),
+    /// Plot runs (CSV files) against the reference curves of their env.
+    Plot {
+        #[arg(long)]
+        env: String,
+        #[arg(long, required = true, num_args = 1..)]
+        runs: Vec<PathBuf>,
+        #[arg(long)]
+        out: PathBuf,
+        /// Reference methods to draw (e.g. NA RBF Matern).
+        #[arg(long, num_args = 1.., default_values = ["NA"])]
+        methods: Vec<String>,
+        #[arg(long, default_value = "../shared/reference/curves")]
+        reference_dir: PathBuf,
+    },
+    /// Time one Plan in-process and over loopback gRPC, beside its bare matrix products.
+    Bench {
+        /// Plans timed per configuration.
+        #[arg(long, default_value_t = 200)]
+        iters: usize,
+        /// Also print the figures as JSON to this file.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
+}
+
+#[derive(clap::Args)]
+struct RunArgs {
+    #[arg(long, default_value = "Pendulum-v1")]
+    env: String,
+    /// Episodes to run (default: the env config's).
+    #[arg(long)]
+    episodes: Option<u64>,
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Server URL; without it an embedded server is started in this process.
+    #[arg(long)]
+    server: Option<String>,
+    /// Env/agent configuration (default: configs/<ENV>.toml, built in).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Override the config's mode.
+    #[arg(long, value_parser = ["lockstep", "realtime"])]
+    mode: Option<String>,
+    #[arg(long, value_enum, default_value_t = ResetProtocol::SameSeed)]
+    reset: ResetProtocol,
+    /// CSV with the reference's columns (default: results/<env>/run_seed<S>.csv).
+    #[arg(long)]
+    csv: Option<PathBuf>,
+    /// PNG of episode reward against steps beside the reference curves.
+    #[arg(long)]
+    plot: Option<PathBuf>,
+    #[arg(long, default_value = "../shared/reference/curves")]
+    reference_dir: PathBuf,
+    /// Session name (default: <env>-seed<S>-<protocol>).
+    #[arg(long)]
+    name: Option<String>,
+    /// No progress bar (one line per episode instead).
+    #[arg(long)]
+    quiet: bool,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RunFile {
+    run: RunSettings,
+    #[serde(default)]
+    agent: AgentConfig,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RunSettings {
+    episodes: u64,
+    #[serde(default = "one")]
+    action_repeat: u32,
+}
+
+fn one() -> u32 {
+    1
+}
+
+fn builtin_config(env: &str) -> Option<&'static str> {
+    match env {
+        "Pendulum-v1" => Some(include_str!("../../configs/Pendulum-v1.toml")),
+        _ => None,
+    }
+}
+
+fn load_run_file(args: &RunArgs) -> anyhow::Result<RunFile> {
+    let (text, origin) = match &args.config {
+        Some(p) => (std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?, p.display().to_string()),
+        None => (
+            builtin_config(&args.env).with_context(|| format!("no built-in config for {}; pass --config", args.env))?.to_string(),
+            format!("configs/{}.toml", args.env),
+        ),
+    };
+    let file: RunFile = toml::from_str(&text).with_context(|| format!("parsing {origin}"))?;
+    file.agent.validate().with_context(|| format!("in {origin}"))?;
+    if file.run.action_repeat != 1 {
+        bail!("{origin}: run.action_repeat {} is not supported yet (only 1)", file.run.action_repeat);
+    }
+    Ok(file)
+}
+
+fn main() -> anyhow::Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()))
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
+    match cli.command {
+        Command::Run(args) => runtime.block_on(run(args)),
+        Command::Plot { env, runs, out, methods, reference_dir } => plot_runs(&env, &runs, &out, &methods, &reference_dir),
+        Command::Bench { iters, json } => runtime.block_on(bench::run(iters, json)),
+    }
+}
+
+mod bench;
+
+async fn run(args: RunArgs) -> anyhow::Result<()> {
+    let mut file = load_run_file(&args)?;
+    if let Some(m) = &args.mode {
+        file.agent.mode = if m == "lockstep" { Mode::Lockstep } else { Mode::Realtime };
+    }
+    let episodes = args.episodes.unwrap_or(file.run.episodes);
+    let mut env = gpmpc_envs::make(&args.env).map_err(anyhow::Error::msg)?;
+
+    let embedded = match &args.server {
+        Some(_) => None,
+        None => Some(server::start(ServerConfig { listen: ([127, 0, 0, 1], 0).into(), ..Default::default() }).await?),
+    };
+    let url = match (&args.server, &embedded) {
+        (Some(u), _) => u.clone(),
+        (None, Some(s)) => format!("http://{}", s.addr),
+        _ => unreachable!(),
+    };
+    let mut client = GpmpcClient::connect(url.clone()).await.with_context(|| format!("connecting to {url}"))?;
+    let protocol = match args.reset {
+        ResetProtocol::SameSeed => "same-seed",
+        ResetProtocol::Fresh => "fresh",
+    };
+    let name = args.name.clone().unwrap_or_else(|| format!("{}-seed{}-{}", args.env, args.seed, protocol));
+    let created = client
+        .create_session(SessionSpec {
+            name,
+            observation_dim: env.observation_dim() as u32,
+            action_dim: env.action_dim() as u32,
+            action_low: env.action_low(),
+            action_high: env.action_high(),
+            seed: args.seed,
+            config: Some(file.agent.to_proto()),
+        })
+        .await
+        .context("creating the session")?;
+    let session = created.session_id.clone();
+
+    let csv_path = args.csv.clone().unwrap_or_else(|| PathBuf::from(format!("results/{}/run_seed{}.csv", args.env, args.seed)));
+    if let Some(dir) = csv_path.parent() {
+        std::fs::create_dir_all(dir)?;
+    }
+    let mut csv = CsvWriter::create(&csv_path)?;
+    let max_steps = env.max_episode_steps() as u64;
+    let bar = if args.quiet { ProgressBar::hidden() } else { ProgressBar::new(episodes * max_steps) };
+    bar.set_style(ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} steps  {msg}")?.progress_chars("=> "));
+
+    let started = Instant::now();
+    let mut sent: u64 = 0;
+    let mut rows = Vec::new();
+    let mut best = f64::NEG_INFINITY;
+    for episode in 0..episodes {
+        let seed = match (args.reset, episode) {
+            (ResetProtocol::SameSeed, _) | (ResetProtocol::Fresh, 0) => Some(args.seed),
+            (ResetProtocol::Fresh, _) => None,
+        };
+        let mut obs = env.reset(seed);
+        let steps_before = sent;
+        let stream = client.open_transition_stream();
+        let mut episode_reward = 0.0;
+        for t in 0..max_steps {
+            let obs_f32: Vec<f32> = obs.iter().map(|v| *v as f32).collect();
+            let req = proto::PlanRequest {
+                session_id: session.clone(),
+                observation: obs_f32.clone(),
+                episode_start: t == 0,
+                explore: true,
+                wait_for_transitions: (file.agent.mode == Mode::Lockstep).then_some(sent),
+            };
+            let plan = client.plan_with(req, None).await.with_context(|| format!("Plan at episode {episode}, step {t}"))?;
+            let step = env.step(&plan.action);
+            episode_reward += step.reward;
+            stream
+                .send(proto::Transition {
+                    session_id: session.clone(),
+                    episode,
+                    step: t,
+                    observation: obs_f32,
+                    action: plan.action,
+                    reward: step.reward,
+                    next_observation: step.observation.iter().map(|v| *v as f32).collect(),
+                    terminated: step.terminated,
+                    truncated: step.truncated,
+                })
+                .await?;
+            sent += 1;
+            bar.inc(1);
+            obs = step.observation;
+            if step.terminated || step.truncated {
+                break;
+            }
+        }
+        let ack = stream.finish().await.context("finishing the transition stream")?;
+        if ack.rejected > 0 {
+            bail!("the server rejected {} transitions: {}", ack.rejected, ack.first_rejection);
+        }
+        best = best.max(episode_reward);
+        let row = EpisodeRow {
+            episode: episode + 1,
+            step: steps_before,
+            env_step: steps_before,
+            total_time: started.elapsed().as_secs_f64(),
+            episode_reward,
+            num_inducing_points: 0,
+        };
+        csv.write_row(&row)?;
+        rows.push(row);
+        let msg = format!("episode {} reward {:.1} (best {:.1})", episode + 1, episode_reward, best);
+        if args.quiet {
+            eprintln!("{msg}");
+        } else {
+            bar.set_message(msg);
+        }
+    }
+    bar.finish();
+    let status = client.status(&session).await?;
+    let wall = started.elapsed();
+    println!(
+        "{} seed {}: {} episodes, {} steps in {:.1} s; last reward {:.1}, best-so-far {:.1}; model v{} after {} updates; plan p50 {} us, p99 {} us",
+        args.env,
+        args.seed,
+        episodes,
+        sent,
+        wall.as_secs_f64(),
+        rows.last().map(|r| r.episode_reward).unwrap_or(f64::NAN),
+        best,
+        status.model_version,
+        status.updates_done,
+        status.plan_latency_p50_us,
+        status.plan_latency_p99_us
+    );
+    println!("CSV: {}", csv_path.display());
+    if let Some(plot_path) = &args.plot {
+        let label = format!("gpmpc seed {}", args.seed);
+        draw(&args.env, &[(label, rows)], plot_path, &["NA".to_string()], &args.reference_dir)?;
+        println!("plot: {}", plot_path.display());
+    }
+    if let Some(s) = embedded {
+        s.shutdown().await?;
+    }
+    Ok(())
+}
+
+fn draw(env: &str, ours: &[(String, Vec<EpisodeRow>)], out: &Path, methods: &[String], reference_dir: &Path) -> anyhow::Result<()> {
+    let dir = reference_dir.join(env);
+    let mut reference = Vec::new();
+    if dir.is_dir() {
+        for m in methods {
+            let curves = report::load_reference_curves(&dir, m)?;
+            if !curves.is_empty() {
+                reference.push((format!("reference {m}"), curves));
+            }
+        }
+    } else {
+        eprintln!("warning: no reference curves at {}; plotting our runs alone", dir.display());
+    }
+    if let Some(d) = out.parent() {
+        std::fs::create_dir_all(d)?;
+    }
+    report::plot(out, &format!("{env}: episode reward"), ours, &reference)
+}
+
+fn plot_runs(env: &str, runs: &[PathBuf], out: &Path, methods: &[String], reference_dir: &Path) -> anyhow::Result<()> {
+    let mut ours = Vec::new();
+    for p in runs {
+        let rows = report::read_metrics_csv(p)?;
+        ours.push((p.file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_default(), rows));
+    }
+    draw(env, &ours, out, methods, reference_dir)?;
+    println!("plot: {}", out.display());
+    Ok(())
+}
+
