@@ -3,7 +3,7 @@
 //! Hand-written because candle's CPU activations are scalar libm calls (ELU at 537×256 costs
 //! as much as the 256×256 product it follows, see DESIGN.md) and no crate offers a
 //! branch-free f32 exp that LLVM vectorises. The loops below are plain Rust that LLVM turns
-//! into AVX2/FMA code inside `#[target_feature]` functions chosen at run time, so the binary
+//! into AVX-512 or AVX2/FMA code inside `#[target_feature]` functions chosen at run time, so the binary
 //! still runs on any x86-64 (and on other targets through the portable path).
 
 /// e^x with a relative error below 2e-7 on [-87, 88]; saturates outside.
@@ -13,18 +13,23 @@ fn exp_approx(x: f32) -> f32 {
     const LOG2E: f32 = std::f32::consts::LOG2_E;
     const LN2_HI: f32 = 0.693_359_4;
     const LN2_LO: f32 = -2.121_944_4e-4;
+    // Rounding by the 1.5·2^23 magic constant keeps n in the float's low mantissa bits, so
+    // 2^n is built with integer ops on the same register: no float→int conversion, which
+    // LLVM would scalarise (Rust's `as` saturates).
+    const MAGIC: f32 = 12_582_912.0;
     let x = x.clamp(-87.0, 88.0);
-    let n = (x * LOG2E + 0.5).floor();
-    let r = x - n * LN2_HI - n * LN2_LO;
+    let t = x * LOG2E + MAGIC;
+    let n = t - MAGIC;
+    let r = n.mul_add(-LN2_LO, n.mul_add(-LN2_HI, x));
     let mut p = 1.987_569_1e-4_f32;
-    p = p * r + 1.398_199_9e-3;
-    p = p * r + 8.333_452e-3;
-    p = p * r + 4.166_579_6e-2;
-    p = p * r + 1.666_666_5e-1;
-    p = p * r + 5.000_000_1e-1;
-    let p = p * r * r + r + 1.0;
-    // 2^n through the exponent bits; n is in [-126, 127] after the clamp.
-    let scale = f32::from_bits(((n as i32 + 127) as u32) << 23);
+    p = p.mul_add(r, 1.398_199_9e-3);
+    p = p.mul_add(r, 8.333_452e-3);
+    p = p.mul_add(r, 4.166_579_6e-2);
+    p = p.mul_add(r, 1.666_666_5e-1);
+    p = p.mul_add(r, 5.000_000_1e-1);
+    let p = (p * r).mul_add(r, r + 1.0);
+    // n + 127 is in [1, 254] after the clamp; the shift drops the magic constant's bits.
+    let scale = f32::from_bits(t.to_bits().wrapping_add(127) << 23);
     p * scale
 }
 
@@ -44,7 +49,7 @@ fn tanh_one(x: f32) -> f32 {
 }
 
 macro_rules! dispatch {
-    ($name:ident, $portable:ident, $avx2:ident, $body:expr) => {
+    ($name:ident, $portable:ident, $avx2:ident, $avx512:ident, $body:expr) => {
         fn $portable(xs: &mut [f32], bias: f32) {
             let f = $body;
             for x in xs.iter_mut() {
@@ -61,10 +66,24 @@ macro_rules! dispatch {
             }
         }
 
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = "avx512f,avx2,fma")]
+        unsafe fn $avx512(xs: &mut [f32], bias: f32) {
+            let f = $body;
+            for x in xs.iter_mut() {
+                *x = f(*x + bias);
+            }
+        }
+
         /// Adds `bias` to every element, then applies the activation in place.
         pub fn $name(xs: &mut [f32], bias: f32) {
             #[cfg(target_arch = "x86_64")]
             {
+                if has_avx512() {
+                    // SAFETY: the CPU supports the features the function was compiled for.
+                    unsafe { $avx512(xs, bias) };
+                    return;
+                }
                 if has_avx2_fma() {
                     // SAFETY: the CPU supports the features the function was compiled for.
                     unsafe { $avx2(xs, bias) };
@@ -76,9 +95,9 @@ macro_rules! dispatch {
     };
 }
 
-dispatch!(bias_elu, bias_elu_portable, bias_elu_avx2, elu_one);
-dispatch!(bias_tanh, bias_tanh_portable, bias_tanh_avx2, tanh_one);
-dispatch!(bias_identity, bias_identity_portable, bias_identity_avx2, |x: f32| x);
+dispatch!(bias_elu, bias_elu_portable, bias_elu_avx2, bias_elu_avx512, elu_one);
+dispatch!(bias_tanh, bias_tanh_portable, bias_tanh_avx2, bias_tanh_avx512, tanh_one);
+dispatch!(bias_identity, bias_identity_portable, bias_identity_avx2, bias_identity_avx512, |x: f32| x);
 
 /// In-place `e^x` over a slice (used by tests and by the GP kernels to come).
 pub fn exp_in_place(xs: &mut [f32]) {
@@ -99,6 +118,13 @@ pub fn exp_in_place(xs: &mut [f32]) {
     for x in xs.iter_mut() {
         *x = exp_approx(*x);
     }
+}
+
+#[cfg(target_arch = "x86_64")]
+fn has_avx512() -> bool {
+    use std::sync::OnceLock;
+    static HAS: OnceLock<bool> = OnceLock::new();
+    *HAS.get_or_init(|| is_x86_feature_detected!("avx512f") && has_avx2_fma())
 }
 
 #[cfg(target_arch = "x86_64")]

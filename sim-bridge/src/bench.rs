@@ -19,6 +19,8 @@ struct Figures {
     matmul_gflop_per_plan: f64,
     bare_matmul_median_ms: f64,
     bare_matmul_gflops: f64,
+    bare_matmul_one_thread_median_ms: f64,
+    bare_matmul_one_thread_gflops: f64,
     in_process_median_ms: f64,
     in_process_p99_ms: f64,
     grpc_median_ms: f64,
@@ -48,7 +50,9 @@ fn time_n(n: usize, mut f: impl FnMut()) -> Vec<Duration> {
 pub async fn run(iters: usize, json: Option<PathBuf>) -> anyhow::Result<()> {
     anyhow::ensure!(iters >= 1, "--iters must be at least 1");
     let shapes = [("Pendulum-v1", 3usize, 1usize), ("HalfCheetah shape", 17, 6)];
-    let pool = rayon::ThreadPoolBuilder::new().num_threads(2).start_handler(|_| gpmpc_server::simd::flush_denormals()).build()?;
+    let make_pool = |n| rayon::ThreadPoolBuilder::new().num_threads(n).start_handler(|_| gpmpc_server::simd::flush_denormals()).build();
+    let pool = make_pool(2)?;
+    let pool1 = make_pool(1)?;
     let running = server::start(ServerConfig { listen: ([127, 0, 0, 1], 0).into(), ..Default::default() }).await?;
     let mut client = GpmpcClient::connect(format!("http://{}", running.addr)).await?;
     let mut all = Vec::new();
@@ -70,6 +74,7 @@ pub async fn run(iters: usize, json: Option<PathBuf>) -> anyhow::Result<()> {
         let snapshot = session.current_snapshot();
         let flops = plan::plan_matmul_flops(&snapshot, &cfg.planner);
         let bare = pool.install(|| time_n(iters, || plan::matmul_floor(&snapshot, &cfg.planner)));
+        let bare1 = pool1.install(|| time_n(iters, || plan::matmul_floor(&snapshot, &cfg.planner)));
         let inproc = pool.install(|| {
             time_n(iters, || {
                 session.plan(&obs, false, true, None).expect("no deadline");
@@ -109,14 +114,17 @@ pub async fn run(iters: usize, json: Option<PathBuf>) -> anyhow::Result<()> {
             matmul_gflop_per_plan: flops / 1e9,
             bare_matmul_median_ms: bare_median,
             bare_matmul_gflops: flops / 1e9 / (bare_median / 1e3),
+            bare_matmul_one_thread_median_ms: percentile(&bare1, 0.5),
+            bare_matmul_one_thread_gflops: flops / 1e9 / (percentile(&bare1, 0.5) / 1e3),
             in_process_median_ms: percentile(&inproc, 0.5),
             in_process_p99_ms: percentile(&inproc, 0.99),
             grpc_median_ms: percentile(&grpc, 0.5),
             grpc_p99_ms: percentile(&grpc, 0.99),
         };
         println!(
-            "{:<18} obs {:>2} act {}: matmuls {:.2} GFLOP/plan, bare products {:.2} ms ({:.0} GFLOP/s) | in-process median {:.2} ms p99 {:.2} ms | gRPC median {:.2} ms p99 {:.2} ms",
+            "{:<18} obs {:>2} act {}: matmuls {:.2} GFLOP/plan; bare products {:.2} ms on 2 threads ({:.0} GFLOP/s), {:.2} ms on 1 ({:.0} GFLOP/s) | in-process median {:.2} ms p99 {:.2} ms | gRPC median {:.2} ms p99 {:.2} ms",
             f.shape, ds, da, f.matmul_gflop_per_plan, f.bare_matmul_median_ms, f.bare_matmul_gflops,
+            f.bare_matmul_one_thread_median_ms, f.bare_matmul_one_thread_gflops,
             f.in_process_median_ms, f.in_process_p99_ms, f.grpc_median_ms, f.grpc_p99_ms
         );
         all.push(f);

@@ -8,8 +8,8 @@
 
 use std::time::Instant;
 
-use faer::Mat;
-use rand::Rng;
+use faer::{Mat, MatRef};
+use rand::{Rng, SeedableRng};
 use rand_distr::StandardNormal;
 
 use crate::config::PlannerConfig;
@@ -44,33 +44,19 @@ pub struct PlanOutcome {
     pub value: f32,
 }
 
-/// Evaluates one network pair on the same input, in parallel on the current rayon pool.
-fn forward_pair(a: &InferenceMlp, b: &InferenceMlp, x: &Mat<f32>, sa: &mut MlpScratch, sb: &mut MlpScratch) -> (Mat<f32>, Mat<f32>) {
-    rayon::join(|| a.forward(x.as_ref(), sa), || b.forward(x.as_ref(), sb))
+/// The population is evaluated in this many independent row blocks, in parallel on the
+/// current rayon pool. Fixed (not the pool size) so that a seeded plan gives the same result
+/// on any machine; two blocks match the two cores this service is sized for.
+const ROW_BLOCKS: usize = 2;
+
+/// `[z, actions]` as one `rows × (obs+act)` matrix.
+fn state_action(z: MatRef<'_, f32>, actions: MatRef<'_, f32>) -> Mat<f32> {
+    let (ds, da) = (z.ncols(), actions.ncols());
+    Mat::from_fn(z.nrows(), ds + da, |i, j| if j < ds { z[(i, j)] } else { actions[(i, j - ds)] })
 }
 
-/// Per-plan working memory.
-#[derive(Default)]
-struct Scratch {
-    a: MlpScratch,
-    b: MlpScratch,
-}
-
-/// Fills rows of `x` (`rows × (obs+act)`) with `[z, actions]`.
-fn state_action(z: &Mat<f32>, actions: &Mat<f32>) -> Mat<f32> {
-    let (rows, ds, da) = (z.nrows(), z.ncols(), actions.ncols());
-    let mut x = Mat::zeros(rows, ds + da);
-    for j in 0..ds {
-        x.col_as_slice_mut(j).copy_from_slice(z.col_as_slice(j));
-    }
-    for j in 0..da {
-        x.col_as_slice_mut(ds + j).copy_from_slice(actions.col_as_slice(j));
-    }
-    x
-}
-
-fn policy_actions(model: &Snapshot, z: &Mat<f32>, noise_std: f32, scratch: &mut MlpScratch, rng: &mut impl Rng) -> Mat<f32> {
-    let mut a = model.policy.forward(z.as_ref(), scratch);
+fn policy_actions(model: &Snapshot, z: MatRef<'_, f32>, noise_std: f32, scratch: &mut MlpScratch, rng: &mut impl Rng) -> Mat<f32> {
+    let mut a = model.policy.forward(z, scratch);
     if noise_std > 0.0 {
         for j in 0..a.ncols() {
             for v in a.col_as_slice_mut(j) {
@@ -82,37 +68,67 @@ fn policy_actions(model: &Snapshot, z: &Mat<f32>, noise_std: f32, scratch: &mut 
 }
 
 /// Discounted return of each row's action sequence from the observation:
-/// `Σ_t γ^t R(z_t, a_t) + γ^H min(Q1, Q2)(z_H, π(z_H))`.
-fn estimate_returns(
+/// `Σ_t γ^t R(z_t, a_t) + γ^H min(Q1, Q2)(z_H, π(z_H))`, for rows `rows` of the population.
+fn estimate_returns_block(
     model: &Snapshot,
     cfg: &PlannerConfig,
-    z0: &Mat<f32>,
+    observation: &[f32],
     actions: &[Mat<f32>],
-    scratch: &mut Scratch,
+    rows: std::ops::Range<usize>,
     rng: &mut impl Rng,
     deadline: Option<Instant>,
 ) -> Result<Vec<f32>, PlanError> {
-    let rows = z0.nrows();
-    let mut returns = vec![0.0f32; rows];
-    let mut z = z0.clone();
+    let n = rows.len();
+    let mut scratch = MlpScratch::default();
+    let mut returns = vec![0.0f32; n];
+    let mut z = Mat::from_fn(n, model.obs_dim, |_, j| observation[j]);
     let mut discount = 1.0f32;
     for a in actions {
         if deadline.is_some_and(|d| Instant::now() >= d) {
             return Err(PlanError::DeadlineExceeded);
         }
-        let x = state_action(&z, a);
-        let (next, r) = forward_pair(&model.dynamics, &model.reward, &x, &mut scratch.a, &mut scratch.b);
+        let x = state_action(z.as_ref(), a.as_ref().subrows(rows.start, n));
+        let r = model.reward.forward(x.as_ref(), &mut scratch);
         for (g, r) in returns.iter_mut().zip(r.col_as_slice(0)) {
             *g += discount * r;
         }
         discount *= cfg.discount;
-        z = next;
+        z = model.dynamics.forward(x.as_ref(), &mut scratch);
     }
-    let a_h = policy_actions(model, &z, cfg.min_std, &mut scratch.a, rng);
-    let x = state_action(&z, &a_h);
-    let (q1, q2) = forward_pair(&model.q1, &model.q2, &x, &mut scratch.a, &mut scratch.b);
+    let a_h = policy_actions(model, z.as_ref(), cfg.min_std, &mut scratch, rng);
+    let x = state_action(z.as_ref(), a_h.as_ref());
+    let q1 = model.q1.forward(x.as_ref(), &mut scratch);
+    let q2 = model.q2.forward(x.as_ref(), &mut scratch);
     for ((g, a), b) in returns.iter_mut().zip(q1.col_as_slice(0)).zip(q2.col_as_slice(0)) {
         *g += discount * a.min(*b);
+    }
+    Ok(returns)
+}
+
+/// Returns of the whole population, its row blocks evaluated in parallel.
+fn estimate_returns(
+    model: &Snapshot,
+    cfg: &PlannerConfig,
+    observation: &[f32],
+    actions: &[Mat<f32>],
+    rng: &mut impl Rng,
+    deadline: Option<Instant>,
+) -> Result<Vec<f32>, PlanError> {
+    use rayon::prelude::*;
+    let pop = actions[0].nrows();
+    let per = pop.div_ceil(ROW_BLOCKS);
+    let blocks: Vec<(std::ops::Range<usize>, u64)> =
+        (0..ROW_BLOCKS).map(|b| (b * per..((b + 1) * per).min(pop), rng.next_u64())).filter(|(r, _)| !r.is_empty()).collect();
+    let parts: Vec<Result<Vec<f32>, PlanError>> = blocks
+        .into_par_iter()
+        .map(|(rows, seed)| {
+            let mut block_rng = rand_pcg::Pcg64::seed_from_u64(seed);
+            estimate_returns_block(model, cfg, observation, actions, rows, &mut block_rng, deadline)
+        })
+        .collect();
+    let mut returns = Vec::with_capacity(pop);
+    for p in parts {
+        returns.extend(p?);
     }
     Ok(returns)
 }
@@ -122,16 +138,16 @@ pub fn plan(model: &Snapshot, cfg: &PlannerConfig, req: &PlanRequest<'_>, rng: &
     let (ds, da, h) = (model.obs_dim, model.act_dim, cfg.horizon as usize);
     let (n_gauss, n_pi) = (cfg.num_samples as usize, cfg.num_policy_trajectories as usize);
     let pop = n_gauss + n_pi;
-    let mut scratch = Scratch::default();
+    let mut scratch = MlpScratch::default();
 
     // Policy-prior trajectories: rolled once with the policy plus small noise.
     let mut pi_actions: Vec<Mat<f32>> = Vec::with_capacity(h);
     if n_pi > 0 {
         let mut z = Mat::from_fn(n_pi, ds, |_, j| req.observation[j]);
         for t in 0..h {
-            let a = policy_actions(model, &z, cfg.min_std, &mut scratch.a, rng);
+            let a = policy_actions(model, z.as_ref(), cfg.min_std, &mut scratch, rng);
             if t + 1 < h {
-                z = model.dynamics.forward(state_action(&z, &a).as_ref(), &mut scratch.a);
+                z = model.dynamics.forward(state_action(z.as_ref(), a.as_ref()).as_ref(), &mut scratch);
             }
             pi_actions.push(a);
         }
@@ -145,7 +161,6 @@ pub fn plan(model: &Snapshot, cfg: &PlannerConfig, req: &PlanRequest<'_>, rng: &
         }
     }
     let mut std = vec![cfg.max_std; h * da];
-    let z0 = Mat::from_fn(pop, ds, |_, j| req.observation[j]);
     let k = (cfg.num_elites as usize).min(pop);
     let mut actions: Vec<Mat<f32>> = (0..h).map(|_| Mat::zeros(pop, da)).collect();
     let mut elite_idx: Vec<usize> = Vec::new();
@@ -165,7 +180,7 @@ pub fn plan(model: &Snapshot, cfg: &PlannerConfig, req: &PlanRequest<'_>, rng: &
                 }
             }
         }
-        let returns = estimate_returns(model, cfg, &z0, &actions, &mut scratch, rng, req.deadline)?;
+        let returns = estimate_returns(model, cfg, req.observation, &actions, rng, req.deadline)?;
 
         // Elites: the k best returns; a non-finite return never becomes one.
         let key = |i: usize| if returns[i].is_finite() { returns[i] } else { f32::NEG_INFINITY };
@@ -253,12 +268,19 @@ pub fn matmul_floor(model: &Snapshot, cfg: &PlannerConfig) {
         run(&model.policy, n_pi);
         run(&model.dynamics, n_pi);
     }
-    for _ in 0..cfg.iterations {
+    let block = |rows: usize| {
         for _ in 0..cfg.horizon {
-            rayon::join(|| run(&model.dynamics, pop), || run(&model.reward, pop));
+            run(&model.reward, rows);
+            run(&model.dynamics, rows);
         }
-        run(&model.policy, pop);
-        rayon::join(|| run(&model.q1, pop), || run(&model.q2, pop));
+        run(&model.policy, rows);
+        run(&model.q1, rows);
+        run(&model.q2, rows);
+    };
+    let per = pop.div_ceil(ROW_BLOCKS);
+    for _ in 0..cfg.iterations {
+        use rayon::prelude::*;
+        (0..ROW_BLOCKS).into_par_iter().for_each(|b| block((pop.min((b + 1) * per)).saturating_sub(b * per)));
     }
     crate::simd::clear_upper_state();
 }
