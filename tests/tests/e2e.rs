@@ -108,7 +108,8 @@ async fn session_lifecycle_plan_stream_status_delete() {
     assert!(p.model_version >= 1 && p.value_estimate.is_finite() && p.planning_time_us > 0);
     let s = c.status(&id).await.unwrap();
     assert_eq!(s.plans_served, 21);
-    assert!(s.plan_latency_p50_us > 0 && s.plan_latency_p99_us >= s.plan_latency_p50_us);
+    // 20 seeding answers take ~0 us; the planned one dominates the tail.
+    assert!(s.plan_latency_p99_us > 0 && s.plan_latency_p99_us >= s.plan_latency_p50_us);
 
     let list = c.list_sessions().await.unwrap();
     assert_eq!(list.len(), 1);
