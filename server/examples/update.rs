@@ -2,6 +2,9 @@
 //! `cargo run --release -p gpmpc-server --example update`
 use std::time::Instant;
 
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 use gpmpc_server::config::AgentConfig;
 use gpmpc_server::world::{Batch, WorldModel};
 use rand::{Rng, SeedableRng};

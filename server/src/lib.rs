@@ -1,7 +1,7 @@
 //! gpmpc-server: a GP-TD-MPC planning service.
 //!
 //! The learning core knows nothing of networking:
-//! - [`world`]: the TD-MPC world model (candle training, faer inference snapshots),
+//! - [`world`]: the TD-MPC world model (hand-written training and faer inference snapshots),
 //! - [`plan`]: MPPI over a snapshot,
 //! - [`train`]: the replay buffer and the background trainer,
 //! - [`session`]: one controller's agent, and the registry of all of them.

@@ -16,6 +16,9 @@ use serde::Deserialize;
 
 use report::{CsvWriter, EpisodeRow};
 
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 #[derive(Parser)]
 #[command(name = "sim-bridge", version, about = "Gymnasium-exact simulators driving a gpmpc server")]
 struct Cli {

@@ -7,6 +7,9 @@ use std::path::PathBuf;
 use clap::Parser;
 use gpmpc_server::server::{self, ServerConfig};
 
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 #[derive(Parser, Debug)]
 #[command(name = "gpmpc-server", version, about = "GP-TD-MPC planning service over gRPC")]
 struct Args {

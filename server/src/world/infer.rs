@@ -29,7 +29,7 @@ pub struct DenseLayer {
 }
 
 impl DenseLayer {
-    /// Builds a layer from a row-major `out × in` weight buffer, as candle and PyTorch store it.
+    /// Builds a layer from a row-major `out × in` weight buffer, as PyTorch stores it.
     pub fn from_row_major(weight: &[f32], out_dim: usize, in_dim: usize, bias: Vec<f32>, post: Post) -> Self {
         assert_eq!(weight.len(), out_dim * in_dim);
         assert_eq!(bias.len(), out_dim);

@@ -1,11 +1,12 @@
 //! The TD-MPC world model without encoder: dynamics (s,a)→s', reward (s,a)→r, twin Q with
-//! Polyak-averaged targets, and a deterministic policy, trained with candle (report §3.1).
+//! Polyak-averaged targets, and a deterministic policy (report §3.1).
 //!
-//! Training lives here ([`WorldModel::update`]); planning never touches candle: each
-//! published [`Snapshot`] carries plain copies of the weights for the faer forward pass in
+//! Training lives here ([`WorldModel::update`], over the networks of [`mlp`]); each published
+//! [`Snapshot`] carries plain copies of the weights for the planner's forward pass in
 //! [`infer`].
 
 pub mod infer;
+pub mod mlp;
 mod nets;
 
 pub use nets::{Batch, Losses, UpdateOutcome, WorldModel};

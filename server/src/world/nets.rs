@@ -1,164 +1,17 @@
-//! candle networks and the TD-MPC update.
+//! The TD-MPC networks and their update (report §3.1, the reference's latent-rollout losses).
 
-use candle_core::{backprop::GradStore, DType, Device, Tensor, Var, D};
-use candle_nn::{AdamW, Optimizer, ParamsAdamW};
+use faer::Mat;
 use rand::Rng;
 use rand_distr::StandardNormal;
 
-use super::infer::{DenseLayer, InferenceMlp, Post};
+use super::mlp::{clip_grad_norm, Adam, Kind, Net, Params, Tape};
 use super::Snapshot;
 use crate::config::{AgentConfig, TrainingConfig};
 
-type Result<T> = candle_core::Result<T>;
-
-/// Noise on policy actions inside the losses: N(0, 0.05²) clipped to ±0.3, as TD-MPC.
+/// Noise on policy actions inside the losses: N(0, min_std²) clipped to ±0.3, as TD-MPC.
 const POLICY_NOISE_CLIP: f32 = 0.3;
-/// Per-sample loss terms are clamped here before weighting (the reference's 1e4).
-const LOSS_CLAMP: f64 = 1e4;
-
-struct Linear {
-    weight: Var,
-    bias: Var,
-}
-
-impl Linear {
-    fn new(in_dim: usize, out_dim: usize, zero: bool, rng: &mut impl Rng) -> Result<Self> {
-        let w = if zero { vec![0.0f32; out_dim * in_dim] } else { orthogonal(out_dim, in_dim, rng) };
-        Ok(Self {
-            weight: Var::from_tensor(&Tensor::from_vec(w, (out_dim, in_dim), &Device::Cpu)?)?,
-            bias: Var::zeros(out_dim, DType::F32, &Device::Cpu)?,
-        })
-    }
-
-    fn forward(&self, x: &Tensor, detach: bool) -> Result<Tensor> {
-        let (w, b) = if detach {
-            (self.weight.as_tensor().detach(), self.bias.as_tensor().detach())
-        } else {
-            (self.weight.as_tensor().clone(), self.bias.as_tensor().clone())
-        };
-        x.matmul(&w.t()?)?.broadcast_add(&b)
-    }
-}
-
-/// A row-orthonormal (or column-orthonormal) `rows × cols` matrix, as torch's `orthogonal_`.
-///
-/// Modified Gram–Schmidt on Gaussian columns: the layers are at most a few hundred wide, so a
-/// dense QR from a linear-algebra crate would buy nothing here.
-fn orthogonal(rows: usize, cols: usize, rng: &mut impl Rng) -> Vec<f32> {
-    let (tall, short) = (rows.max(cols), rows.min(cols));
-    let mut q: Vec<Vec<f64>> = (0..short).map(|_| (0..tall).map(|_| rng.sample::<f64, _>(StandardNormal)).collect()).collect();
-    for j in 0..short {
-        for k in 0..j {
-            let dot: f64 = (0..tall).map(|i| q[j][i] * q[k][i]).sum();
-            for i in 0..tall {
-                q[j][i] -= dot * q[k][i];
-            }
-        }
-        let norm = q[j].iter().map(|v| v * v).sum::<f64>().sqrt().max(1e-12);
-        q[j].iter_mut().for_each(|v| *v /= norm);
-    }
-    let mut out = vec![0.0f32; rows * cols];
-    for r in 0..rows {
-        for c in 0..cols {
-            out[r * cols + c] = if rows >= cols { q[c][r] } else { q[r][c] } as f32;
-        }
-    }
-    out
-}
-
-#[derive(Clone, Copy, PartialEq)]
-enum Kind {
-    /// Linear-ELU-Linear-ELU-Linear.
-    Mlp,
-    /// Linear-LayerNorm-Tanh-Linear-ELU-Linear (last layer zero-initialised).
-    Q,
-    /// Linear-ELU-Linear-ELU-Linear-Tanh: actions in [-1, 1].
-    Policy,
-}
-
-struct Net {
-    kind: Kind,
-    layers: Vec<Linear>,
-    /// LayerNorm affine parameters of a Q network.
-    norm: Option<(Var, Var)>,
-}
-
-impl Net {
-    fn new(kind: Kind, in_dim: usize, hidden: usize, out_dim: usize, rng: &mut impl Rng) -> Result<Self> {
-        let layers = vec![
-            Linear::new(in_dim, hidden, false, rng)?,
-            Linear::new(hidden, hidden, false, rng)?,
-            Linear::new(hidden, out_dim, kind == Kind::Q, rng)?,
-        ];
-        let norm = if kind == Kind::Q {
-            Some((Var::ones(hidden, DType::F32, &Device::Cpu)?, Var::zeros(hidden, DType::F32, &Device::Cpu)?))
-        } else {
-            None
-        };
-        Ok(Self { kind, layers, norm })
-    }
-
-    fn vars(&self) -> Vec<Var> {
-        let mut v: Vec<Var> = self.layers.iter().flat_map(|l| [l.weight.clone(), l.bias.clone()]).collect();
-        if let Some((g, b)) = &self.norm {
-            v.push(g.clone());
-            v.push(b.clone());
-        }
-        v
-    }
-
-    fn forward(&self, x: &Tensor, detach: bool) -> Result<Tensor> {
-        let h = self.layers[0].forward(x, detach)?;
-        let h = match (&self.kind, &self.norm) {
-            (Kind::Q, Some((g, b))) => {
-                // Written out with differentiable ops: candle_nn's fused LayerNorm passes no
-                // gradient (DESIGN.md).
-                let (g, b) = if detach { (g.as_tensor().detach(), b.as_tensor().detach()) } else { (g.as_tensor().clone(), b.as_tensor().clone()) };
-                let mean = h.mean_keepdim(D::Minus1)?;
-                let centred = h.broadcast_sub(&mean)?;
-                let var = centred.sqr()?.mean_keepdim(D::Minus1)?;
-                let normed = centred.broadcast_div(&(var + 1e-5)?.sqrt()?)?;
-                normed.broadcast_mul(&g)?.broadcast_add(&b)?.tanh()?
-            }
-            _ => h.elu(1.0)?,
-        };
-        let h = self.layers[1].forward(&h, detach)?.elu(1.0)?;
-        let out = self.layers[2].forward(&h, detach)?;
-        if self.kind == Kind::Policy {
-            out.tanh()
-        } else {
-            Ok(out)
-        }
-    }
-
-    fn to_inference(&self) -> Result<InferenceMlp> {
-        let mut layers = Vec::with_capacity(3);
-        for (i, l) in self.layers.iter().enumerate() {
-            let (out_dim, in_dim) = l.weight.as_tensor().dims2()?;
-            let w = l.weight.as_tensor().flatten_all()?.to_vec1::<f32>()?;
-            let b = l.bias.as_tensor().to_vec1::<f32>()?;
-            let post = match (i, self.kind) {
-                (0, Kind::Q) => {
-                    let (g, be) = self.norm.as_ref().expect("Q nets have a norm");
-                    Post::LayerNormTanh { gamma: g.as_tensor().to_vec1()?, beta: be.as_tensor().to_vec1()? }
-                }
-                (0, _) | (1, _) => Post::Elu,
-                (_, Kind::Policy) => Post::Tanh,
-                _ => Post::Identity,
-            };
-            layers.push(DenseLayer::from_row_major(&w, out_dim, in_dim, b, post));
-        }
-        Ok(InferenceMlp { layers })
-    }
-
-    /// `self ← (1 − tau)·self + tau·source`.
-    fn polyak_from(&self, source: &Net, tau: f64) -> Result<()> {
-        for (t, s) in self.vars().iter().zip(source.vars()) {
-            t.set(&((t.as_tensor() * (1.0 - tau))? + (s.as_tensor() * tau)?)?)?;
-        }
-        Ok(())
-    }
-}
+/// Per-sample loss terms are clamped here (the reference's 1e4); past it they pass no gradient.
+const LOSS_CLAMP: f32 = 1e4;
 
 /// One training batch: `batch` sequences of `horizon + 1` observations from the replay.
 #[derive(Debug, Clone)]
@@ -198,191 +51,258 @@ pub struct UpdateOutcome {
     pub priorities: Vec<f32>,
 }
 
+struct Trained {
+    net: Net,
+    opt: Adam,
+}
+
+impl Trained {
+    fn new(net: Net, lr: f32) -> Self {
+        let opt = Adam::new(&net, lr);
+        Self { net, opt }
+    }
+
+    fn step(&mut self, mut grads: Params, clip: f32) {
+        clip_grad_norm(&mut grads, clip);
+        self.opt.step(&mut self.net, &grads);
+    }
+}
+
 pub struct WorldModel {
     obs_dim: usize,
     act_dim: usize,
     training: TrainingConfig,
     discount: f32,
     policy_noise_std: f32,
-    dynamics: Net,
-    reward: Net,
-    q1: Net,
-    q2: Net,
+    dynamics: Trained,
+    reward: Trained,
+    q1: Trained,
+    q2: Trained,
     q1_target: Net,
     q2_target: Net,
-    policy: Net,
-    model_opt: AdamW,
-    policy_opt: AdamW,
+    policy: Trained,
+}
+
+/// `[z, a]` as one matrix.
+fn concat(z: &Mat<f32>, a: &Mat<f32>) -> Mat<f32> {
+    let ds = z.ncols();
+    Mat::from_fn(z.nrows(), ds + a.ncols(), |i, j| if j < ds { z[(i, j)] } else { a[(i, j - ds)] })
+}
+
+/// Stacks matrices with the same columns on top of each other.
+fn vstack(parts: &[&Mat<f32>]) -> Mat<f32> {
+    let rows: usize = parts.iter().map(|m| m.nrows()).sum();
+    let cols = parts[0].ncols();
+    let mut out = Mat::zeros(rows, cols);
+    let mut r0 = 0;
+    for p in parts {
+        for j in 0..cols {
+            out.col_as_slice_mut(j)[r0..r0 + p.nrows()].copy_from_slice(p.col_as_slice(j));
+        }
+        r0 += p.nrows();
+    }
+    out
+}
+
+fn rows_of(m: &Mat<f32>, start: usize, n: usize) -> Mat<f32> {
+    Mat::from_fn(n, m.ncols(), |i, j| m[(start + i, j)])
 }
 
 impl WorldModel {
-    pub fn new(obs_dim: usize, act_dim: usize, cfg: &AgentConfig, rng: &mut impl Rng) -> Result<Self> {
+    pub fn new(obs_dim: usize, act_dim: usize, cfg: &AgentConfig, rng: &mut impl Rng) -> anyhow::Result<Self> {
         let h = cfg.model.hidden_dim as usize;
         let sa = obs_dim + act_dim;
-        let dynamics = Net::new(Kind::Mlp, sa, h, obs_dim, rng)?;
-        let reward = Net::new(Kind::Mlp, sa, h, 1, rng)?;
-        let q1 = Net::new(Kind::Q, sa, h, 1, rng)?;
-        let q2 = Net::new(Kind::Q, sa, h, 1, rng)?;
-        let q1_target = Net::new(Kind::Q, sa, h, 1, rng)?;
-        let q2_target = Net::new(Kind::Q, sa, h, 1, rng)?;
-        q1_target.polyak_from(&q1, 1.0)?;
-        q2_target.polyak_from(&q2, 1.0)?;
-        let policy = Net::new(Kind::Policy, obs_dim, h, act_dim, rng)?;
-        let adam = ParamsAdamW { lr: cfg.training.learning_rate as f64, weight_decay: 0.0, ..Default::default() };
-        let model_vars: Vec<Var> = [&dynamics, &reward, &q1, &q2].iter().flat_map(|n| n.vars()).collect();
-        let model_opt = AdamW::new(model_vars, adam.clone())?;
-        let policy_opt = AdamW::new(policy.vars(), adam)?;
+        let lr = cfg.training.learning_rate;
+        let dynamics = Trained::new(Net::new(Kind::Mlp, sa, h, obs_dim, rng), lr);
+        let reward = Trained::new(Net::new(Kind::Mlp, sa, h, 1, rng), lr);
+        let q1 = Trained::new(Net::new(Kind::Q, sa, h, 1, rng), lr);
+        let q2 = Trained::new(Net::new(Kind::Q, sa, h, 1, rng), lr);
+        let policy = Trained::new(Net::new(Kind::Policy, obs_dim, h, act_dim, rng), lr);
         Ok(Self {
             obs_dim,
             act_dim,
             training: cfg.training.clone(),
             discount: cfg.planner.discount,
             policy_noise_std: cfg.planner.min_std,
+            q1_target: q1.net.clone(),
+            q2_target: q2.net.clone(),
             dynamics,
             reward,
             q1,
             q2,
-            q1_target,
-            q2_target,
             policy,
-            model_opt,
-            policy_opt,
         })
     }
 
     /// Copies the current weights into an immutable snapshot for the planner.
-    pub fn snapshot(&self, version: u64, updates: u64) -> Result<Snapshot> {
+    pub fn snapshot(&self, version: u64, updates: u64) -> anyhow::Result<Snapshot> {
         Ok(Snapshot {
             version,
             updates,
             obs_dim: self.obs_dim,
             act_dim: self.act_dim,
-            dynamics: self.dynamics.to_inference()?,
-            reward: self.reward.to_inference()?,
-            q1: self.q1.to_inference()?,
-            q2: self.q2.to_inference()?,
-            policy: self.policy.to_inference()?,
+            dynamics: self.dynamics.net.to_inference(),
+            reward: self.reward.net.to_inference(),
+            q1: self.q1.net.to_inference(),
+            q2: self.q2.net.to_inference(),
+            policy: self.policy.net.to_inference(),
         })
     }
 
-    fn noisy_policy(&self, z: &Tensor, detach: bool, rng: &mut impl Rng) -> Result<Tensor> {
-        let mu = self.policy.forward(z, detach)?;
-        let n = mu.elem_count();
-        let noise: Vec<f32> = (0..n)
-            .map(|_| (rng.sample::<f32, _>(StandardNormal) * self.policy_noise_std).clamp(-POLICY_NOISE_CLIP, POLICY_NOISE_CLIP))
-            .collect();
-        let noise = Tensor::from_vec(noise, mu.shape(), &Device::Cpu)?;
-        (mu + noise)?.clamp(-1.0f32, 1.0f32)
+    /// π(z) plus clipped Gaussian noise, clamped to [-1, 1]; also returns the pass-through
+    /// mask of the clamp (1 where the gradient flows).
+    fn noisy_policy(&self, z: &Mat<f32>, rng: &mut impl Rng) -> (Tape, Mat<f32>, Mat<f32>) {
+        let tape = self.policy.net.forward(z.clone());
+        let mut a = tape.y.clone();
+        let mut pass = Mat::zeros(a.nrows(), a.ncols());
+        for j in 0..a.ncols() {
+            for (i, v) in a.col_as_slice_mut(j).iter_mut().enumerate() {
+                let noise = (rng.sample::<f32, _>(StandardNormal) * self.policy_noise_std).clamp(-POLICY_NOISE_CLIP, POLICY_NOISE_CLIP);
+                let raw = *v + noise;
+                *v = raw.clamp(-1.0, 1.0);
+                pass[(i, j)] = if (-1.0..=1.0).contains(&raw) { 1.0 } else { 0.0 };
+            }
+        }
+        (tape, a, pass)
     }
 
     /// One TD-MPC gradient step on the world model, one on the policy, one Polyak step of the
-    /// target Qs (report §3.1; the reference's latent-rollout losses).
-    pub fn update(&mut self, b: &Batch, rng: &mut impl Rng) -> Result<UpdateOutcome> {
+    /// target Qs.
+    pub fn update(&mut self, b: &Batch, rng: &mut impl Rng) -> anyhow::Result<UpdateOutcome> {
         let (h, n, ds, da) = (b.horizon, b.batch, self.obs_dim, self.act_dim);
-        let dev = Device::Cpu;
-        let obs = Tensor::from_slice(&b.obs, (h + 1, n, ds), &dev)?;
-        let act = Tensor::from_slice(&b.actions, (h, n, da), &dev)?;
-        let rew = Tensor::from_slice(&b.rewards, (h * n, 1), &dev)?;
-        let cont = Tensor::from_slice(&b.continues, (h * n, 1), &dev)?;
-        let weights = Tensor::from_slice(&b.weights, (n, 1), &dev)?;
-        let rho = self.training.rho as f64;
-        let rho_w: Vec<f32> = (0..h).flat_map(|t| std::iter::repeat(rho.powi(t as i32) as f32).take(n)).collect();
-        let rho_w = Tensor::from_vec(rho_w, (h * n, 1), &dev)?;
+        let c = self.training.clone();
+        let rho = c.rho;
+        let obs: Vec<Mat<f32>> = (0..=h).map(|t| Mat::from_fn(n, ds, |i, d| b.obs[(t * n + i) * ds + d])).collect();
+        let act: Vec<Mat<f32>> = (0..h).map(|t| Mat::from_fn(n, da, |i, k| b.actions[(t * n + i) * da + k])).collect();
+        let rho_t: Vec<f32> = (0..=h).map(|t| rho.powi(t as i32)).collect();
 
         // TD targets from the true next observations, batched over the horizon, no gradient.
-        let next = obs.narrow(0, 1, h)?.reshape((h * n, ds))?;
-        let next_a = self.noisy_policy(&next, true, rng)?;
-        let next_sa = Tensor::cat(&[&next, &next_a], 1)?;
-        let q_next = self.q1_target.forward(&next_sa, true)?.minimum(&self.q2_target.forward(&next_sa, true)?)?;
-        let td_target = (&rew + (cont * (q_next * self.discount as f64)?)?)?.detach();
+        let next = vstack(&obs[1..].iter().collect::<Vec<_>>());
+        let (_, next_a, _) = self.noisy_policy(&next, rng);
+        let next_sa = concat(&next, &next_a);
+        let (t1, t2) = rayon::join(|| self.q1_target.forward(next_sa.clone()).y, || self.q2_target.forward(next_sa.clone()).y);
+        let target: Vec<f32> = (0..h * n)
+            .map(|r| b.rewards[r] + b.continues[r] * self.discount * t1[(r, 0)].min(t2[(r, 0)]))
+            .collect();
 
-        // Latent rollout: z_{t+1} = M(z_t, a_t) from z_0 = s_0 (not teacher-forced).
-        let mut z = obs.get(0)?;
-        let mut zs = vec![z.clone()];
-        let mut consistency = Tensor::zeros((n, 1), DType::F32, &dev)?;
+        // Latent rollout z_{t+1} = M(z_t, a_t) from z_0 = s_0, not teacher-forced.
+        let mut zs = vec![obs[0].clone()];
+        let mut dyn_tapes = Vec::with_capacity(h);
+        let mut consistency = vec![0.0f32; n];
         for t in 0..h {
-            let sa = Tensor::cat(&[&z, &act.get(t)?], 1)?;
-            z = self.dynamics.forward(&sa, false)?;
-            let err = (&z - obs.get(t + 1)?)?.sqr()?.mean_keepdim(1)?;
-            consistency = (consistency + (err * rho.powi(t as i32))?)?;
-            zs.push(z.clone());
+            let tape = self.dynamics.net.forward(concat(&zs[t], &act[t]));
+            for d in 0..ds {
+                let (zc, oc) = (tape.y.col_as_slice(d), obs[t + 1].col_as_slice(d));
+                for i in 0..n {
+                    let e = zc[i] - oc[i];
+                    consistency[i] += rho_t[t] * e * e / ds as f32;
+                }
+            }
+            zs.push(tape.y.clone());
+            dyn_tapes.push(tape);
         }
-        let z_in = Tensor::cat(&zs[..h], 0)?;
-        let sa = Tensor::cat(&[&z_in, &act.reshape((h * n, da))?], 1)?;
-        let r_hat = self.reward.forward(&sa, false)?;
-        let q1 = self.q1.forward(&sa, false)?;
-        let q2 = self.q2.forward(&sa, false)?;
-        let sum_over_horizon = |x: Tensor| -> Result<Tensor> { x.reshape((h, n, 1))?.sum(0) };
-        let reward_loss = sum_over_horizon(((&r_hat - &rew)?.sqr()? * &rho_w)?)?;
-        let d1 = (&q1 - &td_target)?;
-        let d2 = (&q2 - &td_target)?;
-        let value_loss = sum_over_horizon(((d1.sqr()? + d2.sqr()?)? * &rho_w)?)?;
-        let priority = sum_over_horizon(((d1.abs()? + d2.abs()?)? * &rho_w)?)?;
-        let c = &self.training;
-        let per_sample = ((consistency.clamp(0.0, LOSS_CLAMP)? * c.consistency_coef as f64)?
-            + (reward_loss.clamp(0.0, LOSS_CLAMP)? * c.reward_coef as f64)?
-            + (value_loss.clamp(0.0, LOSS_CLAMP)? * c.value_coef as f64)?)?;
-        // The reference scales the gradient by 1/horizon.
-        let total = ((per_sample * &weights)?.mean_all()? / h as f64)?;
-        let mut grads = total.backward()?;
-        let clip = c.grad_clip_norm as f64;
-        for net in [&self.dynamics, &self.reward, &self.q1, &self.q2] {
-            clip_grad_norm(&mut grads, &net.vars(), clip)?;
-        }
-        self.model_opt.step(&grads)?;
-
-        // Policy: maximise the (updated, frozen) twin-Q minimum along the detached rollout.
-        let z_all = Tensor::cat(&zs, 0)?.detach();
-        let a = self.noisy_policy(&z_all, false, rng)?;
-        let za = Tensor::cat(&[&z_all, &a], 1)?;
-        let q = self.q1.forward(&za, true)?.minimum(&self.q2.forward(&za, true)?)?;
-        let rho_pi: Vec<f32> = (0..=h).flat_map(|t| std::iter::repeat(rho.powi(t as i32) as f32 / n as f32).take(n)).collect();
-        let policy_loss = (q * Tensor::from_vec(rho_pi, ((h + 1) * n, 1), &dev)?)?.sum_all()?.neg()?;
-        let mut pgrads = policy_loss.backward()?;
-        clip_grad_norm(&mut pgrads, &self.policy.vars(), clip)?;
-        self.policy_opt.step(&pgrads)?;
-
-        let tau = c.tau as f64;
-        self.q1_target.polyak_from(&self.q1, tau)?;
-        self.q2_target.polyak_from(&self.q2, tau)?;
-
-        let mean = |x: &Tensor| -> Result<f32> { x.mean_all()?.to_scalar::<f32>() };
-        let losses = Losses {
-            reward: mean(&reward_loss)?,
-            value: mean(&value_loss)?,
-            dynamics: mean(&consistency)?,
-            policy: policy_loss.to_scalar::<f32>()?,
-        };
-        let priorities = priority.flatten_all()?.to_vec1::<f32>()?;
-        Ok(UpdateOutcome { losses, priorities })
-    }
-}
-
-/// Scales the gradients of `vars` so that their joint L2 norm is at most `max_norm`
-/// (torch's `clip_grad_norm_`; candle's optimisers have none).
-fn clip_grad_norm(grads: &mut GradStore, vars: &[Var], max_norm: f64) -> Result<()> {
-    let mut sq = 0.0f64;
-    for v in vars {
-        if let Some(g) = grads.get(v.as_tensor()) {
-            sq += g.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;
-        }
-    }
-    let norm = sq.sqrt();
-    if norm > max_norm {
-        let scale = max_norm / (norm + 1e-6);
-        for v in vars {
-            if let Some(g) = grads.remove(v.as_tensor()) {
-                grads.insert(v.as_tensor(), (g * scale)?);
+        let sa = vstack(&(0..h).map(|t| concat(&zs[t], &act[t])).collect::<Vec<_>>().iter().collect::<Vec<_>>());
+        let (r_tape, (q1_tape, q2_tape)) = rayon::join(
+            || self.reward.net.forward(sa.clone()),
+            || rayon::join(|| self.q1.net.forward(sa.clone()), || self.q2.net.forward(sa.clone())),
+        );
+        let mut reward_loss = vec![0.0f32; n];
+        let mut value_loss = vec![0.0f32; n];
+        let mut priorities = vec![0.0f32; n];
+        for t in 0..h {
+            for i in 0..n {
+                let r = t * n + i;
+                let er = r_tape.y[(r, 0)] - b.rewards[r];
+                let (e1, e2) = (q1_tape.y[(r, 0)] - target[r], q2_tape.y[(r, 0)] - target[r]);
+                reward_loss[i] += rho_t[t] * er * er;
+                value_loss[i] += rho_t[t] * (e1 * e1 + e2 * e2);
+                priorities[i] += rho_t[t] * (e1.abs() + e2.abs());
             }
         }
+        // total = (1/H)·mean_b w_b·(c3·clamp(cons) + c1·clamp(rew) + c2·clamp(val)).
+        let scale = 1.0 / (h as f32 * n as f32);
+        let gate = |v: f32, coef: f32, w: f32| if v < LOSS_CLAMP { coef * w * scale } else { 0.0 };
+        let g_cons: Vec<f32> = (0..n).map(|i| gate(consistency[i], c.consistency_coef, b.weights[i])).collect();
+        let g_rew: Vec<f32> = (0..n).map(|i| gate(reward_loss[i], c.reward_coef, b.weights[i])).collect();
+        let g_val: Vec<f32> = (0..n).map(|i| gate(value_loss[i], c.value_coef, b.weights[i])).collect();
+
+        let d_r = Mat::from_fn(h * n, 1, |r, _| g_rew[r % n] * rho_t[r / n] * 2.0 * (r_tape.y[(r, 0)] - b.rewards[r]));
+        let d_q1 = Mat::from_fn(h * n, 1, |r, _| g_val[r % n] * rho_t[r / n] * 2.0 * (q1_tape.y[(r, 0)] - target[r]));
+        let d_q2 = Mat::from_fn(h * n, 1, |r, _| g_val[r % n] * rho_t[r / n] * 2.0 * (q2_tape.y[(r, 0)] - target[r]));
+        let (mut g_r, mut g_q1, mut g_q2) = (self.reward.net.zero_grads(), self.q1.net.zero_grads(), self.q2.net.zero_grads());
+        let (dx_r, (dx_q1, dx_q2)) = rayon::join(
+            || self.reward.net.backward(&r_tape, d_r, Some(&mut g_r), true).expect("input gradient"),
+            || {
+                rayon::join(
+                    || self.q1.net.backward(&q1_tape, d_q1, Some(&mut g_q1), true).expect("input gradient"),
+                    || self.q2.net.backward(&q2_tape, d_q2, Some(&mut g_q2), true).expect("input gradient"),
+                )
+            },
+        );
+        // Gradient reaching z_t (t ≥ 1) through the reward and value heads.
+        let dz_heads = |t: usize| Mat::from_fn(n, ds, |i, d| dx_r[(t * n + i, d)] + dx_q1[(t * n + i, d)] + dx_q2[(t * n + i, d)]);
+
+        // Backpropagation through time of the dynamics.
+        let mut g_dyn = self.dynamics.net.zero_grads();
+        let mut dz_next_from_dyn: Option<Mat<f32>> = None;
+        for t in (0..h).rev() {
+            // dL/dz_{t+1}: consistency at t, plus heads and dynamics at t+1 when t+1 < H.
+            let mut dz = Mat::from_fn(n, ds, |i, d| g_cons[i] * rho_t[t] * 2.0 / ds as f32 * (zs[t + 1][(i, d)] - obs[t + 1][(i, d)]));
+            if t + 1 < h {
+                dz += dz_heads(t + 1);
+                if let Some(g) = &dz_next_from_dyn {
+                    dz += g;
+                }
+            }
+            let dx = self.dynamics.net.backward(&dyn_tapes[t], dz, Some(&mut g_dyn), t > 0);
+            dz_next_from_dyn = dx.map(|dx| rows_of(&dx, 0, n).as_ref().subcols(0, ds).to_owned());
+        }
+        let clip = c.grad_clip_norm;
+        self.dynamics.step(g_dyn, clip);
+        self.reward.step(g_r, clip);
+        self.q1.step(g_q1, clip);
+        self.q2.step(g_q2, clip);
+
+        // Policy: maximise the (updated, frozen) twin-Q minimum along the detached rollout.
+        let z_all = vstack(&zs.iter().collect::<Vec<_>>());
+        let rows = z_all.nrows();
+        let (pi_tape, a, pass) = self.noisy_policy(&z_all, rng);
+        let za = concat(&z_all, &a);
+        let (p1, p2) = rayon::join(|| self.q1.net.forward(za.clone()), || self.q2.net.forward(za.clone()));
+        let mut policy_loss = 0.0f32;
+        let mut d1 = Mat::zeros(rows, 1);
+        let mut d2 = Mat::zeros(rows, 1);
+        for r in 0..rows {
+            let w = rho_t[r / n] / n as f32;
+            let (v1, v2) = (p1.y[(r, 0)], p2.y[(r, 0)]);
+            policy_loss -= w * v1.min(v2);
+            if v1 <= v2 {
+                d1[(r, 0)] = -w;
+            } else {
+                d2[(r, 0)] = -w;
+            }
+        }
+        let (dx1, dx2) = rayon::join(
+            || self.q1.net.backward(&p1, d1, None, true).expect("input gradient"),
+            || self.q2.net.backward(&p2, d2, None, true).expect("input gradient"),
+        );
+        let d_a = Mat::from_fn(rows, da, |r, k| (dx1[(r, ds + k)] + dx2[(r, ds + k)]) * pass[(r, k)]);
+        let mut g_pi = self.policy.net.zero_grads();
+        self.policy.net.backward(&pi_tape, d_a, Some(&mut g_pi), false);
+        self.policy.step(g_pi, clip);
+
+        self.q1_target.p.polyak_from(&self.q1.net.p, c.tau);
+        self.q2_target.p.polyak_from(&self.q2.net.p, c.tau);
+
+        let mean = |v: &[f32]| v.iter().sum::<f32>() / v.len() as f32;
+        let losses = Losses { reward: mean(&reward_loss), value: mean(&value_loss), dynamics: mean(&consistency), policy: policy_loss };
+        Ok(UpdateOutcome { losses, priorities })
     }
-    Ok(())
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use faer::Mat;
     use rand::SeedableRng;
 
     fn batch(h: usize, n: usize, ds: usize, da: usize, rng: &mut impl Rng) -> Batch {
@@ -411,7 +331,7 @@ mod tests {
     }
 
     #[test]
-    fn updates_reduce_the_model_losses_and_snapshots_match_candle() {
+    fn updates_reduce_the_model_losses() {
         let mut rng = rand_pcg::Pcg64::seed_from_u64(7);
         let mut cfg = AgentConfig::default();
         cfg.model.hidden_dim = 32;
@@ -425,33 +345,6 @@ mod tests {
         assert!(last.is_finite());
         assert!(last.dynamics < 0.2 * first.dynamics, "dynamics {first:?} -> {last:?}");
         assert!(last.reward < 0.2 * first.reward, "reward {first:?} -> {last:?}");
-
-        // The faer forward pass over the snapshot equals candle's forward pass.
-        let snap = wm.snapshot(1, 301).unwrap();
-        let x: Vec<f32> = (0..10 * (ds + da)).map(|i| ((i as f32) * 0.3).sin()).collect();
-        let xt = Tensor::from_slice(&x, (10, ds + da), &Device::Cpu).unwrap();
-        let xm = Mat::from_fn(10, ds + da, |r, c| x[r * (ds + da) + c]);
-        for (net, inf) in [(&wm.dynamics, &snap.dynamics), (&wm.q1, &snap.q1)] {
-            let want = net.forward(&xt, true).unwrap().to_vec2::<f32>().unwrap();
-            let got = inf.forward(xm.as_ref(), &mut Default::default());
-            for r in 0..10 {
-                for c in 0..want[0].len() {
-                    assert!((got[(r, c)] - want[r][c]).abs() < 1e-4, "{} vs {}", got[(r, c)], want[r][c]);
-                }
-            }
-        }
-    }
-
-    #[test]
-    fn orthogonal_init_is_orthonormal() {
-        let mut rng = rand_pcg::Pcg64::seed_from_u64(1);
-        let (r, c) = (6, 4);
-        let w = orthogonal(r, c, &mut rng);
-        for i in 0..c {
-            for j in 0..c {
-                let dot: f32 = (0..r).map(|k| w[k * c + i] * w[k * c + j]).sum();
-                assert!((dot - if i == j { 1.0 } else { 0.0 }).abs() < 1e-5);
-            }
-        }
+        assert!(wm.snapshot(1, 301).unwrap().is_finite());
     }
 }
