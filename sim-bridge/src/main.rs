@@ -272,7 +272,13 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
         }
     }
     bar.finish();
-    let status = client.status(&session).await?;
+    // In lockstep the last transition's updates are still running; report the model they make.
+    let mut status = client.status(&session).await?;
+    let settle = Instant::now();
+    while file.agent.mode == Mode::Lockstep && status.updates_done < status.updates_due && settle.elapsed().as_secs() < 60 {
+        tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+        status = client.status(&session).await?;
+    }
     let wall = started.elapsed();
     println!(
         "{} seed {}: {} episodes, {} steps in {:.1} s; last reward {:.1}, best-so-far {:.1}; model v{} after {} updates; plan p50 {} us, p99 {} us",

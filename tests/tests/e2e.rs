@@ -6,32 +6,10 @@ mod common;
 
 use std::time::{Duration, Instant};
 
-use common::ServerProcess;
-use gpmpc_client::proto::{self, AgentConfig, ModelConfig, PlannerConfig, TrainingConfig};
+use common::{pendulum_spec, small_config, ServerProcess};
+use gpmpc_client::proto::{self, AgentConfig, TrainingConfig};
 use gpmpc_client::{GpmpcClient, SessionSpec};
 use tonic::Code;
-
-/// A small agent, so a test trains in seconds.
-fn small_config(mode: proto::Mode, seed_steps: u32) -> AgentConfig {
-    AgentConfig {
-        planner: Some(PlannerConfig { num_samples: Some(64), num_policy_trajectories: Some(4), num_elites: Some(8), ..Default::default() }),
-        model: Some(ModelConfig { hidden_dim: Some(32) }),
-        training: Some(TrainingConfig { batch_size: Some(16), seed_steps: Some(seed_steps), initial_updates: Some(seed_steps), ..Default::default() }),
-        mode: mode as i32,
-    }
-}
-
-fn pendulum_spec(name: &str, config: AgentConfig) -> SessionSpec {
-    SessionSpec {
-        name: name.into(),
-        observation_dim: 3,
-        action_dim: 1,
-        action_low: vec![-2.0],
-        action_high: vec![2.0],
-        seed: 7,
-        config: Some(config),
-    }
-}
 
 fn transition(session: &str, episode: u64, step: u64) -> proto::Transition {
     let x = step as f32 * 0.1;

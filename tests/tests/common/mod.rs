@@ -2,10 +2,14 @@
 
 #![allow(dead_code)]
 
-use std::io::{BufRead, BufReader};
-use std::path::PathBuf;
-use std::process::{Child, Command, Stdio};
-use std::time::Duration;
+use std::io::{BufRead, BufReader, Read};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output, Stdio};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::{Duration, Instant};
+
+use gpmpc_client::proto::{self, AgentConfig, ModelConfig, PlannerConfig, TrainingConfig};
+use gpmpc_client::SessionSpec;
 
 /// `target/<profile>/`, where cargo put this workspace's binaries next to the test's `deps/`.
 pub fn bin_dir() -> PathBuf {
@@ -77,4 +81,98 @@ impl Drop for ServerProcess {
         let _ = self.child.kill();
         let _ = self.child.wait();
     }
+}
+
+/// A small agent, so a test trains (and plans) in seconds.
+pub fn small_config(mode: proto::Mode, seed_steps: u32) -> AgentConfig {
+    AgentConfig {
+        planner: Some(PlannerConfig { num_samples: Some(64), num_policy_trajectories: Some(4), num_elites: Some(8), ..Default::default() }),
+        model: Some(ModelConfig { hidden_dim: Some(32) }),
+        training: Some(TrainingConfig { batch_size: Some(16), seed_steps: Some(seed_steps), initial_updates: Some(seed_steps), ..Default::default() }),
+        mode: mode as i32,
+    }
+}
+
+/// Pendulum-v1's spec: 3 observations, 1 action in [-2, 2].
+pub fn pendulum_spec(name: &str, config: AgentConfig) -> SessionSpec {
+    SessionSpec {
+        name: name.into(),
+        observation_dim: 3,
+        action_dim: 1,
+        action_low: vec![-2.0],
+        action_high: vec![2.0],
+        seed: 7,
+        config: Some(config),
+    }
+}
+
+/// A fresh folder under the system temp dir; removed (with its contents) on drop.
+pub struct TempDir(PathBuf);
+
+impl TempDir {
+    pub fn new(label: &str) -> Self {
+        static NEXT: AtomicU64 = AtomicU64::new(0);
+        let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos()).unwrap_or(0);
+        let n = NEXT.fetch_add(1, Ordering::Relaxed);
+        let dir = std::env::temp_dir().join(format!("gpmpc-test-{label}-{}-{n}-{nanos}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("creating the temp dir");
+        Self(dir)
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.0
+    }
+
+    pub fn join(&self, name: &str) -> PathBuf {
+        self.0.join(name)
+    }
+}
+
+impl Drop for TempDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+/// Runs `cmd` to completion with its stdout and stderr captured; kills it and panics (with
+/// what it printed so far) if it runs past `timeout`.
+pub fn run_bounded(cmd: &mut Command, timeout: Duration) -> Output {
+    let what = format!("{cmd:?}");
+    let mut child = cmd.stdin(Stdio::null()).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap_or_else(|e| panic!("starting {what}: {e}"));
+    let drain = |mut r: Box<dyn Read + Send>| {
+        std::thread::spawn(move || {
+            let mut buf = Vec::new();
+            let _ = r.read_to_end(&mut buf);
+            buf
+        })
+    };
+    let out = drain(Box::new(child.stdout.take().expect("piped stdout")));
+    let err = drain(Box::new(child.stderr.take().expect("piped stderr")));
+    let start = Instant::now();
+    let status = loop {
+        if let Some(status) = child.try_wait().expect("waiting") {
+            break Some(status);
+        }
+        if start.elapsed() > timeout {
+            let _ = child.kill();
+            let _ = child.wait();
+            break None;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    let stdout = out.join().expect("stdout reader");
+    let stderr = err.join().expect("stderr reader");
+    match status {
+        Some(status) => Output { status, stdout, stderr },
+        None => panic!(
+            "{what} ran past {timeout:?} and was killed\nstdout:\n{}\nstderr:\n{}",
+            String::from_utf8_lossy(&stdout),
+            String::from_utf8_lossy(&stderr)
+        ),
+    }
+}
+
+/// stdout and stderr of a finished command, for assertion messages.
+pub fn text(o: &Output) -> String {
+    format!("exit {:?}\nstdout:\n{}\nstderr:\n{}", o.status.code(), String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr))
 }

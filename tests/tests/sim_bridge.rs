@@ -1,0 +1,213 @@
+//! `sim-bridge run` end to end: the real binary stepping Pendulum-v1 with an embedded server
+//! or against a separately started `gpmpc-server`, with a small agent from a config file in
+//! the format of configs/Pendulum-v1.toml.
+
+mod common;
+
+use std::path::Path;
+use std::process::{Command, Output};
+use std::time::{Duration, Instant};
+
+use common::{run_bounded, text, ServerProcess, TempDir};
+use gpmpc_client::proto;
+
+/// Bound of one sim-bridge run (2 episodes of a small agent take seconds).
+const RUN_TIMEOUT: Duration = Duration::from_secs(50);
+
+const SMALL_RUN: &str = r#"# A small Pendulum-v1 agent: 2 episodes, one of seeding and one of planning.
+[run]
+episodes = 2
+action_repeat = 1
+
+[agent]
+mode = "lockstep"
+
+[agent.planner]
+num_samples = 64
+num_policy_trajectories = 4
+num_elites = 8
+
+[agent.model]
+hidden_dim = 32
+
+[agent.training]
+batch_size = 16
+seed_steps = 200
+initial_updates = 50
+"#;
+
+const HEADER: &str = "episode,step,env_step,total_time,episode_reward,num_inducing_points";
+
+/// Runs `sim-bridge run --env Pendulum-v1 --episodes 2 --seed 3` with the config `config`,
+/// writing `run.csv` and `run.png` into `dir`, plus `extra` arguments.
+fn sim_bridge(dir: &Path, config: &str, extra: &[&str]) -> Output {
+    sim_bridge_seed(dir, config, 3, extra)
+}
+
+fn sim_bridge_seed(dir: &Path, config: &str, seed: u64, extra: &[&str]) -> Output {
+    let config_path = dir.join("agent.toml");
+    std::fs::write(&config_path, config).expect("writing the config");
+    let mut cmd = Command::new(common::bin("sim-bridge"));
+    cmd.current_dir(dir)
+        .args(["run", "--env", "Pendulum-v1", "--episodes", "2", "--quiet"])
+        .arg("--seed")
+        .arg(seed.to_string())
+        .arg("--config")
+        .arg(&config_path)
+        .arg("--csv")
+        .arg(dir.join("run.csv"))
+        .arg("--plot")
+        .arg(dir.join("run.png"))
+        // The reference curves when this checkout has them; without them it plots ours alone.
+        .arg("--reference-dir")
+        .arg(common::repo_root().join("../shared/reference/curves"))
+        .args(extra)
+        .env("RUST_LOG", "warn");
+    run_bounded(&mut cmd, RUN_TIMEOUT)
+}
+
+#[derive(Debug)]
+struct Row {
+    episode: u64,
+    step: u64,
+    env_step: u64,
+    total_time: f64,
+    episode_reward: f64,
+    num_inducing_points: u64,
+}
+
+/// Reads the metrics CSV, checking its header and that every line has six parsable fields.
+fn read_csv(path: &Path) -> Vec<Row> {
+    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("reading {}: {e}", path.display()));
+    let mut lines = text.lines();
+    assert_eq!(lines.next(), Some(HEADER), "{text}");
+    lines
+        .map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            assert_eq!(f.len(), 6, "{l:?}");
+            let p = |i: usize| f[i].parse::<u64>().unwrap_or_else(|e| panic!("{l:?} field {i}: {e}"));
+            let x = |i: usize| f[i].parse::<f64>().unwrap_or_else(|e| panic!("{l:?} field {i}: {e}"));
+            Row { episode: p(0), step: p(1), env_step: p(2), total_time: x(3), episode_reward: x(4), num_inducing_points: p(5) }
+        })
+        .collect()
+}
+
+/// The CSV of a 2-episode Pendulum run: episodes 1, 2 at steps 0, 200, finite non-positive
+/// rewards, increasing time.
+fn check_run_csv(path: &Path) -> Vec<Row> {
+    let rows = read_csv(path);
+    assert_eq!(rows.len(), 2, "{rows:?}");
+    assert_eq!(rows.iter().map(|r| r.episode).collect::<Vec<_>>(), [1, 2], "{rows:?}");
+    assert_eq!(rows.iter().map(|r| r.step).collect::<Vec<_>>(), [0, 200], "{rows:?}");
+    assert_eq!(rows.iter().map(|r| r.env_step).collect::<Vec<_>>(), [0, 200], "{rows:?}");
+    assert!(rows.iter().all(|r| r.num_inducing_points == 0), "{rows:?}");
+    for r in &rows {
+        assert!(r.episode_reward.is_finite() && (-2000.0..=0.0).contains(&r.episode_reward), "Pendulum rewards are never positive: {rows:?}");
+    }
+    assert!(rows[0].total_time > 0.0 && rows[1].total_time > rows[0].total_time, "{rows:?}");
+    rows
+}
+
+fn check_png(path: &Path) {
+    let png = std::fs::read(path).unwrap_or_else(|e| panic!("reading {}: {e}", path.display()));
+    assert!(png.len() > 8 && png.starts_with(b"\x89PNG\r\n\x1a\n"), "{} is not a PNG ({} bytes)", path.display(), png.len());
+}
+
+#[test]
+fn embedded_run_writes_csv_and_png() {
+    let dir = TempDir::new("sim-embedded");
+    let started = Instant::now();
+    let o = sim_bridge(dir.path(), SMALL_RUN, &[]);
+    assert!(o.status.success(), "{}", text(&o));
+    eprintln!("embedded run took {:.1} s", started.elapsed().as_secs_f64());
+    check_run_csv(&dir.join("run.csv"));
+    check_png(&dir.join("run.png"));
+    // It wrote nothing else into its working directory.
+    let mut names: Vec<String> = std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+    names.sort();
+    assert_eq!(names, ["agent.toml", "run.csv", "run.png"]);
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(out.contains("Pendulum-v1 seed 3: 2 episodes, 400 steps"), "{}", text(&o));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn run_against_a_separate_server() {
+    let server = ServerProcess::start(&[]);
+    let dir = TempDir::new("sim-server");
+    let url = server.url.clone();
+    let path = dir.path().to_path_buf();
+    let o = tokio::task::spawn_blocking(move || sim_bridge(&path, SMALL_RUN, &["--server", &url])).await.unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    check_run_csv(&dir.join("run.csv"));
+    check_png(&dir.join("run.png"));
+
+    let mut c = server.client().await;
+    let sessions = c.list_sessions().await.unwrap();
+    assert_eq!(sessions.len(), 1, "{sessions:?}");
+    let summary = sessions.iter().find(|s| s.name == "Pendulum-v1-seed3-same-seed").unwrap_or_else(|| panic!("{sessions:?}"));
+    assert_eq!((summary.observation_dim, summary.action_dim, summary.transitions_stored), (3, 1, 400));
+    let id = summary.session_id.clone();
+
+    // The trainer owes the last transition's update after the last plan; give it a moment.
+    let first = c.status(&id).await.unwrap();
+    let deadline = Instant::now() + Duration::from_secs(20);
+    let mut s = first.clone();
+    while s.updates_done < s.updates_due {
+        assert!(Instant::now() < deadline, "the trainer did not catch up: {s:?}");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+        s = c.status(&id).await.unwrap();
+    }
+    eprintln!("right after the run: updates_done {} of {} due", first.updates_done, first.updates_due);
+    assert_eq!(s.transitions_stored, 400);
+    assert_eq!(s.updates_due, 250, "50 initial + 1 per step after 200 seed steps");
+    assert_eq!(s.updates_done, s.updates_due, "{s:?}");
+    assert!(first.updates_done + 1 >= first.updates_due, "every plan waited for its updates: {first:?}");
+    assert_eq!(s.mode, proto::Mode::Lockstep as i32);
+    assert_eq!(s.plans_served, 400);
+    assert!(s.model_version >= 1, "{s:?}");
+    assert!(!s.trainer_state.starts_with("failed"), "{s:?}");
+}
+
+#[test]
+fn lockstep_runs_are_reproducible_for_a_seed() {
+    let (a, b) = (TempDir::new("sim-repro-a"), TempDir::new("sim-repro-b"));
+    let pa = a.path().to_path_buf();
+    // Both at once: reproducibility must not depend on timing.
+    let ta = std::thread::spawn(move || sim_bridge(&pa, SMALL_RUN, &[]));
+    let ob = sim_bridge(b.path(), SMALL_RUN, &[]);
+    let oa = ta.join().unwrap();
+    assert!(oa.status.success(), "{}", text(&oa));
+    assert!(ob.status.success(), "{}", text(&ob));
+    let ra: Vec<f64> = check_run_csv(&a.join("run.csv")).iter().map(|r| r.episode_reward).collect();
+    let rb: Vec<f64> = check_run_csv(&b.join("run.csv")).iter().map(|r| r.episode_reward).collect();
+    assert_eq!(ra, rb, "two lockstep runs with seed 3 and the same config differ");
+
+    // Not a constant: another seed gives another run.
+    let c = TempDir::new("sim-repro-c");
+    let oc = sim_bridge_seed(c.path(), SMALL_RUN, 4, &[]);
+    assert!(oc.status.success(), "{}", text(&oc));
+    let rc: Vec<f64> = check_run_csv(&c.join("run.csv")).iter().map(|r| r.episode_reward).collect();
+    assert_ne!(ra, rc, "seeds 3 and 4 gave the same rewards");
+}
+
+#[test]
+fn malformed_config_is_rejected_naming_the_field() {
+    let dir = TempDir::new("sim-bad");
+    let o = sim_bridge(dir.path(), "[run]\nepisodes = 2\n\n[agent.planner]\nhorizon = 0\n", &[]);
+    assert!(!o.status.success(), "{}", text(&o));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("planner.horizon"), "{}", text(&o));
+    assert!(!dir.join("run.csv").exists(), "nothing ran");
+
+    // The brief form without a [run] table is refused too, naming what is missing.
+    let o = sim_bridge(dir.path(), "[agent.planner]\nhorizon = 0\n", &[]);
+    assert!(!o.status.success(), "{}", text(&o));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("missing field `run`"), "{}", text(&o));
+
+    // An unknown key is refused by name, not ignored.
+    let o = sim_bridge(dir.path(), "[run]\nepisodes = 2\n\n[agent.planner]\nhorizn = 5\n", &[]);
+    assert!(!o.status.success(), "{}", text(&o));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("horizn"), "{}", text(&o));
+}
