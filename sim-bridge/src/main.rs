@@ -325,11 +325,41 @@ fn draw(env: &str, ours: &[(String, Vec<EpisodeRow>)], out: &Path, methods: &[St
     report::plot(out, &format!("{env}: episode reward"), ours, &reference)
 }
 
+/// Best-so-far reward and wall time at the last episode of each run, and their means.
+fn summarize(label: &str, runs: &[&[EpisodeRow]]) {
+    let finals: Vec<(f64, f64)> = runs
+        .iter()
+        .filter_map(|rows| Some((*report::best_so_far(rows).last()?, rows.last()?.total_time)))
+        .collect();
+    if finals.is_empty() {
+        return;
+    }
+    let n = finals.len() as f64;
+    let best: Vec<String> = finals.iter().map(|(b, _)| format!("{b:.1}")).collect();
+    let times: Vec<String> = finals.iter().map(|(_, t)| format!("{t:.0}")).collect();
+    println!(
+        "{label}: best-so-far at the last episode {} (mean {:.1}); wall time {} s (mean {:.0} s); {} runs",
+        best.join(", "),
+        finals.iter().map(|f| f.0).sum::<f64>() / n,
+        times.join(", "),
+        finals.iter().map(|f| f.1).sum::<f64>() / n,
+        finals.len()
+    );
+}
+
 fn plot_runs(env: &str, runs: &[PathBuf], out: &Path, methods: &[String], reference_dir: &Path) -> anyhow::Result<()> {
     let mut ours = Vec::new();
     for p in runs {
         let rows = report::read_metrics_csv(p)?;
         ours.push((p.file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_default(), rows));
+    }
+    summarize("gpmpc", &ours.iter().map(|(_, r)| r.as_slice()).collect::<Vec<_>>());
+    let dir = reference_dir.join(env);
+    if dir.is_dir() {
+        for m in methods {
+            let curves = report::load_reference_curves(&dir, m)?;
+            summarize(&format!("reference {m}"), &curves.iter().map(|c| c.as_slice()).collect::<Vec<_>>());
+        }
     }
     draw(env, &ours, out, methods, reference_dir)?;
     println!("plot: {}", out.display());
