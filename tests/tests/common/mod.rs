@@ -176,3 +176,17 @@ pub fn run_bounded(cmd: &mut Command, timeout: Duration) -> Output {
 pub fn text(o: &Output) -> String {
     format!("exit {:?}\nstdout:\n{}\nstderr:\n{}", o.status.code(), String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr))
 }
+
+/// `.venv/bin/python` after `scripts/setup-venv.sh` (Gymnasium) and `pip install <packages>`.
+/// Fails loudly: a test that needs the venv never skips.
+pub fn venv_python_with(packages: &[&str], timeout: Duration) -> PathBuf {
+    let root = repo_root();
+    let setup = run_bounded(Command::new("bash").arg(root.join("scripts/setup-venv.sh")).current_dir(&root), timeout);
+    assert!(setup.status.success(), "scripts/setup-venv.sh failed:\n{}", text(&setup));
+    let install = run_bounded(
+        Command::new(root.join(".venv/bin/pip")).args(["install", "--disable-pip-version-check"]).args(packages).current_dir(&root),
+        timeout,
+    );
+    assert!(install.status.success(), "pip install {packages:?} failed:\n{}", text(&install));
+    root.join(".venv/bin/python")
+}
