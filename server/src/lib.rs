@@ -9,6 +9,7 @@
 //! [`rpc`] is the thin tonic layer over them and [`server`] assembles the process.
 
 pub mod config;
+pub mod gp;
 pub mod plan;
 pub mod rpc;
 pub mod server;

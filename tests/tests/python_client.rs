@@ -23,24 +23,6 @@ const SETUP_TIMEOUT: Duration = Duration::from_secs(600);
 const CONTROLLER_TIMEOUT: Duration = Duration::from_secs(180);
 const SNIPPET_TIMEOUT: Duration = Duration::from_secs(60);
 
-/// A small Pendulum agent in the `[agent]` format of configs/Pendulum-v1.toml: 200 seed steps
-/// (episode 0 is seeding), so episode 1 is planned by MPPI over the model trained meanwhile.
-const SMALL_AGENT: &str = r#"[agent]
-mode = "realtime"
-
-[agent.planner]
-num_samples = 64
-num_policy_trajectories = 4
-num_elites = 8
-
-[agent.model]
-hidden_dim = 32
-
-[agent.training]
-batch_size = 16
-seed_steps = 200
-initial_updates = 50
-"#;
 
 /// `.venv/bin/python` with gymnasium (scripts/setup-venv.sh) and the gpmpc package
 /// (`pip install ./client/python`), installed once per test binary.
@@ -85,7 +67,7 @@ async fn gym_controller_runs_two_pendulum_episodes_against_the_server() {
     let server = ServerProcess::start(&[]);
     let dir = TempDir::new("gym-controller");
     let config = dir.join("agent.toml");
-    std::fs::write(&config, SMALL_AGENT).expect("writing the agent config");
+    std::fs::write(&config, common::small_agent_toml("realtime")).expect("writing the agent config");
 
     let start = Instant::now();
     let out = run_bounded(

@@ -14,27 +14,10 @@ use gpmpc_client::proto;
 /// Bound of one sim-bridge run (2 episodes of a small agent take seconds).
 const RUN_TIMEOUT: Duration = Duration::from_secs(50);
 
-const SMALL_RUN: &str = r#"# A small Pendulum-v1 agent: 2 episodes, one of seeding and one of planning.
-[run]
-episodes = 2
-action_repeat = 1
-
-[agent]
-mode = "lockstep"
-
-[agent.planner]
-num_samples = 64
-num_policy_trajectories = 4
-num_elites = 8
-
-[agent.model]
-hidden_dim = 32
-
-[agent.training]
-batch_size = 16
-seed_steps = 200
-initial_updates = 50
-"#;
+/// A small Pendulum-v1 run: 2 episodes, one of seeding and one of planning, lockstep.
+fn small_run() -> String {
+    format!("[run]\nepisodes = 2\naction_repeat = 1\n\n{}", common::small_agent_toml("lockstep"))
+}
 
 const HEADER: &str = "episode,step,env_step,total_time,episode_reward,num_inducing_points";
 
@@ -117,7 +100,7 @@ fn check_png(path: &Path) {
 fn embedded_run_writes_csv_and_png() {
     let dir = TempDir::new("sim-embedded");
     let started = Instant::now();
-    let o = sim_bridge(dir.path(), SMALL_RUN, &[]);
+    let o = sim_bridge(dir.path(), &small_run(), &[]);
     assert!(o.status.success(), "{}", text(&o));
     eprintln!("embedded run took {:.1} s", started.elapsed().as_secs_f64());
     check_run_csv(&dir.join("run.csv"));
@@ -136,7 +119,7 @@ async fn run_against_a_separate_server() {
     let dir = TempDir::new("sim-server");
     let url = server.url.clone();
     let path = dir.path().to_path_buf();
-    let o = tokio::task::spawn_blocking(move || sim_bridge(&path, SMALL_RUN, &["--server", &url])).await.unwrap();
+    let o = tokio::task::spawn_blocking(move || sim_bridge(&path, &small_run(), &["--server", &url])).await.unwrap();
     assert!(o.status.success(), "{}", text(&o));
     check_run_csv(&dir.join("run.csv"));
     check_png(&dir.join("run.png"));
@@ -173,8 +156,8 @@ fn lockstep_runs_are_reproducible_for_a_seed() {
     let (a, b) = (TempDir::new("sim-repro-a"), TempDir::new("sim-repro-b"));
     let pa = a.path().to_path_buf();
     // Both at once: reproducibility must not depend on timing.
-    let ta = std::thread::spawn(move || sim_bridge(&pa, SMALL_RUN, &[]));
-    let ob = sim_bridge(b.path(), SMALL_RUN, &[]);
+    let ta = std::thread::spawn(move || sim_bridge(&pa, &small_run(), &[]));
+    let ob = sim_bridge(b.path(), &small_run(), &[]);
     let oa = ta.join().unwrap();
     assert!(oa.status.success(), "{}", text(&oa));
     assert!(ob.status.success(), "{}", text(&ob));
@@ -184,7 +167,7 @@ fn lockstep_runs_are_reproducible_for_a_seed() {
 
     // Not a constant: another seed gives another run.
     let c = TempDir::new("sim-repro-c");
-    let oc = sim_bridge_seed(c.path(), SMALL_RUN, 4, &[]);
+    let oc = sim_bridge_seed(c.path(), &small_run(), 4, &[]);
     assert!(oc.status.success(), "{}", text(&oc));
     let rc: Vec<f64> = check_run_csv(&c.join("run.csv")).iter().map(|r| r.episode_reward).collect();
     assert_ne!(ra, rc, "seeds 3 and 4 gave the same rewards");

@@ -190,3 +190,12 @@ pub fn venv_python_with(packages: &[&str], timeout: Duration) -> PathBuf {
     assert!(install.status.success(), "pip install {packages:?} failed:\n{}", text(&install));
     root.join(".venv/bin/python")
 }
+
+/// A small Pendulum agent in the `[agent]` format of configs/Pendulum-v1.toml: 200 seed steps
+/// (one episode of seeding), then MPPI over a 32-wide model; runs take seconds.
+pub fn small_agent_toml(mode: &str) -> String {
+    format!(
+        "[agent]\nmode = \"{mode}\"\n\n[agent.planner]\nnum_samples = 64\nnum_policy_trajectories = 4\nnum_elites = 8\n\n\
+         [agent.model]\nhidden_dim = 32\n\n[agent.training]\nbatch_size = 16\nseed_steps = 200\ninitial_updates = 50\n"
+    )
+}
