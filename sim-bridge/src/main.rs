@@ -159,12 +159,12 @@ fn main() -> anyhow::Result<()> {
 mod bench;
 
 async fn run(args: RunArgs) -> anyhow::Result<()> {
+    let mut env = gpmpc_envs::make(&args.env).map_err(anyhow::Error::msg)?;
     let mut file = load_run_file(&args)?;
     if let Some(m) = &args.mode {
         file.agent.mode = if m == "lockstep" { Mode::Lockstep } else { Mode::Realtime };
     }
     let episodes = args.episodes.unwrap_or(file.run.episodes);
-    let mut env = gpmpc_envs::make(&args.env).map_err(anyhow::Error::msg)?;
 
     let embedded = match &args.server {
         Some(_) => None,
