@@ -99,27 +99,6 @@ dispatch!(bias_elu, bias_elu_portable, bias_elu_avx2, bias_elu_avx512, elu_one);
 dispatch!(bias_tanh, bias_tanh_portable, bias_tanh_avx2, bias_tanh_avx512, tanh_one);
 dispatch!(bias_identity, bias_identity_portable, bias_identity_avx2, bias_identity_avx512, |x: f32| x);
 
-/// In-place `e^x` over a slice (used by tests and by the GP kernels to come).
-pub fn exp_in_place(xs: &mut [f32]) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if has_avx2_fma() {
-            #[target_feature(enable = "avx2,fma")]
-            unsafe fn run(xs: &mut [f32]) {
-                for x in xs.iter_mut() {
-                    *x = exp_approx(*x);
-                }
-            }
-            // SAFETY: feature presence checked above.
-            unsafe { run(xs) };
-            return;
-        }
-    }
-    for x in xs.iter_mut() {
-        *x = exp_approx(*x);
-    }
-}
-
 #[cfg(target_arch = "x86_64")]
 fn has_avx512() -> bool {
     use std::sync::OnceLock;
@@ -175,11 +154,9 @@ mod tests {
     #[test]
     fn exp_matches_libm_to_float_precision() {
         let mut worst = 0.0f64;
-        let mut xs: Vec<f32> = (-8000..=8000).map(|i| i as f32 * 0.01).collect();
-        let reference: Vec<f64> = xs.iter().map(|&x| (x as f64).exp()).collect();
-        exp_in_place(&mut xs);
-        for (got, want) in xs.iter().zip(&reference) {
-            worst = worst.max(((*got as f64) - want).abs() / want);
+        for x in (-8000..=8000).map(|i| i as f32 * 0.01) {
+            let want = (x as f64).exp();
+            worst = worst.max((exp_approx(x) as f64 - want).abs() / want);
         }
         assert!(worst < 3e-7, "worst relative error {worst}");
     }
