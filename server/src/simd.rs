@@ -99,15 +99,16 @@ dispatch!(bias_elu, bias_elu_portable, bias_elu_avx2, bias_elu_avx512, elu_one);
 dispatch!(bias_tanh, bias_tanh_portable, bias_tanh_avx2, bias_tanh_avx512, tanh_one);
 dispatch!(bias_identity, bias_identity_portable, bias_identity_avx2, bias_identity_avx512, |x: f32| x);
 
+/// CPU feature checks, cached; shared with the GP module's f64 loops.
 #[cfg(target_arch = "x86_64")]
-fn has_avx512() -> bool {
+pub(crate) fn has_avx512() -> bool {
     use std::sync::OnceLock;
     static HAS: OnceLock<bool> = OnceLock::new();
     *HAS.get_or_init(|| is_x86_feature_detected!("avx512f") && has_avx2_fma())
 }
 
 #[cfg(target_arch = "x86_64")]
-fn has_avx2_fma() -> bool {
+pub(crate) fn has_avx2_fma() -> bool {
     use std::sync::OnceLock;
     static HAS: OnceLock<bool> = OnceLock::new();
     *HAS.get_or_init(|| is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma"))

@@ -21,11 +21,11 @@ macro_rules! multiversion {
                 #[target_feature(enable = "avx2,fma")]
                 #[allow(clippy::too_many_arguments)]
                 unsafe fn v3($($arg: $ty),*) { body($($arg),*) }
-                if $crate::gp::vec::has_avx512() {
+                if $crate::simd::has_avx512() {
                     // SAFETY: the CPU supports the features `v4` was compiled for.
                     return unsafe { v4($($arg),*) };
                 }
-                if $crate::gp::vec::has_avx2_fma() {
+                if $crate::simd::has_avx2_fma() {
                     // SAFETY: the CPU supports the features `v3` was compiled for.
                     return unsafe { v3($($arg),*) };
                 }
@@ -35,20 +35,6 @@ macro_rules! multiversion {
     };
 }
 pub(crate) use multiversion;
-
-#[cfg(target_arch = "x86_64")]
-pub(crate) fn has_avx512() -> bool {
-    use std::sync::OnceLock;
-    static HAS: OnceLock<bool> = OnceLock::new();
-    *HAS.get_or_init(|| is_x86_feature_detected!("avx512f") && has_avx2_fma())
-}
-
-#[cfg(target_arch = "x86_64")]
-pub(crate) fn has_avx2_fma() -> bool {
-    use std::sync::OnceLock;
-    static HAS: OnceLock<bool> = OnceLock::new();
-    *HAS.get_or_init(|| is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma"))
-}
 
 /// Below this argument `e^x` is returned as exactly 0.
 ///
