@@ -13,7 +13,7 @@ use rand::{Rng, SeedableRng};
 use rand_distr::StandardNormal;
 
 use crate::config::PlannerConfig;
-use crate::world::infer::{InferenceMlp, MlpScratch};
+use crate::world::infer::{state_action, InferenceMlp, MlpScratch};
 use crate::world::Snapshot;
 
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -48,12 +48,6 @@ pub struct PlanOutcome {
 /// current rayon pool. Fixed (not the pool size) so that a seeded plan gives the same result
 /// on any machine; two blocks match the two cores this service is sized for.
 const ROW_BLOCKS: usize = 2;
-
-/// `[z, actions]` as one `rows × (obs+act)` matrix.
-fn state_action(z: MatRef<'_, f32>, actions: MatRef<'_, f32>) -> Mat<f32> {
-    let (ds, da) = (z.ncols(), actions.ncols());
-    Mat::from_fn(z.nrows(), ds + da, |i, j| if j < ds { z[(i, j)] } else { actions[(i, j - ds)] })
-}
 
 fn policy_actions(model: &Snapshot, z: MatRef<'_, f32>, noise_std: f32, scratch: &mut MlpScratch, rng: &mut impl Rng) -> Mat<f32> {
     let mut a = model.policy.forward(z, scratch);

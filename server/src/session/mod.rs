@@ -70,14 +70,11 @@ impl LatencyWindow {
         self.next = (self.next + 1) % LATENCY_WINDOW;
     }
 
-    fn percentile(&self, q: f64) -> u64 {
-        if self.samples.is_empty() {
-            return 0;
-        }
+    /// Nearest-rank percentiles of the window, from one sorted copy.
+    fn percentiles<const N: usize>(&self, qs: [f64; N]) -> [u64; N] {
         let mut s = self.samples.clone();
         s.sort_unstable();
-        let rank = ((q * s.len() as f64).ceil() as usize).clamp(1, s.len());
-        s[rank - 1]
+        qs.map(|q| if s.is_empty() { 0 } else { s[((q * s.len() as f64).ceil() as usize).clamp(1, s.len()) - 1] })
     }
 }
 
@@ -216,15 +213,15 @@ impl Session {
 
     pub fn status(&self) -> StatusReport {
         let p = *self.training.progress.borrow();
-        let lat = self.latencies.lock();
+        let [plan_p50_us, plan_p99_us] = self.latencies.lock().percentiles([0.5, 0.99]);
         StatusReport {
             model_version: self.training.snapshot.load().version,
             transitions_stored: p.stored,
             updates_done: self.training.updates_done.load(Ordering::SeqCst),
             updates_due: self.updates_due_for(p.stored),
             losses: *self.training.losses.lock(),
-            plan_p50_us: lat.percentile(0.5),
-            plan_p99_us: lat.percentile(0.99),
+            plan_p50_us,
+            plan_p99_us,
             plans_served: self.plans_served.load(Ordering::Relaxed),
             trainer_state: self.training.state.lock().to_string(),
         }

@@ -102,6 +102,19 @@ fn layer_norm_tanh(out: &mut Mat<f32>, bias: &[f32], gamma: &[f32], beta: &[f32]
     }
 }
 
+/// `[z, a]`: the state-action input of the dynamics, reward and Q networks, one row per sample.
+pub fn state_action(z: MatRef<'_, f32>, actions: MatRef<'_, f32>) -> Mat<f32> {
+    let (rows, ds, da) = (z.nrows(), z.ncols(), actions.ncols());
+    let mut x = Mat::zeros(rows, ds + da);
+    for j in 0..ds {
+        x.as_mut().col_mut(j).copy_from(z.col(j));
+    }
+    for j in 0..da {
+        x.as_mut().col_mut(ds + j).copy_from(actions.col(j));
+    }
+    x
+}
+
 /// A feed-forward network as a list of dense layers.
 #[derive(Debug, Clone)]
 pub struct InferenceMlp {

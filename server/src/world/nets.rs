@@ -4,6 +4,7 @@ use faer::Mat;
 use rand::Rng;
 use rand_distr::StandardNormal;
 
+use super::infer::state_action;
 use super::mlp::{clip_grad_norm, Adam, Kind, Net, Params, Tape};
 use super::Snapshot;
 use crate::config::{AgentConfig, TrainingConfig};
@@ -83,12 +84,6 @@ pub struct WorldModel {
     policy: Trained,
 }
 
-/// `[z, a]` as one matrix.
-fn concat(z: &Mat<f32>, a: &Mat<f32>) -> Mat<f32> {
-    let ds = z.ncols();
-    Mat::from_fn(z.nrows(), ds + a.ncols(), |i, j| if j < ds { z[(i, j)] } else { a[(i, j - ds)] })
-}
-
 /// Stacks matrices with the same columns on top of each other.
 fn vstack(parts: &[&Mat<f32>]) -> Mat<f32> {
     let rows: usize = parts.iter().map(|m| m.nrows()).sum();
@@ -104,9 +99,6 @@ fn vstack(parts: &[&Mat<f32>]) -> Mat<f32> {
     out
 }
 
-fn rows_of(m: &Mat<f32>, start: usize, n: usize) -> Mat<f32> {
-    Mat::from_fn(n, m.ncols(), |i, j| m[(start + i, j)])
-}
 
 impl WorldModel {
     pub fn new(obs_dim: usize, act_dim: usize, cfg: &AgentConfig, rng: &mut impl Rng) -> anyhow::Result<Self> {
@@ -179,7 +171,7 @@ impl WorldModel {
         // TD targets from the true next observations, batched over the horizon, no gradient.
         let next = vstack(&obs[1..].iter().collect::<Vec<_>>());
         let (_, next_a, _) = self.noisy_policy(&next, rng);
-        let next_sa = concat(&next, &next_a);
+        let next_sa = state_action(next.as_ref(), next_a.as_ref());
         let (t1, t2) = rayon::join(|| self.q1_target.forward(next_sa.clone()).y, || self.q2_target.forward(next_sa.clone()).y);
         let target: Vec<f32> = (0..h * n)
             .map(|r| b.rewards[r] + b.continues[r] * self.discount * t1[(r, 0)].min(t2[(r, 0)]))
@@ -190,7 +182,7 @@ impl WorldModel {
         let mut dyn_tapes = Vec::with_capacity(h);
         let mut consistency = vec![0.0f32; n];
         for t in 0..h {
-            let tape = self.dynamics.net.forward(concat(&zs[t], &act[t]));
+            let tape = self.dynamics.net.forward(state_action(zs[t].as_ref(), act[t].as_ref()));
             for d in 0..ds {
                 let (zc, oc) = (tape.y.col_as_slice(d), obs[t + 1].col_as_slice(d));
                 for i in 0..n {
@@ -201,7 +193,7 @@ impl WorldModel {
             zs.push(tape.y.clone());
             dyn_tapes.push(tape);
         }
-        let sa = vstack(&(0..h).map(|t| concat(&zs[t], &act[t])).collect::<Vec<_>>().iter().collect::<Vec<_>>());
+        let sa = vstack(&(0..h).map(|t| state_action(zs[t].as_ref(), act[t].as_ref())).collect::<Vec<_>>().iter().collect::<Vec<_>>());
         let (r_tape, (q1_tape, q2_tape)) = rayon::join(
             || self.reward.net.forward(sa.clone()),
             || rayon::join(|| self.q1.net.forward(sa.clone()), || self.q2.net.forward(sa.clone())),
@@ -255,7 +247,7 @@ impl WorldModel {
                 }
             }
             let dx = self.dynamics.net.backward(&dyn_tapes[t], dz, Some(&mut g_dyn), t > 0);
-            dz_next_from_dyn = dx.map(|dx| rows_of(&dx, 0, n).as_ref().subcols(0, ds).to_owned());
+            dz_next_from_dyn = dx.map(|dx| dx.as_ref().subcols(0, ds).to_owned());
         }
         let clip = c.grad_clip_norm;
         self.dynamics.step(g_dyn, clip);
@@ -267,7 +259,7 @@ impl WorldModel {
         let z_all = vstack(&zs.iter().collect::<Vec<_>>());
         let rows = z_all.nrows();
         let (pi_tape, a, pass) = self.noisy_policy(&z_all, rng);
-        let za = concat(&z_all, &a);
+        let za = state_action(z_all.as_ref(), a.as_ref());
         let (p1, p2) = rayon::join(|| self.q1.net.forward(za.clone()), || self.q2.net.forward(za.clone()));
         let mut policy_loss = 0.0f32;
         let mut d1 = Mat::zeros(rows, 1);
