@@ -11,7 +11,7 @@ reset without a seed, so the generator stream continues as it does in a training
 stdout:
   {"episode": i, "reset": [obs...]}
   {"episode": i, "t": t, "obs": [...], "reward": r, "terminated": b, "truncated": b}
-with t counting from 0. Floats: "repr" prints JSON numbers (Python's json writes repr, which
+with t counting from 0; MuJoCo envs add "qpos" and "qvel" to both kinds of line. Floats: "repr" prints JSON numbers (Python's json writes repr, which
 round-trips exactly; float32 values are widened to Python floats first, which is exact);
 "hex" prints float.hex() strings, for readers whose JSON float parsing is not correctly
 rounded (serde_json's default is not).
@@ -36,20 +36,28 @@ def main() -> int:
 
     env = gym.make(req["env"])
     dtype = env.action_space.dtype
+    data = getattr(env.unwrapped, "data", None)  # MuJoCo envs only
+
+    def with_state(line):
+        if data is not None:
+            line["qpos"] = [enc(x) for x in data.qpos]
+            line["qvel"] = [enc(x) for x in data.qvel]
+        return json.dumps(line) + "\n"
+
     out = sys.stdout
     for i, actions in enumerate(req["episodes"]):
         obs, _ = env.reset(seed=req["seed"] if i == 0 else None)
-        out.write(json.dumps({"episode": i, "reset": [enc(x) for x in obs]}) + "\n")
+        out.write(with_state({"episode": i, "reset": [enc(x) for x in obs]}))
         for t, a in enumerate(actions):
             obs, reward, terminated, truncated, _ = env.step(np.asarray(a, dtype=dtype))
-            out.write(json.dumps({
+            out.write(with_state({
                 "episode": i,
                 "t": t,
                 "obs": [enc(x) for x in obs],
                 "reward": enc(reward),
                 "terminated": bool(terminated),
                 "truncated": bool(truncated),
-            }) + "\n")
+            }))
     env.close()
     return 0
 

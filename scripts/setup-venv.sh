@@ -15,12 +15,13 @@ if [ ! -x "$PY" ]; then
     python3 -m venv "$VENV" || { echo "setup-venv: python3 -m venv $VENV failed" >&2; exit 1; }
 fi
 
-have="$("$PY" -c 'import gymnasium, mujoco; print(gymnasium.__version__, mujoco.__version__)' 2>/dev/null || true)"
+# gymnasium's MuJoCo envs import imageio (the [mujoco] extra), so it is part of the check.
+have="$("$PY" -c 'import imageio, gymnasium, mujoco; print(gymnasium.__version__, mujoco.__version__)' 2>/dev/null || true)"
 if [ "$have" != "$GYM_VERSION $MUJOCO_VERSION" ]; then
     "$PY" -m pip install --quiet --disable-pip-version-check \
-        "gymnasium==$GYM_VERSION" "mujoco==$MUJOCO_VERSION" numpy \
+        "gymnasium[mujoco]==$GYM_VERSION" "mujoco==$MUJOCO_VERSION" numpy \
         || { echo "setup-venv: pip install into $VENV failed" >&2; exit 1; }
-    have="$("$PY" -c 'import gymnasium, mujoco; print(gymnasium.__version__, mujoco.__version__)' 2>/dev/null || true)"
+    have="$("$PY" -c 'import imageio, gymnasium, mujoco; print(gymnasium.__version__, mujoco.__version__)' 2>/dev/null || true)"
     if [ "$have" != "$GYM_VERSION $MUJOCO_VERSION" ]; then
         echo "setup-venv: after install got '$have', wanted '$GYM_VERSION $MUJOCO_VERSION'" >&2
         exit 1

@@ -1,10 +1,12 @@
 //! Gymnasium 1.4.0 environments reimplemented in Rust so the episode runner needs no Python:
 //! each env reproduces `gymnasium.make(id)` (its `TimeLimit` included) bit for bit, seeded
-//! resets too. `tests/gym_parity.rs` checks that against a real Gymnasium install.
+//! resets too: Pendulum-v1 analytically, the `*-v5` MuJoCo envs on MuJoCo 3.17.0. `tests/gym_parity.rs` checks that against a real Gymnasium install.
 
+pub mod mujoco;
 pub mod pendulum;
 pub mod rng;
 
+pub use mujoco::MujocoEnv;
 pub use pendulum::Pendulum;
 
 /// What one `step` returns, as Gymnasium's `(obs, reward, terminated, truncated, info)` minus
@@ -36,15 +38,29 @@ pub trait Env: Send {
     fn reset(&mut self, seed: Option<u64>) -> Vec<f64>;
     /// Panics on a wrong action length or a step before the first reset (Gymnasium raises).
     fn step(&mut self, action: &[f32]) -> StepResult;
+    /// Simulated seconds per `step` (`env.unwrapped.dt`).
+    fn dt(&self) -> f64;
+    /// `(qpos, qvel)` for MuJoCo envs, `None` for the others.
+    fn mujoco_state(&self) -> Option<(Vec<f64>, Vec<f64>)> {
+        None
+    }
 }
 
 /// The ids `make` knows.
-pub const KNOWN_IDS: &[&str] = &["Pendulum-v1"];
+pub const KNOWN_IDS: &[&str] = &[
+    "Pendulum-v1",
+    "InvertedPendulum-v5",
+    "Reacher-v5",
+    "Pusher-v5",
+    "Swimmer-v5",
+    "HalfCheetah-v5",
+];
 
 /// `gymnasium.make(id)` with default arguments.
 pub fn make(id: &str) -> Result<Box<dyn Env>, String> {
     match id {
         "Pendulum-v1" => Ok(Box::new(Pendulum::new())),
+        _ if mujoco::IDS.contains(&id) => Ok(Box::new(MujocoEnv::new(id)?)),
         _ => Err(format!(
             "unknown environment id {id:?}; known ids: {}",
             KNOWN_IDS.join(", ")

@@ -136,6 +136,9 @@ impl Env for Pendulum {
     fn max_episode_steps(&self) -> u64 {
         MAX_EPISODE_STEPS
     }
+    fn dt(&self) -> f64 {
+        DT
+    }
     fn reset(&mut self, seed: Option<u64>) -> Vec<f64> {
         self.reset_f32(seed).iter().map(|&x| f64::from(x)).collect()
     }

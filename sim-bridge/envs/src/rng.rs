@@ -6,6 +6,8 @@
 //! draws from `numpy/random/src/distributions/distributions.c` (`next_double`,
 //! `random_uniform`). numpy is BSD-3-Clause licensed, Copyright (c) 2005-2025 NumPy Developers;
 //! the SeedSequence algorithm itself is Melissa O'Neill's seed_seq design as adapted by numpy.
+//! `standard_normal` follows numpy's 256-layer ziggurat (`random_standard_normal` in the same
+//! file), with numpy's own tables, which build.rs reads from the numpy wheel.
 //! The PCG64 generator is not ported: `rand_pcg::Pcg64` is the same 128-bit LCG with the XSL-RR
 //! output and, given numpy's seeding split, the same stream.
 
@@ -138,6 +140,48 @@ impl NumpyGenerator {
     }
 }
 
+mod ziggurat {
+    include!(concat!(env!("OUT_DIR"), "/ziggurat_tables.rs"));
+    /// The ziggurat's base-strip edge r and 1/r (numpy's `ziggurat_nor_r`, `ziggurat_nor_inv_r`).
+    pub(crate) const R: f64 = 3.654_152_885_361_008_8;
+    pub(crate) const INV_R: f64 = 0.273_661_237_329_758_27;
+}
+
+impl NumpyGenerator {
+    /// `Generator.standard_normal()` for one element, consuming the stream as numpy does: one
+    /// u64 per draw in the 99% case (layer index from the low 8 bits, then a sign bit, then a
+    /// 52-bit magnitude), extra doubles only for the tail and wedge rejections.
+    pub fn standard_normal(&mut self) -> f64 {
+        use ziggurat::{FI_DOUBLE as FI, INV_R, KI_DOUBLE as KI, R, WI_DOUBLE as WI};
+        loop {
+            let mut r = self.next_u64();
+            let idx = (r & 0xff) as usize;
+            r >>= 8;
+            let negative = r & 1 == 1;
+            let rabs = (r >> 1) & 0x000f_ffff_ffff_ffff;
+            let mut x = rabs as f64 * WI[idx];
+            if negative {
+                x = -x;
+            }
+            if rabs < KI[idx] {
+                return x;
+            }
+            if idx == 0 {
+                // Tail beyond r (Marsaglia's method); 1 - U keeps log away from 0.
+                loop {
+                    let xx = -INV_R * (-self.random()).ln_1p();
+                    let yy = -(-self.random()).ln_1p();
+                    if yy + yy > xx * xx {
+                        return if (rabs >> 8) & 1 == 1 { -(R + xx) } else { R + xx };
+                    }
+                }
+            } else if (FI[idx - 1] - FI[idx]) * self.random() + FI[idx] < (-0.5 * x * x).exp() {
+                return x;
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -225,6 +269,25 @@ mod tests {
                 15838336090824644132
             ]
         );
+    }
+
+    // np.random.default_rng(s).standard_normal(2000) for s in (0, 7): every value, bit for bit,
+    // including the draws that take numpy's rejection branches.
+    const NORMAL_CHECKS: [(u64, u64); 2] = [(0, 0x4bc1a6309c23c4c5), (7, 0x859778275ecdd4e7)];
+
+    #[test]
+    fn standard_normal_matches_numpy_checksum() {
+        let mut g = NumpyGenerator::new(0);
+        let first: Vec<f64> = (0..3).map(|_| g.standard_normal()).collect();
+        assert_eq!(first, [0.1257302210933933, -0.1321048632913019, 0.6404226504432821]);
+        for (seed, want_sum_bits) in NORMAL_CHECKS {
+            let mut g = NumpyGenerator::new(seed);
+            let mut h: u64 = 0;
+            for _ in 0..2000 {
+                h = h.rotate_left(5) ^ g.standard_normal().to_bits();
+            }
+            assert_eq!(h, want_sum_bits, "seed {seed}");
+        }
     }
 
     // g = Generator(PCG64(SeedSequence(42))); g.uniform(-np.pi, np.pi), g.random()

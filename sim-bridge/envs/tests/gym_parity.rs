@@ -1,6 +1,7 @@
 //! Bit-exact parity of the Rust environments with real Gymnasium 1.4.0: the same seeded
-//! resets and action sequences go through both, and every observation, reward and flag must be
-//! identical. Builds `<repo>/.venv` with `scripts/setup-venv.sh` first, and fails (never skips)
+//! resets and action sequences go through both, and every observation, reward and flag (and,
+//! for the MuJoCo envs, every qpos/qvel entry) must be identical: exact equality, no tolerance,
+//! since the Rust side steps the same libmujoco binary and reproduces numpy's float rules. Builds `<repo>/.venv` with `scripts/setup-venv.sh` first, and fails (never skips)
 //! if that is impossible, since a silently skipped parity test proves nothing.
 
 use gpmpc_envs::make;
@@ -139,6 +140,49 @@ fn pendulum_episodes(env_id: &str, seed: u64) -> Vec<Vec<Vec<f32>>> {
     eps
 }
 
+/// MuJoCo action sequences: uniform in the box for a whole episode (to truncation, and for the
+/// short envs a few steps past it), uniform in 3x the box (MuJoCo clamps, the cost does not),
+/// bang-bang at the exact bounds, zeros; InvertedPendulum also gets a balancing feedback
+/// episode (recorded from the Rust env's own state) that reaches truncation at 1000 steps
+/// instead of terminating, and random episodes that step on past termination.
+fn mujoco_episodes(env_id: &str, seed: u64) -> Vec<Vec<Vec<f32>>> {
+    let mut rng = rand_pcg::Pcg64::seed_from_u64(0x3a7_0000 + seed);
+    let mut env = make(env_id).unwrap();
+    let high = env.action_high();
+    let n = env.action_dim();
+    let max = env.max_episode_steps() as usize;
+    let mut uniform = |scale: f32, len: usize| -> Vec<Vec<f32>> {
+        (0..len)
+            .map(|_| high.iter().map(|&h| rng.random_range(-scale * h..scale * h)).collect())
+            .collect()
+    };
+    let mut eps = Vec::new();
+    if env_id == "InvertedPendulum-v5" {
+        let mut obs = env.reset(Some(seed));
+        let ep = (0..max)
+            .map(|t| {
+                let u = 0.5 * obs[0] + 5.0 * obs[1] + 0.5 * obs[2] + 1.0 * obs[3];
+                let a = (u as f32 + 0.01 * ((t % 7) as f32 - 3.0)).clamp(-3.0, 3.0);
+                obs = env.step(&[a]).observation;
+                vec![a]
+            })
+            .collect();
+        eps.push(ep);
+    }
+    eps.push(uniform(1.0, if max <= 100 { max + 3 } else { max }));
+    eps.push(uniform(3.0, max.min(200)));
+    eps.push(
+        (0..max.min(120))
+            .map(|t| {
+                let s = if (t / 10) % 2 == 0 { 1.0 } else { -1.0 };
+                high.iter().map(|&h| s * h).collect()
+            })
+            .collect(),
+    );
+    eps.push(vec![vec![0.0; n]; max.min(60)]);
+    eps
+}
+
 fn gym_rollout(
     python: &Path,
     env_id: &str,
@@ -159,6 +203,8 @@ fn gym_rollout(
         serde_json::json!({ "env": env_id, "seed": seed, "episodes": eps, "float_format": "hex" });
     let mut child = Command::new(python)
         .arg(repo_root().join("scripts/gym_rollout.py"))
+        // MuJoCo's Python side writes warnings to MUJOCO_LOG.TXT in its working directory.
+        .current_dir(std::env::temp_dir())
         .stdin(Stdio::piped())
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
@@ -182,12 +228,37 @@ fn gym_rollout(
         .collect()
 }
 
-fn check_env(python: &Path, env_id: &str, seeds: &[u64]) {
+fn same_vec(a: &[f64], b: &[f64]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).all(|(x, y)| same(*x, *y))
+}
+
+/// qpos/qvel of a Gymnasium line against the Rust env's, when the line has them.
+fn state_mismatch(env: &dyn gpmpc_envs::Env, want: &serde_json::Value) -> Option<String> {
+    let (Some(wq), Some(wv)) = (want.get("qpos"), want.get("qvel")) else {
+        return env.mujoco_state().map(|_| "gym line has no qpos/qvel".to_string());
+    };
+    let (q, v) = env.mujoco_state().expect("Gymnasium has a MuJoCo state, the Rust env none");
+    let (wq, wv) = (floats(wq), floats(wv));
+    if same_vec(&q, &wq) && same_vec(&v, &wv) {
+        None
+    } else {
+        Some(format!("qpos rust {q:?} gym {wq:?} / qvel rust {v:?} gym {wv:?}"))
+    }
+}
+
+fn check_env(
+    python: &Path,
+    env_id: &str,
+    seeds: &[u64],
+    episodes: fn(&str, u64) -> Vec<Vec<Vec<f32>>>,
+) -> (usize, usize, usize) {
     let mut steps = 0usize;
     let mut resets = 0usize;
+    let mut truncations = 0usize;
+    let mut terminations = 0usize;
     let mut mismatches: Vec<String> = Vec::new();
     for &seed in seeds {
-        let eps = pendulum_episodes(env_id, seed);
+        let eps = episodes(env_id, seed);
         let lines = gym_rollout(python, env_id, seed, &eps);
         let mut lines = lines.iter();
         let mut env = make(env_id).unwrap();
@@ -203,6 +274,9 @@ fn check_env(python: &Path, env_id: &str, seeds: &[u64]) {
                     "seed {seed} ep {i} reset: rust {got:?} gym {want_obs:?}"
                 ));
             }
+            if let Some(m) = state_mismatch(env.as_ref(), want) {
+                mismatches.push(format!("seed {seed} ep {i} reset: {m}"));
+            }
             for (t, a) in ep.iter().enumerate() {
                 let want = lines.next().expect("rollout ended early");
                 assert_eq!(
@@ -215,6 +289,11 @@ fn check_env(python: &Path, env_id: &str, seeds: &[u64]) {
                 let want_term = want["terminated"].as_bool().unwrap();
                 let want_trunc = want["truncated"].as_bool().unwrap();
                 steps += 1;
+                truncations += usize::from(want_trunc);
+                terminations += usize::from(want_term);
+                if let Some(m) = state_mismatch(env.as_ref(), want) {
+                    mismatches.push(format!("seed {seed} ep {i} t {t}: {m}"));
+                }
                 let obs_ok = r.observation.len() == want_obs.len()
                     && r.observation
                         .iter()
@@ -236,7 +315,8 @@ fn check_env(python: &Path, env_id: &str, seeds: &[u64]) {
         assert!(lines.next().is_none(), "rollout printed extra lines");
     }
     println!(
-        "{env_id}: compared {steps} steps and {resets} resets over seeds {seeds:?}: {} mismatches",
+        "{env_id}: compared {steps} steps ({terminations} terminated, {truncations} truncated) \
+         and {resets} resets over seeds {seeds:?}: {} mismatches",
         mismatches.len()
     );
     assert!(
@@ -250,6 +330,7 @@ fn check_env(python: &Path, env_id: &str, seeds: &[u64]) {
             .collect::<Vec<_>>()
             .join("\n")
     );
+    (steps, terminations, truncations)
 }
 
 #[test]
@@ -294,5 +375,39 @@ fn hexf(x: f64) -> String {
 #[test]
 fn pendulum_matches_gymnasium_bit_for_bit() {
     let python = python();
-    check_env(&python, "Pendulum-v1", &[0, 1, 42, 12345]);
+    check_env(&python, "Pendulum-v1", &[0, 1, 42, 12345], pendulum_episodes);
+}
+
+fn check_mujoco(env_id: &str) -> (usize, usize, usize) {
+    let python = python();
+    let (steps, terminated, truncated) = check_env(&python, env_id, &[0, 1, 42], mujoco_episodes);
+    // The sequences must really reach the TimeLimit (and the out-of-box actions must exist).
+    assert!(truncated >= 3, "{env_id}: only {truncated} truncated steps compared");
+    (steps, terminated, truncated)
+}
+
+#[test]
+fn inverted_pendulum_matches_gymnasium_bit_for_bit() {
+    let (_, terminated, _) = check_mujoco("InvertedPendulum-v5");
+    assert!(terminated > 0, "no episode reached termination");
+}
+
+#[test]
+fn reacher_matches_gymnasium_bit_for_bit() {
+    check_mujoco("Reacher-v5");
+}
+
+#[test]
+fn pusher_matches_gymnasium_bit_for_bit() {
+    check_mujoco("Pusher-v5");
+}
+
+#[test]
+fn swimmer_matches_gymnasium_bit_for_bit() {
+    check_mujoco("Swimmer-v5");
+}
+
+#[test]
+fn half_cheetah_matches_gymnasium_bit_for_bit() {
+    check_mujoco("HalfCheetah-v5");
 }
