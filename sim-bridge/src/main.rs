@@ -52,6 +52,34 @@ enum Command {
         #[arg(long, default_value = "../shared/reference/curves")]
         reference_dir: PathBuf,
     },
+    /// Replay actions in one env without a server: JSON lines in (one action array per line),
+    /// JSON lines out (obs, reward, terminated, truncated, and qpos/qvel for MuJoCo envs).
+    /// The first reset uses --seed; after a terminated or truncated step the env resets
+    /// unseeded (the stream continues, as in Gymnasium) and a reset line is written.
+    Rollout {
+        #[arg(long)]
+        env: String,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Actions, one JSON array of numbers per line ("-" for stdin).
+        #[arg(long)]
+        actions: PathBuf,
+        /// Output JSON lines ("-" for stdout).
+        #[arg(long, default_value = "-")]
+        out: PathBuf,
+    },
+    /// Env steps per second in the sim-bridge beside Gymnasium's own, per env.
+    BenchEnvs {
+        /// Steps timed per env and side.
+        #[arg(long, default_value_t = 10_000)]
+        steps: usize,
+        /// Envs to time (default: all).
+        #[arg(long, num_args = 1..)]
+        envs: Vec<String>,
+        /// Also print the figures as JSON to this file.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
     /// Time one Plan in-process and over loopback gRPC, beside its bare matrix products.
     Bench {
         /// Plans timed per configuration.
@@ -97,6 +125,12 @@ struct RunArgs {
     /// No progress bar (one line per episode instead).
     #[arg(long)]
     quiet: bool,
+    /// Pace the simulator at the env's control rate (dt x action_repeat of wall time per
+    /// decision): a plan that has not arrived by the next tick is a missed deadline, and the
+    /// previous action is held. Implies realtime training unless --mode says lockstep, which is
+    /// refused (a lockstep plan waits for training by design).
+    #[arg(long)]
+    realtime: bool,
 }
 
 #[derive(Debug, Deserialize)]
@@ -122,6 +156,11 @@ fn one() -> u32 {
 fn builtin_config(env: &str) -> Option<&'static str> {
     match env {
         "Pendulum-v1" => Some(include_str!("../../configs/Pendulum-v1.toml")),
+        "InvertedPendulum-v5" => Some(include_str!("../../configs/InvertedPendulum-v5.toml")),
+        "Reacher-v5" => Some(include_str!("../../configs/Reacher-v5.toml")),
+        "Pusher-v5" => Some(include_str!("../../configs/Pusher-v5.toml")),
+        "Swimmer-v5" => Some(include_str!("../../configs/Swimmer-v5.toml")),
+        "HalfCheetah-v5" => Some(include_str!("../../configs/HalfCheetah-v5.toml")),
         _ => None,
     }
 }
@@ -136,8 +175,8 @@ fn load_run_file(args: &RunArgs) -> anyhow::Result<RunFile> {
     };
     let file: RunFile = toml::from_str(&text).with_context(|| format!("parsing {origin}"))?;
     file.agent.validate().with_context(|| format!("in {origin}"))?;
-    if file.run.action_repeat != 1 {
-        bail!("{origin}: run.action_repeat {} is not supported yet (only 1)", file.run.action_repeat);
+    if !(1..=1000).contains(&file.run.action_repeat) {
+        bail!("{origin}: run.action_repeat must be in 1..=1000, got {}", file.run.action_repeat);
     }
     Ok(file)
 }
@@ -153,18 +192,30 @@ fn main() -> anyhow::Result<()> {
         Command::Run(args) => runtime.block_on(run(args)),
         Command::Plot { env, runs, out, methods, reference_dir } => plot_runs(&env, &runs, &out, &methods, &reference_dir),
         Command::Bench { iters, json } => runtime.block_on(bench::run(iters, json)),
+        Command::Rollout { env, seed, actions, out } => rollout::run(&env, seed, &actions, &out),
+        Command::BenchEnvs { steps, envs, json } => bench_envs::run(steps, &envs, json.as_deref()),
     }
 }
 
 mod bench;
+mod bench_envs;
+mod rollout;
 
 async fn run(args: RunArgs) -> anyhow::Result<()> {
     let mut env = gpmpc_envs::make(&args.env).map_err(anyhow::Error::msg)?;
     let mut file = load_run_file(&args)?;
     if let Some(m) = &args.mode {
         file.agent.mode = if m == "lockstep" { Mode::Lockstep } else { Mode::Realtime };
+    } else if args.realtime {
+        file.agent.mode = Mode::Realtime;
+    }
+    if args.realtime && file.agent.mode == Mode::Lockstep {
+        bail!("--realtime paces the simulator, but a lockstep plan waits for training: use --mode realtime");
     }
     let episodes = args.episodes.unwrap_or(file.run.episodes);
+    let repeat = file.run.action_repeat as u64;
+    // Wall time per decision under --realtime: the env's control period.
+    let period = std::time::Duration::from_secs_f64(env.dt() * repeat as f64);
 
     let embedded = match &args.server {
         Some(_) => None,
@@ -200,12 +251,16 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
         std::fs::create_dir_all(dir)?;
     }
     let mut csv = CsvWriter::create(&csv_path)?;
-    let max_steps = env.max_episode_steps() as u64;
+    // Decisions per episode: the TimeLimit counts env steps, each decision takes `repeat`.
+    let max_steps = (env.max_episode_steps() as u64).div_ceil(repeat);
     let bar = if args.quiet { ProgressBar::hidden() } else { ProgressBar::new(episodes * max_steps) };
     bar.set_style(ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} steps  {msg}")?.progress_chars("=> "));
 
     let started = Instant::now();
     let mut sent: u64 = 0;
+    let mut env_steps: u64 = 0;
+    let mut missed_deadlines: u64 = 0;
+    let mut held_action = vec![0.0f32; env.action_dim()];
     let mut rows = Vec::new();
     let mut best = f64::NEG_INFINITY;
     for episode in 0..episodes {
@@ -215,6 +270,8 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
         };
         let mut obs = env.reset(seed);
         let steps_before = sent;
+        let env_steps_before = env_steps;
+        let mut next_tick = tokio::time::Instant::now() + period;
         let stream = client.open_transition_stream();
         let mut episode_reward = 0.0;
         for t in 0..max_steps {
@@ -226,8 +283,38 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
                 explore: true,
                 wait_for_transitions: (file.agent.mode == Mode::Lockstep).then_some(sent),
             };
-            let plan = client.plan_with(req, None).await.with_context(|| format!("Plan at episode {episode}, step {t}"))?;
-            let step = env.step(&plan.action);
+            let action = if args.realtime {
+                // The tick comes whether or not the plan has: hold the last action then.
+                match tokio::time::timeout_at(next_tick, client.plan_with(req, None)).await {
+                    Ok(plan) => plan.with_context(|| format!("Plan at episode {episode}, step {t}"))?.action,
+                    Err(_) => {
+                        missed_deadlines += 1;
+                        held_action.clone()
+                    }
+                }
+            } else {
+                client.plan_with(req, None).await.with_context(|| format!("Plan at episode {episode}, step {t}"))?.action
+            };
+            if args.realtime {
+                tokio::time::sleep_until(next_tick).await;
+                next_tick += period;
+            }
+            // Action repeat as the reference does it: rewards summed, stop at termination (or
+            // at the TimeLimit); the transition spans the whole repeat.
+            let mut reward = 0.0;
+            let mut step = env.step(&action);
+            env_steps += 1;
+            reward += step.reward;
+            for _ in 1..repeat {
+                if step.terminated || step.truncated {
+                    break;
+                }
+                step = env.step(&action);
+                env_steps += 1;
+                reward += step.reward;
+            }
+            step.reward = reward;
+            held_action.clone_from(&action);
             episode_reward += step.reward;
             stream
                 .send(proto::Transition {
@@ -235,7 +322,7 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
                     episode,
                     step: t,
                     observation: obs_f32,
-                    action: plan.action,
+                    action,
                     reward: step.reward,
                     next_observation: step.observation.iter().map(|v| *v as f32).collect(),
                     terminated: step.terminated,
@@ -256,8 +343,10 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
         best = best.max(episode_reward);
         let row = EpisodeRow {
             episode: episode + 1,
+            // `step` counts decisions, as the reference's CSVs (and the plots' x axis) do;
+            // `env_step` counts simulator steps (the reference writes decisions there too).
             step: steps_before,
-            env_step: steps_before,
+            env_step: env_steps_before,
             total_time: started.elapsed().as_secs_f64(),
             episode_reward,
             num_inducing_points: 0,
@@ -294,6 +383,12 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
         status.plan_latency_p50_us,
         status.plan_latency_p99_us
     );
+    if args.realtime {
+        println!(
+            "realtime pacing: {:.1} ms per decision, {missed_deadlines} of {sent} deadlines missed (previous action held)",
+            period.as_secs_f64() * 1e3
+        );
+    }
     println!("CSV: {}", csv_path.display());
     if let Some(plot_path) = &args.plot {
         let label = format!("gpmpc seed {}", args.seed);

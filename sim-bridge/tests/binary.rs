@@ -10,3 +10,67 @@ fn an_unknown_env_is_refused_listing_the_known_ones() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("Nope-v0") && err.contains("Pendulum-v1"), "{err}");
 }
+
+/// `rollout` replays an action file: one reset line, one line per step with qpos/qvel for a
+/// MuJoCo env, truncation at Reacher's 50-step limit followed by an unseeded reset, and the
+/// same numbers the library env gives for the same seed and actions.
+#[test]
+fn rollout_replays_actions_through_the_env() {
+    let dir = std::env::temp_dir().join(format!("sim-rollout-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let actions: Vec<[f32; 2]> = (0..55).map(|t| [((t as f32) * 0.37).sin() * 3.0, -0.5]).collect();
+    let text: String = actions.iter().map(|a| format!("[{}, {}]\n", a[0], a[1])).collect();
+    std::fs::write(dir.join("a.jsonl"), text).unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_sim-bridge"))
+        .args(["rollout", "--env", "Reacher-v5", "--seed", "9", "--actions"])
+        .arg(dir.join("a.jsonl"))
+        .arg("--out")
+        .arg(dir.join("o.jsonl"))
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let lines: Vec<serde_json::Value> = std::fs::read_to_string(dir.join("o.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(lines.len(), 1 + 50 + 1 + 5);
+    assert!(lines[0]["reset"].is_array() && lines[0]["qpos"].as_array().unwrap().len() == 4);
+    assert_eq!(lines[50]["truncated"], true);
+    assert_eq!(lines[49]["truncated"], false);
+    assert_eq!(lines[51]["episode"], 1);
+    assert!(lines[51]["reset"].is_array());
+
+    let mut env = gpmpc_envs::make("Reacher-v5").unwrap();
+    let f = |v: &serde_json::Value| -> Vec<f64> { v.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect() };
+    assert_eq!(f(&lines[0]["reset"]), env.reset(Some(9)));
+    for (t, a) in actions.iter().take(50).enumerate() {
+        let r = env.step(a);
+        // serde_json prints the shortest round-trip decimal; parsing it back is within 1 ulp
+        // (its parser is not correctly rounded), so compare to 1e-15 relative.
+        let got = f(&lines[1 + t]["obs"]);
+        for (x, y) in got.iter().zip(&r.observation) {
+            assert!((x - y).abs() <= 1e-15 * y.abs().max(1.0), "t {t}: {x} vs {y}");
+        }
+        assert!((lines[1 + t]["reward"].as_f64().unwrap() - r.reward).abs() <= 1e-15 * r.reward.abs().max(1.0));
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn rollout_refuses_a_bad_action_line_naming_it() {
+    let dir = std::env::temp_dir().join(format!("sim-rollout-bad-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::write(dir.join("a.jsonl"), "[0.1, 0.2]\n[0.3]\n").unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_sim-bridge"))
+        .args(["rollout", "--env", "Reacher-v5", "--actions"])
+        .arg(dir.join("a.jsonl"))
+        .arg("--out")
+        .arg(dir.join("o.jsonl"))
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("line 2") && err.contains("takes 2"), "{err}");
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -194,3 +194,61 @@ fn malformed_config_is_rejected_naming_the_field() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("horizn"), "{}", text(&o));
 }
+
+/// A MuJoCo env with action repeat 2: an episode is 500 decisions of 2 simulator steps, the
+/// CSV counts decisions in `step` and simulator steps in `env_step`.
+#[test]
+fn swimmer_run_repeats_actions() {
+    let dir = TempDir::new("sim-swimmer");
+    let config = format!("[run]\nepisodes = 2\naction_repeat = 2\n\n{}", common::small_agent_toml("lockstep"));
+    let config_path = dir.join("agent.toml");
+    std::fs::write(&config_path, config).unwrap();
+    let mut cmd = Command::new(common::bin("sim-bridge"));
+    cmd.current_dir(dir.path())
+        .args(["run", "--env", "Swimmer-v5", "--episodes", "2", "--quiet", "--seed", "1"])
+        .arg("--config")
+        .arg(&config_path)
+        .arg("--csv")
+        .arg(dir.join("run.csv"))
+        .env("RUST_LOG", "warn");
+    let o = run_bounded(&mut cmd, RUN_TIMEOUT);
+    assert!(o.status.success(), "{}", text(&o));
+    let rows = check_run_csv(&dir.join("run.csv"));
+    assert_eq!(rows.len(), 2);
+    assert_eq!((rows[1].step, rows[1].env_step), (500, 1000), "{rows:?}");
+    assert!(text(&o).contains("1000 steps"), "{}", text(&o));
+    assert!(!dir.join("MUJOCO_LOG.TXT").exists(), "MuJoCo wrote its log file into the cwd");
+}
+
+/// `--realtime` steps at the control rate (Reacher: dt 0.02 s) whether or not plans keep up,
+/// and reports missed deadlines.
+#[test]
+fn realtime_pacing_holds_the_control_rate() {
+    let dir = TempDir::new("sim-realtime");
+    let config = format!("[run]\nepisodes = 1\naction_repeat = 1\n\n{}", common::small_agent_toml("realtime"));
+    let config_path = dir.join("agent.toml");
+    std::fs::write(&config_path, config).unwrap();
+    let mut cmd = Command::new(common::bin("sim-bridge"));
+    cmd.current_dir(dir.path())
+        .args(["run", "--env", "Reacher-v5", "--episodes", "1", "--quiet", "--realtime"])
+        .arg("--config")
+        .arg(&config_path)
+        .arg("--csv")
+        .arg(dir.join("run.csv"))
+        .env("RUST_LOG", "warn");
+    let o = run_bounded(&mut cmd, RUN_TIMEOUT);
+    assert!(o.status.success(), "{}", text(&o));
+    let out = text(&o);
+    assert!(out.contains("20.0 ms per decision") && out.contains("of 50 deadlines missed"), "{out}");
+    // 50 decisions at 20 ms each cannot finish sooner than 1 s.
+    let rows = check_run_csv(&dir.join("run.csv"));
+    assert!(rows[0].total_time >= 0.99, "{rows:?}");
+
+    // Lockstep plans wait for training, which pacing cannot: refused.
+    let o = Command::new(common::bin("sim-bridge"))
+        .args(["run", "--env", "Reacher-v5", "--episodes", "1", "--realtime", "--mode", "lockstep"])
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--realtime"), "{}", text(&o));
+}

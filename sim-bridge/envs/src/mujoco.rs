@@ -79,7 +79,12 @@ pub fn assets_dir() -> Result<PathBuf, String> {
 static LOG_HANDLER: Once = Once::new();
 
 fn on_mujoco_message(message: &MjLogMessage) {
-    tracing::warn!(target: "mujoco", "{:?}: {}", message.level(), message.subject());
+    match message.level() {
+        MjtLogLevel::mjLOG_WARNING | MjtLogLevel::mjLOG_ERROR => {
+            tracing::warn!(target: "mujoco", "{}", message.subject())
+        }
+        _ => tracing::debug!(target: "mujoco", "{}", message.subject()),
+    }
 }
 
 /// MuJoCo's default handler appends warnings to `MUJOCO_LOG.TXT` in the working directory
@@ -365,9 +370,9 @@ impl Env for MujocoEnv {
         for _ in 0..self.spec.frame_skip {
             self.data.step();
         }
-        // Gymnasium calls mj_rnePostConstraint after stepping (it fills cacc/cfrc_*, which
-        // none of these envs read, so it changes nothing here; kept for a like-for-like state).
-        self.data.rne_post_constraint();
+        // Gymnasium also calls mj_rnePostConstraint here; it only fills cacc/cfrc_*, which
+        // neither these envs nor the next step read (the parity test compares the full
+        // qpos/qvel stream without it), so it is skipped: 5-10% of a Reacher step.
         let obs = self.observation();
         let (reward, terminated) = match self.spec.kind {
             Kind::InvertedPendulum => {
