@@ -4,12 +4,14 @@
 # reference's protocol). Usage: scripts/mujoco-runs.sh ENV SEED... (e.g. Reacher-v5 1 2 3)
 set -euo pipefail
 cd "$(dirname "$0")/.."
-[ -x target/release/sim-bridge ] || cargo build --release --workspace
+# SIM_BRIDGE: another build of the binary (e.g. a copy kept fixed while the tree is rebuilt).
+bin="${SIM_BRIDGE:-./target/release/sim-bridge}"
+[ -x "$bin" ] || cargo build --release --workspace
 env_id="$1"; shift
 mkdir -p "results/$env_id"
 for seed in "$@"; do
-  ./target/release/sim-bridge run --env "$env_id" --seed "$seed" --reset same-seed --quiet \
+  "$bin" run --env "$env_id" --seed "$seed" --reset same-seed --quiet \
     --csv "results/$env_id/gpmpc_NA_same-seed_${seed}.csv" 2>&1 | tee "results/$env_id/gpmpc_NA_same-seed_${seed}.log"
 done
-./target/release/sim-bridge plot --env "$env_id" --methods NA --out "results/$env_id/gpmpc_NA_same-seed.png" \
+"$bin" plot --env "$env_id" --methods NA --out "results/$env_id/gpmpc_NA_same-seed.png" \
   --runs results/"$env_id"/gpmpc_NA_same-seed_*.csv
