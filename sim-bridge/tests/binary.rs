@@ -43,16 +43,19 @@ fn rollout_replays_actions_through_the_env() {
 
     let mut env = gpmpc_envs::make("Reacher-v5").unwrap();
     let f = |v: &serde_json::Value| -> Vec<f64> { v.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect() };
-    assert_eq!(f(&lines[0]["reset"]), env.reset(Some(9)));
+    // serde_json prints the shortest round-trip decimal, but its parser is not correctly
+    // rounded (off by an ulp now and then), so compare to 1e-15 relative here.
+    let close = |got: &[f64], want: &[f64], what: &str| {
+        assert_eq!(got.len(), want.len(), "{what}");
+        for (x, y) in got.iter().zip(want) {
+            assert!((x - y).abs() <= 1e-15 * y.abs().max(1.0), "{what}: {x} vs {y}");
+        }
+    };
+    close(&f(&lines[0]["reset"]), &env.reset(Some(9)), "reset");
     for (t, a) in actions.iter().take(50).enumerate() {
         let r = env.step(a);
-        // serde_json prints the shortest round-trip decimal; parsing it back is within 1 ulp
-        // (its parser is not correctly rounded), so compare to 1e-15 relative.
-        let got = f(&lines[1 + t]["obs"]);
-        for (x, y) in got.iter().zip(&r.observation) {
-            assert!((x - y).abs() <= 1e-15 * y.abs().max(1.0), "t {t}: {x} vs {y}");
-        }
-        assert!((lines[1 + t]["reward"].as_f64().unwrap() - r.reward).abs() <= 1e-15 * r.reward.abs().max(1.0));
+        close(&f(&lines[1 + t]["obs"]), &r.observation, &format!("obs at t {t}"));
+        close(&[lines[1 + t]["reward"].as_f64().unwrap()], &[r.reward], &format!("reward at t {t}"));
     }
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -213,7 +213,7 @@ fn swimmer_run_repeats_actions() {
         .env("RUST_LOG", "warn");
     let o = run_bounded(&mut cmd, RUN_TIMEOUT);
     assert!(o.status.success(), "{}", text(&o));
-    let rows = check_run_csv(&dir.join("run.csv"));
+    let rows = read_csv(&dir.join("run.csv"));
     assert_eq!(rows.len(), 2);
     assert_eq!((rows[1].step, rows[1].env_step), (500, 1000), "{rows:?}");
     assert!(text(&o).contains("1000 steps"), "{}", text(&o));
@@ -241,7 +241,7 @@ fn realtime_pacing_holds_the_control_rate() {
     let out = text(&o);
     assert!(out.contains("20.0 ms per decision") && out.contains("of 50 deadlines missed"), "{out}");
     // 50 decisions at 20 ms each cannot finish sooner than 1 s.
-    let rows = check_run_csv(&dir.join("run.csv"));
+    let rows = read_csv(&dir.join("run.csv"));
     assert!(rows[0].total_time >= 0.99, "{rows:?}");
 
     // Lockstep plans wait for training, which pacing cannot: refused.
