@@ -219,7 +219,14 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
 
     let embedded = match &args.server {
         Some(_) => None,
-        None => Some(server::start(ServerConfig { listen: ([127, 0, 0, 1], 0).into(), ..Default::default() }).await?),
+        None => {
+            let mut config = ServerConfig { listen: ([127, 0, 0, 1], 0).into(), ..Default::default() };
+            // This process is the only client and waits for training on purpose: the initial
+            // update block (2,000 updates for Swimmer/HalfCheetah) can outlast the server's
+            // default 600 s lockstep wait on a busy machine.
+            config.limits.lockstep_wait_limit = std::time::Duration::from_secs(7 * 24 * 3600);
+            Some(server::start(config).await?)
+        }
     };
     let url = match (&args.server, &embedded) {
         (Some(u), _) => u.clone(),
