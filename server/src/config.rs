@@ -4,6 +4,8 @@
 use gpmpc_proto::v1 as pb;
 use serde::{Deserialize, Serialize};
 
+use crate::gp::KernelKind;
+
 /// A configuration value the server refuses, with the dotted name of the offending field.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 #[error("{field}: {reason}")]
@@ -150,6 +152,96 @@ impl TrainingConfig {
     }
 }
 
+/// The GP correction (report §3.2). Defaults are the reference's (`default.yaml`), except
+/// the kernel: "none" keeps a session the plain TD-MPC baseline unless it asks for a GP.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct GpConfig {
+    /// "none", "rbf", "matern12", "matern32", "matern52", "sm" or "sm<Q>".
+    pub kernel: String,
+    pub num_inducing_points: u32,
+    pub error_tolerance: f64,
+    pub mll_subsample: u32,
+    /// 0: no farthest-point preselection.
+    pub fps_candidates: u32,
+    /// 0: refit after every episode (the reference); N: every N stored transitions.
+    pub refit_every: u32,
+    pub learning_rate: f64,
+    pub hyper_steps_per_update: u32,
+    pub per_output_inducing: bool,
+}
+
+impl Default for GpConfig {
+    fn default() -> Self {
+        Self {
+            kernel: "none".into(),
+            num_inducing_points: 256,
+            error_tolerance: 1e-6,
+            mll_subsample: 256,
+            fps_candidates: 0,
+            refit_every: 0,
+            learning_rate: 1e-3,
+            hyper_steps_per_update: 1,
+            per_output_inducing: false,
+        }
+    }
+}
+
+impl GpConfig {
+    /// The kernel, or `None` for the uncorrected baseline.
+    pub fn kernel_kind(&self) -> Option<KernelKind> {
+        if self.kernel.eq_ignore_ascii_case("none") {
+            None
+        } else {
+            KernelKind::parse(&self.kernel)
+        }
+    }
+
+    pub fn enabled(&self) -> bool {
+        self.kernel_kind().is_some()
+    }
+
+    /// Refits owed once `stored` transitions (of which `episodes_ended` closed an episode, at
+    /// or after seeding) are in: the cadence counted from the end of seeding.
+    pub fn refits_due(&self, stored: u64, episodes_ended: u64, seed_steps: u64) -> u64 {
+        if !self.enabled() {
+            return 0;
+        }
+        match self.refit_every {
+            0 => episodes_ended,
+            n if stored >= seed_steps.max(1) => 1 + (stored - seed_steps.max(1)) / n as u64,
+            _ => 0,
+        }
+    }
+
+    fn validate(&self) -> Result<(), ConfigError> {
+        check(
+            self.kernel.eq_ignore_ascii_case("none") || KernelKind::parse(&self.kernel).is_some(),
+            "gp.kernel",
+            format!("must be none, rbf, matern12, matern32, matern52, sm or sm<Q>, got {:?}", self.kernel),
+        )?;
+        check((1..=4096).contains(&self.num_inducing_points), "gp.num_inducing_points", format!("must be in 1..=4096, got {}", self.num_inducing_points))?;
+        check(
+            self.error_tolerance.is_finite() && (0.0..1.0).contains(&self.error_tolerance),
+            "gp.error_tolerance",
+            format!("must be a finite number in [0, 1), got {}", self.error_tolerance),
+        )?;
+        check((2..=8192).contains(&self.mll_subsample), "gp.mll_subsample", format!("must be in 2..=8192, got {}", self.mll_subsample))?;
+        check(
+            self.fps_candidates == 0 || (self.num_inducing_points..=1_000_000).contains(&self.fps_candidates),
+            "gp.fps_candidates",
+            format!("must be 0 or in num_inducing_points..=1000000, got {}", self.fps_candidates),
+        )?;
+        check(
+            self.learning_rate.is_finite() && (1e-9..=1.0).contains(&self.learning_rate),
+            "gp.learning_rate",
+            format!("must be a finite number in [1e-9, 1], got {}", self.learning_rate),
+        )?;
+        check(self.hyper_steps_per_update <= 64, "gp.hyper_steps_per_update", format!("must be at most 64, got {}", self.hyper_steps_per_update))?;
+        Ok(())
+    }
+}
+
 /// Everything one session's agent runs with.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
 #[serde(default, deny_unknown_fields)]
@@ -158,6 +250,7 @@ pub struct AgentConfig {
     pub model: ModelConfig,
     pub training: TrainingConfig,
     pub mode: Mode,
+    pub gp: GpConfig,
 }
 
 fn check(ok: bool, field: &str, reason: impl Into<String>) -> Result<(), ConfigError> {
@@ -210,7 +303,7 @@ impl AgentConfig {
             "training.replay_capacity",
             format!("must be in horizon+1..=100000000, got {}", t.replay_capacity),
         )?;
-        Ok(())
+        self.gp.validate()
     }
 
     /// Reads a TOML agent configuration (the files under `configs/`).
@@ -244,6 +337,15 @@ impl AgentConfig {
                      consistency_coef, per_alpha, per_beta, seed_steps, updates_per_step, replay_capacity);
                 if t.initial_updates.is_some() {
                     d.initial_updates = t.initial_updates;
+                }
+            }
+            if let Some(g) = &c.gp {
+                let d = &mut cfg.gp;
+                macro_rules! set { ($($f:ident),*) => { $( if let Some(v) = g.$f { d.$f = v; } )* } }
+                set!(num_inducing_points, error_tolerance, mll_subsample, fps_candidates, refit_every,
+                     learning_rate, hyper_steps_per_update, per_output_inducing);
+                if let Some(k) = &g.kernel {
+                    d.kernel = k.clone();
                 }
             }
             cfg.mode = match pb::Mode::try_from(c.mode) {
@@ -294,6 +396,17 @@ impl AgentConfig {
                 replay_capacity: Some(t.replay_capacity),
             }),
             mode: self.mode_proto() as i32,
+            gp: Some(pb::GpConfig {
+                kernel: Some(self.gp.kernel.clone()),
+                num_inducing_points: Some(self.gp.num_inducing_points),
+                error_tolerance: Some(self.gp.error_tolerance),
+                mll_subsample: Some(self.gp.mll_subsample),
+                fps_candidates: Some(self.gp.fps_candidates),
+                refit_every: Some(self.gp.refit_every),
+                learning_rate: Some(self.gp.learning_rate),
+                hyper_steps_per_update: Some(self.gp.hyper_steps_per_update),
+                per_output_inducing: Some(self.gp.per_output_inducing),
+            }),
         }
     }
 
@@ -337,6 +450,15 @@ impl AgentConfig {
             updates_per_step: t.updates_per_step,
             replay_capacity: t.replay_capacity,
             mode: self.mode_proto() as i32,
+            gp_kernel: self.gp.kernel.clone(),
+            gp_num_inducing_points: self.gp.num_inducing_points,
+            gp_error_tolerance: self.gp.error_tolerance,
+            gp_mll_subsample: self.gp.mll_subsample,
+            gp_fps_candidates: self.gp.fps_candidates,
+            gp_refit_every: self.gp.refit_every,
+            gp_learning_rate: self.gp.learning_rate,
+            gp_hyper_steps_per_update: self.gp.hyper_steps_per_update,
+            gp_per_output_inducing: self.gp.per_output_inducing,
         }
     }
 }
@@ -383,5 +505,31 @@ mod tests {
         assert_eq!(err.field, "planner.horizon");
         let err = AgentConfig::from_toml("[planner]\nhorizn = 3\n").unwrap_err();
         assert!(err.reason.contains("horizn"), "{err}");
+    }
+
+    #[test]
+    fn gp_settings_round_trip_validate_and_schedule() {
+        let mut c = AgentConfig::default();
+        assert!(!c.gp.enabled());
+        c.gp.kernel = "matern32".into();
+        c.gp.num_inducing_points = 1024;
+        c.gp.fps_candidates = 4096;
+        let back = AgentConfig::from_proto(Some(&c.to_proto())).unwrap();
+        assert_eq!(back.gp, c.gp);
+        assert_eq!(back.gp.kernel_kind(), Some(KernelKind::Matern32));
+        let err = AgentConfig::from_toml("[gp]\nkernel = \"cubic\"\n").unwrap_err();
+        assert_eq!(err.field, "gp.kernel");
+        let err = AgentConfig::from_toml("[gp]\nkernel = \"rbf\"\nnum_inducing_points = 512\nfps_candidates = 100\n").unwrap_err();
+        assert_eq!(err.field, "gp.fps_candidates");
+        let mut bad = c.to_proto();
+        bad.gp.as_mut().unwrap().error_tolerance = Some(f64::NAN);
+        assert_eq!(AgentConfig::from_proto(Some(&bad)).unwrap_err().field, "gp.error_tolerance");
+        // Cadence: per episode end by default, else every N transitions after seeding.
+        assert_eq!(c.gp.refits_due(3000, 11, 800), 11);
+        let every = GpConfig { kernel: "rbf".into(), refit_every: 500, ..GpConfig::default() };
+        assert_eq!(every.refits_due(799, 3, 800), 0);
+        assert_eq!(every.refits_due(800, 4, 800), 1);
+        assert_eq!(every.refits_due(1799, 4, 800), 2);
+        assert_eq!(GpConfig::default().refits_due(3000, 11, 800), 0);
     }
 }

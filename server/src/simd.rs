@@ -1,4 +1,5 @@
-//! Vectorised elementwise math for the planning hot path: exp, ELU, tanh over f32 slices.
+//! Vectorised f32 math for the planning hot path: exp, ELU, tanh over slices, and the GP
+//! correction's kernel sums (Σ_j w_j k(x_i, z_j) for a stationary kernel).
 //!
 //! Hand-written because candle's CPU activations are scalar libm calls (ELU at 537×256 costs
 //! as much as the 256×256 product it follows, see DESIGN.md) and no crate offers a
@@ -99,6 +100,124 @@ dispatch!(bias_elu, bias_elu_portable, bias_elu_avx2, bias_elu_avx512, elu_one);
 dispatch!(bias_tanh, bias_tanh_portable, bias_tanh_avx2, bias_tanh_avx512, tanh_one);
 dispatch!(bias_identity, bias_identity_portable, bias_identity_avx2, bias_identity_avx512, |x: f32| x);
 
+/// Radial profile of a stationary kernel with unit output scale, as a function of the squared
+/// lengthscale-scaled distance r².
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Profile {
+    /// e^(−r²/2)
+    Rbf,
+    /// e^(−r)
+    Matern12,
+    /// (1 + √3 r) e^(−√3 r)
+    Matern32,
+    /// (1 + √5 r + 5r²/3) e^(−√5 r)
+    Matern52,
+}
+
+/// Rows per register block: four AVX-512 vectors of accumulators and distances.
+const KSUM_ROWS: usize = 64;
+
+#[inline(always)]
+fn profile_value(p: Profile, r2: f32) -> f32 {
+    match p {
+        Profile::Rbf => exp_approx(-0.5 * r2),
+        Profile::Matern12 => exp_approx(-r2.sqrt()),
+        Profile::Matern32 => {
+            let r = 3f32.sqrt() * r2.sqrt();
+            (1.0 + r) * exp_approx(-r)
+        }
+        Profile::Matern52 => {
+            let r = 5f32.sqrt() * r2.sqrt();
+            (1.0 + r + (5.0 / 3.0) * r2) * exp_approx(-r)
+        }
+    }
+}
+
+/// One block of `B` rows starting at `i0` (`B` = [`KSUM_ROWS`] or a shorter tail).
+#[inline(always)]
+fn ksum_block<const B: usize>(p: Profile, x: &[f32], n: usize, i0: usize, rows: usize, z: &[f32], d: usize, w: &[f32], acc: &mut [f32]) {
+    let mut out = [0.0f32; B];
+    for (zj, &wj) in z.chunks_exact(d).zip(w) {
+        let mut r2 = [0.0f32; B];
+        for (k, &zk) in zj.iter().enumerate() {
+            let col = &x[k * n + i0..k * n + i0 + rows];
+            for l in 0..B.min(rows) {
+                let t = col[l] - zk;
+                r2[l] = t.mul_add(t, r2[l]);
+            }
+        }
+        for l in 0..B.min(rows) {
+            out[l] = wj.mul_add(profile_value(p, r2[l]), out[l]);
+        }
+    }
+    for (a, o) in acc[i0..i0 + rows].iter_mut().zip(&out) {
+        *a += o;
+    }
+}
+
+#[inline(always)]
+fn kernel_sum_body(p: Profile, x: &[f32], n: usize, z: &[f32], d: usize, w: &[f32], acc: &mut [f32]) {
+    let mut i0 = 0;
+    while i0 + KSUM_ROWS <= n {
+        ksum_block::<KSUM_ROWS>(p, x, n, i0, KSUM_ROWS, z, d, w, acc);
+        i0 += KSUM_ROWS;
+    }
+    if i0 < n {
+        ksum_block::<KSUM_ROWS>(p, x, n, i0, n - i0, z, d, w, acc);
+    }
+}
+
+fn kernel_sum_portable(p: Profile, x: &[f32], n: usize, z: &[f32], d: usize, w: &[f32], acc: &mut [f32]) {
+    kernel_sum_body(p, x, n, z, d, w, acc)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn kernel_sum_avx2(p: Profile, x: &[f32], n: usize, z: &[f32], d: usize, w: &[f32], acc: &mut [f32]) {
+    // One monomorphised loop per profile, so the profile's branch is outside the hot loop.
+    match p {
+        Profile::Rbf => kernel_sum_body(Profile::Rbf, x, n, z, d, w, acc),
+        Profile::Matern12 => kernel_sum_body(Profile::Matern12, x, n, z, d, w, acc),
+        Profile::Matern32 => kernel_sum_body(Profile::Matern32, x, n, z, d, w, acc),
+        Profile::Matern52 => kernel_sum_body(Profile::Matern52, x, n, z, d, w, acc),
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx2,fma")]
+unsafe fn kernel_sum_avx512(p: Profile, x: &[f32], n: usize, z: &[f32], d: usize, w: &[f32], acc: &mut [f32]) {
+    match p {
+        Profile::Rbf => kernel_sum_body(Profile::Rbf, x, n, z, d, w, acc),
+        Profile::Matern12 => kernel_sum_body(Profile::Matern12, x, n, z, d, w, acc),
+        Profile::Matern32 => kernel_sum_body(Profile::Matern32, x, n, z, d, w, acc),
+        Profile::Matern52 => kernel_sum_body(Profile::Matern52, x, n, z, d, w, acc),
+    }
+}
+
+/// `acc[i] += Σ_j w[j] · profile(‖x_i − z_j‖²)` for the `n` points whose `d` coordinates are
+/// the columns of `x` (column-major, `x[k * n + i]`) and the `m = w.len()` points of `z`
+/// (row-major, `z[j * d + k]`); both already divided by the lengthscales.
+///
+/// Fused (distance, profile, weighted sum) so no `n × m` kernel matrix is written: at the
+/// planner's 537 rows and m ≤ 1,024 the whole working set stays in L1/L2.
+pub fn kernel_sum(p: Profile, x: &[f32], n: usize, z: &[f32], d: usize, w: &[f32], acc: &mut [f32]) {
+    assert!(x.len() >= n * d && z.len() == w.len() * d && acc.len() >= n, "kernel_sum: shapes");
+    #[cfg(target_arch = "x86_64")]
+    {
+        if has_avx512() {
+            // SAFETY: the CPU supports the features the function was compiled for.
+            unsafe { kernel_sum_avx512(p, x, n, z, d, w, acc) };
+            return;
+        }
+        if has_avx2_fma() {
+            // SAFETY: the CPU supports the features the function was compiled for.
+            unsafe { kernel_sum_avx2(p, x, n, z, d, w, acc) };
+            return;
+        }
+    }
+    kernel_sum_portable(p, x, n, z, d, w, acc)
+}
+
 /// CPU feature checks, cached; shared with the GP module's f64 loops.
 #[cfg(target_arch = "x86_64")]
 pub(crate) fn has_avx512() -> bool {
@@ -179,5 +298,39 @@ mod tests {
         let mut big = vec![100.0f32, -100.0];
         bias_tanh(&mut big, 0.0);
         assert_eq!(big, vec![1.0, -1.0]);
+    }
+
+    #[test]
+    fn kernel_sums_match_a_direct_f64_evaluation() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(5);
+        // 150 rows: two full blocks and a tail; d = 3, m = 37.
+        let (n, d, m) = (150, 3, 37);
+        let x: Vec<f32> = (0..n * d).map(|_| rng.random_range(-2.0..2.0)).collect();
+        let z: Vec<f32> = (0..m * d).map(|_| rng.random_range(-2.0..2.0)).collect();
+        let w: Vec<f32> = (0..m).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let closed = |p: Profile, r2: f64| -> f64 {
+            let r = r2.sqrt();
+            match p {
+                Profile::Rbf => (-0.5 * r2).exp(),
+                Profile::Matern12 => (-r).exp(),
+                Profile::Matern32 => (1.0 + 3f64.sqrt() * r) * (-(3f64.sqrt()) * r).exp(),
+                Profile::Matern52 => (1.0 + 5f64.sqrt() * r + 5.0 / 3.0 * r2) * (-(5f64.sqrt()) * r).exp(),
+            }
+        };
+        for p in [Profile::Rbf, Profile::Matern12, Profile::Matern32, Profile::Matern52] {
+            let mut acc = vec![1.0f32; n];
+            kernel_sum(p, &x, n, &z, d, &w, &mut acc);
+            for i in 0..n {
+                let want: f64 = 1.0
+                    + (0..m)
+                        .map(|j| {
+                            let r2: f64 = (0..d).map(|k| (x[k * n + i] as f64 - z[j * d + k] as f64).powi(2)).sum();
+                            w[j] as f64 * closed(p, r2)
+                        })
+                        .sum::<f64>();
+                assert!((acc[i] as f64 - want).abs() < 2e-5, "{p:?} row {i}: {} vs {want}", acc[i]);
+            }
+        }
     }
 }

@@ -229,6 +229,48 @@ async fn lockstep_plans_wait_for_the_trainer() {
     assert_eq!(stream.finish().await.unwrap().accepted, 25);
 }
 
+/// A GP-corrected lockstep session: a refit follows every episode end and the plan that opens
+/// the next episode waits for it; status reports it; plans stay finite and inside the bounds.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn gp_corrected_lockstep_session_refits_after_each_episode() {
+    let server = ServerProcess::start(&[]);
+    let mut c = server.client().await;
+    let mut cfg = small_config(proto::Mode::Lockstep, 20);
+    cfg.gp = Some(proto::GpConfig { kernel: Some("matern32".into()), num_inducing_points: Some(24), mll_subsample: Some(32), ..Default::default() });
+    let created = c.create_session(pendulum_spec("gp-lock", cfg)).await.unwrap();
+    assert_eq!(created.config.as_ref().unwrap().gp_kernel, "matern32");
+    let id = created.session_id;
+    let status = c.status(&id).await.unwrap();
+    let gp = status.gp.expect("a GP session reports its correction");
+    assert!(!gp.active && gp.refits_done == 0, "{gp:?}");
+
+    let stream = c.open_transition_stream();
+    let mut sent = 0u64;
+    for episode in 0..3u64 {
+        for step in 0..20u64 {
+            let mut t = transition(&id, episode, step);
+            t.truncated = step == 19;
+            stream.send(t).await.unwrap();
+            sent += 1;
+        }
+        let req = proto::PlanRequest { session_id: id.clone(), observation: vec![1.0, 0.0, 0.0], explore: true, episode_start: true, wait_for_transitions: Some(sent), ..Default::default() };
+        let p = c.plan_with(req, None).await.unwrap();
+        assert!(p.action.iter().all(|a| a.is_finite() && (-2.0..=2.0).contains(a)), "{p:?}");
+        let s = c.status(&id).await.unwrap();
+        let gp = s.gp.unwrap();
+        // Seeding ends with the first episode (20 steps): one refit per episode end from then on.
+        assert_eq!(gp.refits_done, episode + 1, "{gp:?}");
+        assert!(gp.active && gp.last_error.is_empty(), "{gp:?}");
+        assert_eq!(gp.refit_transitions, sent, "the refit conditioned on every stored transition");
+        assert_eq!(gp.num_inducing_points.len(), 4, "3 next-state outputs + reward");
+        assert!(gp.num_inducing_points.iter().all(|&m| m >= 1 && m <= 24), "{gp:?}");
+        assert!(gp.last_refit_seconds > 0.0 && gp.last_mll.is_finite(), "{gp:?}");
+        assert_eq!(s.updates_done, s.updates_due);
+        assert_eq!(p.model_version, s.model_version, "the plan used the refit's snapshot");
+    }
+    assert_eq!(stream.finish().await.unwrap().accepted, sent);
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn health_and_reflection_answer() {
     let server = ServerProcess::start(&[]);

@@ -5,6 +5,10 @@
 //! The planner works on actions normalised to [-1, 1]; the session maps to and from the true
 //! bounds. Everything is batched over the whole population (`num_samples +
 //! num_policy_trajectories` rows), so each rollout step is a handful of matrix products.
+//!
+//! A snapshot with a GP correction adds it to the dynamics and reward predictions in every
+//! step of the returns' rollouts (report eq. 3.2.3); the policy-prior trajectories use the
+//! MLP alone, as the reference does.
 
 use std::time::Instant;
 
@@ -13,6 +17,7 @@ use rand::{Rng, SeedableRng};
 use rand_distr::StandardNormal;
 
 use crate::config::PlannerConfig;
+use crate::world::correction::CorrectionScratch;
 use crate::world::infer::{state_action, InferenceMlp, MlpScratch};
 use crate::world::Snapshot;
 
@@ -74,6 +79,7 @@ fn estimate_returns_block(
 ) -> Result<Vec<f32>, PlanError> {
     let n = rows.len();
     let mut scratch = MlpScratch::default();
+    let mut corr_scratch = CorrectionScratch::default();
     let mut returns = vec![0.0f32; n];
     let mut z = Mat::from_fn(n, model.obs_dim, |_, j| observation[j]);
     let mut discount = 1.0f32;
@@ -82,12 +88,15 @@ fn estimate_returns_block(
             return Err(PlanError::DeadlineExceeded);
         }
         let x = state_action(z.as_ref(), a.as_ref().subrows(rows.start, n));
-        let r = model.reward.forward(x.as_ref(), &mut scratch);
+        let mut r = model.reward.forward(x.as_ref(), &mut scratch);
+        z = model.dynamics.forward(x.as_ref(), &mut scratch);
+        if let Some(c) = &model.correction {
+            c.apply(x.as_ref(), &mut z, &mut r, &mut corr_scratch);
+        }
         for (g, r) in returns.iter_mut().zip(r.col_as_slice(0)) {
             *g += discount * r;
         }
         discount *= cfg.discount;
-        z = model.dynamics.forward(x.as_ref(), &mut scratch);
     }
     let a_h = policy_actions(model, z.as_ref(), cfg.min_std, &mut scratch, rng);
     let x = state_action(z.as_ref(), a_h.as_ref());
@@ -307,6 +316,7 @@ mod tests {
             q1: mlp(zero()),
             q2: mlp(zero()),
             policy: InferenceMlp { layers: vec![linear(1, 1, |_, _| 0.0, Post::Tanh)] },
+            correction: None,
         }
     }
 

@@ -76,6 +76,7 @@ fn to_stored(session: &Session, t: &pb::Transition) -> Result<StoredTransition, 
         reward: t.reward as f32,
         next_obs: t.next_observation.clone(),
         terminated: t.terminated,
+        truncated: t.truncated,
     })
 }
 
@@ -132,7 +133,7 @@ impl Planner for PlannerService {
             let wait_until = deadline.unwrap_or(received + self.limits.lockstep_wait_limit);
             let mut progress = session.progress();
             let want = r.wait_for_transitions.unwrap_or(0);
-            let caught_up = progress.wait_for(|p| p.stored >= want && (p.starved || p.updates_done >= session.updates_due_for(p.stored)));
+            let caught_up = progress.wait_for(|p| p.stored >= want && p.caught_up(session.config()));
             let waited = tokio::time::timeout_at(wait_until.into(), caught_up).await.map(|r| r.is_ok());
             match waited {
                 Ok(true) => {}
@@ -223,6 +224,17 @@ impl Planner for PlannerService {
             observation_dim: session.spec.obs_dim as u32,
             action_dim: session.spec.act_dim as u32,
             trainer_state: s.trainer_state,
+            gp: s.gp.map(|g| pb::GpStatus {
+                kernel: g.kernel,
+                active: g.active,
+                refits_done: g.refits_done,
+                refits_failed: g.refits_failed,
+                num_inducing_points: g.num_inducing,
+                last_refit_seconds: g.last_refit_s,
+                last_mll: g.last_mll,
+                refit_transitions: g.refit_transitions,
+                last_error: g.last_error,
+            }),
         }))
     }
 

@@ -14,6 +14,7 @@ use rand_pcg::Pcg64;
 use crate::config::AgentConfig;
 use crate::plan::{self, PlanError, PlanRequest};
 use crate::train::replay::{ReplayBuffer, StoredTransition};
+use crate::train::gp::GpStatus;
 use crate::train::{run_trainer, Progress, TrainingShared};
 use crate::world::{Losses, Snapshot, WorldModel};
 
@@ -50,6 +51,8 @@ pub struct StatusReport {
     pub plan_p99_us: u64,
     pub plans_served: u64,
     pub trainer_state: String,
+    /// `None` for a session without a GP correction.
+    pub gp: Option<GpStatus>,
 }
 
 /// Latencies of the most recent plans, for status percentiles.
@@ -159,14 +162,20 @@ impl Session {
 
     /// Appends validated transitions; returns the number now stored.
     pub fn store(&self, transitions: impl IntoIterator<Item = StoredTransition>) -> u64 {
-        let stored = {
+        let seed_steps = self.spec.config.training.seed_steps as u64;
+        let (stored, ended) = {
             let mut replay = self.training.replay.lock();
+            let mut ended = 0;
             for t in transitions {
+                let ends = t.terminated || t.truncated;
                 replay.push(t);
+                if ends && replay.stored() >= seed_steps {
+                    ended += 1;
+                }
             }
-            replay.stored()
+            (replay.stored(), ended)
         };
-        self.training.notify_stored(stored);
+        self.training.notify_stored(stored, ended);
         stored
     }
 
@@ -224,6 +233,7 @@ impl Session {
             plan_p99_us,
             plans_served: self.plans_served.load(Ordering::Relaxed),
             trainer_state: self.training.state.lock().to_string(),
+            gp: self.training.gp_status.lock().clone(),
         }
     }
 

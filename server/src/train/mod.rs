@@ -1,6 +1,13 @@
 //! Background training: the replay buffer and the trainer thread that turns stored
-//! transitions into gradient updates and publishes each new model as an immutable snapshot.
+//! transitions into gradient updates and GP refits, and publishes each new model as an
+//! immutable snapshot.
+//!
+//! With a GP correction, a snapshot's MLP weights and correction always belong together:
+//! once the first refit is published, new weights reach the planner only with the refit
+//! fitted to their residuals (so within an episode the planner's model is fixed, as in the
+//! reference, whose updates all run between episodes).
 
+pub mod gp;
 pub mod replay;
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -14,6 +21,7 @@ use tokio::sync::watch;
 
 use crate::config::AgentConfig;
 use crate::world::{Losses, Snapshot, WorldModel};
+use gp::{GpFitter, GpStatus};
 use replay::ReplayBuffer;
 
 /// Publish at least this often in updates, so real-time plans see progress during long
@@ -27,6 +35,21 @@ pub struct Progress {
     pub updates_done: u64,
     /// The trainer owes updates but the replay holds no complete sequence to sample yet.
     pub starved: bool,
+    /// Episodes that ended once seeding was over (the default refit cadence counts them).
+    pub episodes_ended: u64,
+    /// GP refits attempted (successful or not).
+    pub refits_done: u64,
+}
+
+impl Progress {
+    /// Whether the trainer owes nothing for what has been stored: the lockstep condition.
+    pub fn caught_up(&self, cfg: &AgentConfig) -> bool {
+        self.starved || (self.updates_done >= cfg.training.updates_due(self.stored) && self.refits_done >= self.refits_due(cfg))
+    }
+
+    pub fn refits_due(&self, cfg: &AgentConfig) -> u64 {
+        cfg.gp.refits_due(self.stored, self.episodes_ended, cfg.training.seed_steps as u64)
+    }
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -58,6 +81,7 @@ pub struct TrainingShared {
     pub losses: Mutex<Losses>,
     pub state: Mutex<TrainerState>,
     pub updates_done: AtomicU64,
+    pub gp_status: Mutex<Option<GpStatus>>,
     wake: Condvar,
     wake_lock: Mutex<()>,
     shutdown: AtomicBool,
@@ -66,6 +90,7 @@ pub struct TrainingShared {
 impl TrainingShared {
     pub fn new(config: AgentConfig, replay: ReplayBuffer, initial: Snapshot) -> Arc<Self> {
         let (progress, _) = watch::channel(Progress::default());
+        let gp_status = config.gp.kernel_kind().map(|_| GpStatus { kernel: config.gp.kernel.clone(), last_mll: f64::NAN, ..GpStatus::default() });
         Arc::new(Self {
             config,
             replay: Mutex::new(replay),
@@ -74,6 +99,7 @@ impl TrainingShared {
             losses: Mutex::new(Losses::default()),
             state: Mutex::new(TrainerState::Seeding),
             updates_done: AtomicU64::new(0),
+            gp_status: Mutex::new(gp_status),
             wake: Condvar::new(),
             wake_lock: Mutex::new(()),
             shutdown: AtomicBool::new(false),
@@ -84,9 +110,13 @@ impl TrainingShared {
         self.config.training.updates_due(self.progress.borrow().stored)
     }
 
-    /// Records newly stored transitions and wakes the trainer.
-    pub fn notify_stored(&self, stored: u64) {
-        self.progress.send_modify(|p| p.stored = stored);
+    /// Records newly stored transitions (`episodes_ended` more of which closed an episode after
+    /// seeding) and wakes the trainer.
+    pub fn notify_stored(&self, stored: u64, episodes_ended: u64) {
+        self.progress.send_modify(|p| {
+            p.stored = stored;
+            p.episodes_ended += episodes_ended;
+        });
         let _guard = self.wake_lock.lock();
         self.wake.notify_one();
     }
@@ -98,22 +128,96 @@ impl TrainingShared {
     }
 }
 
-/// The trainer loop: one gradient update at a time while updates are due.
+/// The trainer loop: one gradient update at a time while updates are due, and a GP refit
+/// whenever one is due and the updates owed at its trigger are done.
 pub fn run_trainer(shared: Arc<TrainingShared>, mut model: WorldModel, seed: u64) {
+    crate::simd::flush_denormals();
     let mut rng = rand_pcg::Pcg64::seed_from_u64(seed ^ 0x7261_696e_6572);
     let mut version = shared.snapshot.load().version;
     let batch_size = shared.config.training.batch_size as usize;
+    let cfg = shared.config.clone();
+    // The refit's parallel work runs on the session's own threads, so it never queues in front
+    // of plans on the planning pool; the OS shares the cores.
+    let mut gp = match cfg.gp.kernel_kind() {
+        None => None,
+        Some(kind) => {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(std::thread::available_parallelism().map_or(2, |n| n.get()))
+                .thread_name(|i| format!("gp-refit-{i}"))
+                .start_handler(|_| crate::simd::flush_denormals())
+                .build();
+            match pool {
+                Ok(pool) => Some((GpFitter::new(kind, model.obs_dim(), model.act_dim(), &cfg.gp, seed), pool)),
+                Err(e) => {
+                    *shared.state.lock() = TrainerState::Failed(format!("could not start the refit threads: {e}"));
+                    return;
+                }
+            }
+        }
+    };
+    let mut gp_published = false;
+    // Stored transitions when the pending refit fell due: it runs once the updates owed for
+    // them are done, even if a real-time stream keeps more updates owed meanwhile.
+    let mut refit_trigger: Option<u64> = None;
     loop {
         if shared.shutdown.load(Ordering::SeqCst) {
             return;
         }
         let done = shared.updates_done.load(Ordering::SeqCst);
         let due = shared.updates_due();
+        let p = *shared.progress.borrow();
+        let refits_due = p.refits_due(&cfg);
+        if let Some((fitter, pool)) = gp.as_mut() {
+            let trigger = *refit_trigger.get_or_insert(p.stored);
+            if p.refits_done >= refits_due {
+                refit_trigger = None;
+            } else if done >= cfg.training.updates_due(trigger) || p.starved {
+                refit_trigger = None;
+                let snap = model.snapshot(version + 1, done);
+                let outcome = snap.map_err(|e| e.to_string()).and_then(|snap| pool.install(|| fitter.refit(&shared.replay, &snap)).map(|r| (snap, r)).map_err(|e| e.to_string()));
+                let mut status = shared.gp_status.lock();
+                let st = status.get_or_insert_with(GpStatus::default);
+                st.refits_done += 1;
+                st.last_mll = fitter.last_mll.unwrap_or(f64::NAN);
+                match outcome {
+                    Ok((mut snap, (correction, report, stored))) => {
+                        snap.correction = Some(Arc::new(correction));
+                        if snap.is_finite() {
+                            version += 1;
+                            st.active = true;
+                            st.num_inducing = report.num_inducing.iter().map(|&m| m as u32).collect();
+                            st.last_refit_s = report.total_s;
+                            st.refit_transitions = stored;
+                            st.last_error.clear();
+                            tracing::info!(version, transitions = stored, seconds = report.total_s, inducing = ?st.num_inducing, "GP refit published");
+                            shared.snapshot.store(Arc::new(snap));
+                            gp_published = true;
+                        } else {
+                            st.refits_failed += 1;
+                            st.last_error = "non-finite weights with the refit; last good snapshot kept".into();
+                            tracing::warn!("refit produced a non-finite model; not published");
+                        }
+                    }
+                    Err(e) => {
+                        st.refits_failed += 1;
+                        st.last_error = format!("refit failed: {e}; {}", if gp_published { "last good snapshot kept" } else { "planning with the MLP alone" });
+                        tracing::warn!(error = %e, "GP refit failed; not published");
+                    }
+                }
+                drop(status);
+                shared.progress.send_modify(|p| p.refits_done = refits_due);
+                continue;
+            }
+        }
         if done >= due {
-            let stored = shared.progress.borrow().stored;
+            let stored = p.stored;
             *shared.state.lock() = if stored < shared.config.training.seed_steps as u64 { TrainerState::Seeding } else { TrainerState::Idle };
             let mut guard = shared.wake_lock.lock();
-            if shared.updates_due() <= done && !shared.shutdown.load(Ordering::SeqCst) {
+            let owed = |s: &TrainingShared| {
+                let p = *s.progress.borrow();
+                s.updates_due() > done || (gp.is_some() && p.refits_done < p.refits_due(&cfg))
+            };
+            if !owed(&shared) && !shared.shutdown.load(Ordering::SeqCst) {
                 shared.wake.wait_for(&mut guard, Duration::from_millis(200));
             }
             continue;
@@ -138,9 +242,13 @@ pub fn run_trainer(shared: Arc<TrainingShared>, mut model: WorldModel, seed: u64
         };
         shared.replay.lock().update_priorities(&slots, &outcome.priorities);
         *shared.losses.lock() = outcome.losses;
+        if let Some((fitter, pool)) = gp.as_mut() {
+            pool.install(|| fitter.hyper_steps(&shared.replay, &model));
+        }
         let done = done + 1;
         shared.updates_done.store(done, Ordering::SeqCst);
-        if done == due || done % PUBLISH_EVERY == 0 {
+        // Once a correction is live, weights travel only with the refit fitted to them.
+        if !gp_published && (done == due || done % PUBLISH_EVERY == 0) {
             match model.snapshot(version + 1, done) {
                 Ok(snap) if snap.is_finite() && outcome.losses.is_finite() => {
                     version += 1;

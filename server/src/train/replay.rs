@@ -5,6 +5,7 @@
 //! continue the same episode; until then its priority is zero, which is how the reference
 //! keeps sequences from crossing episode ends.
 
+use faer::Mat;
 use rand::Rng;
 
 use crate::world::Batch;
@@ -19,6 +20,9 @@ pub struct StoredTransition {
     pub reward: f32,
     pub next_obs: Vec<f32>,
     pub terminated: bool,
+    /// Ended by a time limit; with `terminated`, what closes an episode (the GP's default
+    /// refit cadence). Not kept in the buffer: bootstrapping needs only `terminated`.
+    pub truncated: bool,
 }
 
 /// Binary sum tree over slot priorities (already raised to α).
@@ -221,6 +225,15 @@ impl ReplayBuffer {
         Some((out, slots))
     }
 
+    /// The GP's view of held slots: inputs `[s, a]` (`slots × (obs + act)`) and targets
+    /// `[s', r]` (`slots × (obs + 1)`).
+    pub fn gp_rows(&self, slots: &[usize]) -> (Mat<f32>, Mat<f32>) {
+        let (ds, da) = (self.obs_dim, self.act_dim);
+        let x = Mat::from_fn(slots.len(), ds + da, |i, k| if k < ds { self.obs[slots[i] * ds + k] } else { self.action[slots[i] * da + k - ds] });
+        let y = Mat::from_fn(slots.len(), ds + 1, |i, k| if k < ds { self.next_obs[slots[i] * ds + k] } else { self.reward[slots[i]] });
+        (x, y)
+    }
+
     pub fn update_priorities(&mut self, slots: &[usize], priorities: &[f32]) {
         for (&slot, &p) in slots.iter().zip(priorities) {
             // A slot overwritten since it was sampled (priority reset to 0) stays unsamplable.
@@ -240,7 +253,7 @@ mod tests {
     use rand::SeedableRng;
 
     fn t(episode: u64, step: u64, v: f32) -> StoredTransition {
-        StoredTransition { episode, step, obs: vec![v], action: vec![0.0], reward: v, next_obs: vec![v + 1.0], terminated: false }
+        StoredTransition { episode, step, obs: vec![v], action: vec![0.0], reward: v, next_obs: vec![v + 1.0], terminated: false, truncated: false }
     }
 
     #[test]

@@ -5,12 +5,16 @@
 //! [`Snapshot`] carries plain copies of the weights for the planner's forward pass in
 //! [`infer`].
 
+pub mod correction;
 pub mod infer;
 pub mod mlp;
 mod nets;
 
 pub use nets::{Batch, Losses, UpdateOutcome, WorldModel};
 
+use std::sync::Arc;
+
+use correction::Correction;
 use infer::InferenceMlp;
 
 /// One immutable published model. Planners hold an `Arc` of it for the whole plan; the
@@ -28,11 +32,15 @@ pub struct Snapshot {
     pub q1: InferenceMlp,
     pub q2: InferenceMlp,
     pub policy: InferenceMlp,
+    /// The GP correction fitted to the residuals of exactly these dynamics and reward
+    /// weights; `None`: plan with the MLP alone.
+    pub correction: Option<Arc<Correction>>,
 }
 
 impl Snapshot {
     /// Whether every weight is finite (a model that is not is never published).
     pub fn is_finite(&self) -> bool {
         [&self.dynamics, &self.reward, &self.q1, &self.q2, &self.policy].iter().all(|m| m.is_finite())
+            && self.correction.as_ref().is_none_or(|c| c.is_finite())
     }
 }

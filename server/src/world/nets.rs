@@ -126,6 +126,14 @@ impl WorldModel {
         })
     }
 
+    pub fn obs_dim(&self) -> usize {
+        self.obs_dim
+    }
+
+    pub fn act_dim(&self) -> usize {
+        self.act_dim
+    }
+
     /// Copies the current weights into an immutable snapshot for the planner.
     pub fn snapshot(&self, version: u64, updates: u64) -> anyhow::Result<Snapshot> {
         Ok(Snapshot {
@@ -138,7 +146,14 @@ impl WorldModel {
             q1: self.q1.net.to_inference(),
             q2: self.q2.net.to_inference(),
             policy: self.policy.net.to_inference(),
+            correction: None,
         })
+    }
+
+    /// The dynamics' and reward's predictions for state-action rows `x` with the current
+    /// training weights (the GP's residual targets between publications).
+    pub fn predict(&self, x: &Mat<f32>) -> (Mat<f32>, Mat<f32>) {
+        (self.dynamics.net.forward(x.clone()).y, self.reward.net.forward(x.clone()).y)
     }
 
     /// π(z) plus clipped Gaussian noise, clamped to [-1, 1]; also returns the pass-through

@@ -90,6 +90,7 @@ pub fn small_config(mode: proto::Mode, seed_steps: u32) -> AgentConfig {
         model: Some(ModelConfig { hidden_dim: Some(32) }),
         training: Some(TrainingConfig { batch_size: Some(16), seed_steps: Some(seed_steps), initial_updates: Some(seed_steps), ..Default::default() }),
         mode: mode as i32,
+        gp: None,
     }
 }
 

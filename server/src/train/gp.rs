@@ -1,0 +1,136 @@
+//! The trainer's side of the GP correction: hyperparameter steps between world-model updates
+//! and the refit (inducing points + variational caches) on the cadence, both on the residuals
+//! y − f_θ(x) of the current dynamics and reward networks (report eq. 3.1.4).
+//!
+//! Schedule as the reference: one exact-MLL Adam step per world-model update on a uniform
+//! (not prioritised) subsample of all data, with targets from the MLP as it is at that step;
+//! the refit conditions on every stored transition with the MLP weights it is published with.
+
+use std::time::Instant;
+
+use faer::Mat;
+use rand::seq::index::sample;
+use rand::SeedableRng;
+use rand_pcg::Pcg64;
+
+use super::replay::ReplayBuffer;
+use crate::config::GpConfig;
+use crate::gp::{refit, CacheOptions, GpError, InducingMode, Kernel, KernelKind, MultiOutputGp, RefitConfig, RefitReport};
+use crate::world::correction::Correction;
+use crate::world::infer::MlpScratch;
+use crate::world::{Snapshot, WorldModel};
+
+/// What the session reports about its correction.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct GpStatus {
+    pub kernel: String,
+    pub active: bool,
+    pub refits_done: u64,
+    pub refits_failed: u64,
+    pub num_inducing: Vec<u32>,
+    pub last_refit_s: f64,
+    /// Mean per-point MLL over the outputs of the latest hyperparameter step.
+    pub last_mll: f64,
+    pub refit_transitions: u64,
+    pub last_error: String,
+}
+
+pub struct GpFitter {
+    model: MultiOutputGp,
+    refit_cfg: RefitConfig,
+    subsample: usize,
+    steps_per_update: usize,
+    rng: Pcg64,
+    obs_dim: usize,
+    /// Mean MLL of the latest step whose outputs all succeeded.
+    pub last_mll: Option<f64>,
+    pub failed_steps: u64,
+}
+
+fn to_f64(m: &Mat<f32>) -> Mat<f64> {
+    Mat::from_fn(m.nrows(), m.ncols(), |i, k| m[(i, k)] as f64)
+}
+
+impl GpFitter {
+    pub fn new(kind: KernelKind, obs_dim: usize, act_dim: usize, cfg: &GpConfig, seed: u64) -> Self {
+        let outputs = obs_dim + 1;
+        let refit_cfg = RefitConfig {
+            subsample: cfg.mll_subsample as usize,
+            adam_steps: 0,
+            m_max: cfg.num_inducing_points as usize,
+            tol: cfg.error_tolerance,
+            fps_candidates: cfg.fps_candidates as usize,
+            inducing: if cfg.per_output_inducing { InducingMode::PerOutput } else { InducingMode::Shared },
+            // The planner needs the mean only; the variance factors are 8m² bytes per output.
+            cache: CacheOptions { keep_variance: false, ..CacheOptions::default() },
+            parallel_outputs: true,
+        };
+        Self {
+            model: MultiOutputGp::new(Kernel::new(kind, obs_dim + act_dim), outputs, cfg.learning_rate),
+            refit_cfg,
+            subsample: cfg.mll_subsample as usize,
+            steps_per_update: cfg.hyper_steps_per_update as usize,
+            rng: Pcg64::seed_from_u64(seed ^ 0x6770_6669_7474),
+            obs_dim,
+            last_mll: None,
+            failed_steps: 0,
+        }
+    }
+
+    /// Residual targets `y − [f(x), R(x)]` in f64, with the predictions given.
+    fn residuals(&self, y: &Mat<f32>, next: &Mat<f32>, reward: &Mat<f32>) -> Mat<f64> {
+        let ds = self.obs_dim;
+        Mat::from_fn(y.nrows(), ds + 1, |i, b| if b < ds { (y[(i, b)] - next[(i, b)]) as f64 } else { (y[(i, b)] - reward[(i, 0)]) as f64 })
+    }
+
+    /// The hyperparameter steps owed after one world-model update. A failed output step keeps
+    /// that output's parameters (counted in `failed_steps`), as the reference skips it.
+    pub fn hyper_steps(&mut self, replay: &parking_lot::Mutex<ReplayBuffer>, model: &WorldModel) {
+        for _ in 0..self.steps_per_update {
+            let (x32, y32) = {
+                let replay = replay.lock();
+                let held = replay.len();
+                if held < 2 {
+                    return;
+                }
+                let idx = sample(&mut self.rng, held, self.subsample.min(held)).into_vec();
+                replay.gp_rows(&idx)
+            };
+            let (next, reward) = model.predict(&x32);
+            let y = self.residuals(&y32, &next, &reward);
+            let x = to_f64(&x32);
+            let results = self.model.adam_step(x.as_ref(), y.as_ref(), true);
+            let ok: Vec<f64> = results.iter().filter_map(|r| r.as_ref().ok().copied()).collect();
+            self.failed_steps += (results.len() - ok.len()) as u64;
+            if ok.len() == results.len() {
+                self.last_mll = Some(ok.iter().sum::<f64>() / ok.len() as f64);
+            }
+        }
+    }
+
+    /// Refits on every held transition against `snapshot`'s dynamics and reward and returns
+    /// the correction for exactly that snapshot. Nothing non-finite comes back.
+    pub fn refit(&mut self, replay: &parking_lot::Mutex<ReplayBuffer>, snapshot: &Snapshot) -> Result<(Correction, RefitReport, u64), GpError> {
+        let started = Instant::now();
+        let ((x32, y32), stored) = {
+            let replay = replay.lock();
+            let all: Vec<usize> = (0..replay.len()).collect();
+            (replay.gp_rows(&all), replay.stored())
+        };
+        if x32.nrows() == 0 {
+            return Err(GpError::Invalid("no transitions to condition on".into()));
+        }
+        let mut scratch = MlpScratch::default();
+        let next = snapshot.dynamics.forward(x32.as_ref(), &mut scratch);
+        let reward = snapshot.reward.forward(x32.as_ref(), &mut scratch);
+        let y = self.residuals(&y32, &next, &reward);
+        let x = to_f64(&x32);
+        let (cache, mut report) = refit(&mut self.model, x.as_ref(), y.as_ref(), &self.refit_cfg, &mut self.rng)?;
+        let correction = Correction::from_cache(&cache).ok_or_else(|| GpError::Invalid("the refit produced no outputs".into()))?;
+        if !correction.is_finite() {
+            return Err(GpError::NonFinite("planner copy of the cache"));
+        }
+        report.total_s = started.elapsed().as_secs_f64();
+        Ok((correction, report, stored))
+    }
+}

@@ -1,0 +1,198 @@
+//! The GP correction as the planner evaluates it (report eq. 3.2.3): for every output b (the
+//! next-state dimensions, then the reward) the mean μ_b + k_b(x, Z_b) a_b of a conditioned
+//! [`MultiOutputCache`], added to the MLP's prediction in every rollout step.
+//!
+//! The caches are built in f64 (`crate::gp`); this is their f32 copy laid out for the fused
+//! kernel sums of [`crate::simd::kernel_sum`]: inducing points pre-divided by each output's
+//! lengthscales and the output scale folded into the weights. The spectral mixture has no
+//! fused path and is evaluated through the f64 caches (the reference dropped it for its cost).
+
+use faer::{Mat, MatRef};
+
+use crate::gp::{KernelKind, MultiOutputCache};
+use crate::simd::{self, Profile};
+
+#[derive(Debug, Clone)]
+struct StationaryOutput {
+    mean: f32,
+    inv_lengthscales: Vec<f32>,
+    /// `m × d` row-major, divided by the lengthscales.
+    z_scaled: Vec<f32>,
+    /// σ² a.
+    weights: Vec<f32>,
+}
+
+#[derive(Debug, Clone)]
+enum Evaluator {
+    Stationary { profile: Profile, outputs: Vec<StationaryOutput> },
+    Exact(MultiOutputCache),
+}
+
+/// An immutable correction, published inside a [`super::Snapshot`] with the MLP weights whose
+/// residuals it was fitted to.
+#[derive(Debug, Clone)]
+pub struct Correction {
+    kind: KernelKind,
+    in_dim: usize,
+    num_inducing: Vec<usize>,
+    eval: Evaluator,
+}
+
+/// Reusable buffers for [`Correction::apply`].
+#[derive(Default)]
+pub struct CorrectionScratch {
+    x_scaled: Vec<f32>,
+    sum: Vec<f32>,
+}
+
+impl Correction {
+    /// The planner's copy of `cache`. `None` if it has no outputs.
+    pub fn from_cache(cache: &MultiOutputCache) -> Option<Self> {
+        let first = cache.caches.first()?;
+        let kind = first.kernel().kind();
+        let in_dim = first.kernel().dim();
+        let profile = match kind {
+            KernelKind::Rbf => Some(Profile::Rbf),
+            KernelKind::Matern12 => Some(Profile::Matern12),
+            KernelKind::Matern32 => Some(Profile::Matern32),
+            KernelKind::Matern52 => Some(Profile::Matern52),
+            KernelKind::SpectralMixture { .. } => None,
+        };
+        let num_inducing = cache.caches.iter().map(|c| c.num_inducing()).collect();
+        let eval = match profile {
+            Some(profile) => Evaluator::Stationary {
+                profile,
+                outputs: cache
+                    .caches
+                    .iter()
+                    .map(|c| {
+                        let ls = c.kernel().lengthscales().expect("stationary kernels have lengthscales");
+                        let z = c.inducing_points();
+                        let ls = &ls;
+                        let z_scaled = (0..z.nrows()).flat_map(|j| (0..in_dim).map(move |k| (z[(j, k)] / ls[k]) as f32)).collect();
+                        let s2 = c.kernel().outputscale();
+                        StationaryOutput {
+                            mean: c.mean_constant() as f32,
+                            inv_lengthscales: ls.iter().map(|l| (1.0 / l) as f32).collect(),
+                            z_scaled,
+                            weights: c.a().iter().map(|a| (s2 * a) as f32).collect(),
+                        }
+                    })
+                    .collect(),
+            },
+            None => Evaluator::Exact(cache.clone()),
+        };
+        Some(Self { kind, in_dim, num_inducing, eval })
+    }
+
+    pub fn kernel(&self) -> KernelKind {
+        self.kind
+    }
+
+    pub fn outputs(&self) -> usize {
+        self.num_inducing.len()
+    }
+
+    /// Inducing points per output.
+    pub fn num_inducing(&self) -> &[usize] {
+        &self.num_inducing
+    }
+
+    /// Whether every value the planner would read is finite (a correction that is not is
+    /// never published).
+    pub fn is_finite(&self) -> bool {
+        match &self.eval {
+            Evaluator::Stationary { outputs, .. } => outputs.iter().all(|o| {
+                o.mean.is_finite()
+                    && o.inv_lengthscales.iter().all(|v| v.is_finite() && *v > 0.0)
+                    && o.z_scaled.iter().chain(&o.weights).all(|v| v.is_finite())
+            }),
+            Evaluator::Exact(c) => c.caches.iter().all(|c| c.a().iter().all(|v| v.is_finite()) && c.mean_constant().is_finite()),
+        }
+    }
+
+    /// The correction of output `b` at the rows of `x` (`n × in_dim`), added into `out`.
+    fn add_output(&self, b: usize, x: MatRef<'_, f32>, out: &mut [f32], scratch: &mut CorrectionScratch) {
+        let n = x.nrows();
+        match &self.eval {
+            Evaluator::Stationary { profile, outputs } => {
+                let o = &outputs[b];
+                let d = self.in_dim;
+                scratch.x_scaled.resize(n * d, 0.0);
+                for k in 0..d {
+                    let s = o.inv_lengthscales[k];
+                    for (dst, src) in scratch.x_scaled[k * n..(k + 1) * n].iter_mut().zip(x.col(k).iter()) {
+                        *dst = src * s;
+                    }
+                }
+                scratch.sum.clear();
+                scratch.sum.resize(n, o.mean);
+                simd::kernel_sum(*profile, &scratch.x_scaled, n, &o.z_scaled, d, &o.weights, &mut scratch.sum);
+                for (v, c) in out.iter_mut().zip(&scratch.sum) {
+                    *v += c;
+                }
+            }
+            Evaluator::Exact(cache) => {
+                let x64 = Mat::from_fn(n, self.in_dim, |i, k| x[(i, k)] as f64);
+                for (v, c) in out.iter_mut().zip(cache.caches[b].predict_mean(x64.as_ref())) {
+                    *v += c as f32;
+                }
+            }
+        }
+    }
+
+    /// Adds the corrections to the MLP's predictions for the state-action rows `x`: output b
+    /// < obs_dim to column b of `next_state`, the last output to `reward`'s only column.
+    pub fn apply(&self, x: MatRef<'_, f32>, next_state: &mut Mat<f32>, reward: &mut Mat<f32>, scratch: &mut CorrectionScratch) {
+        let ds = next_state.ncols();
+        debug_assert_eq!(x.ncols(), self.in_dim);
+        debug_assert_eq!(self.outputs(), ds + 1);
+        for b in 0..ds {
+            self.add_output(b, x, next_state.col_as_slice_mut(b), scratch);
+        }
+        self.add_output(ds, x, reward.col_as_slice_mut(0), scratch);
+    }
+
+    /// Kernel evaluations one [`Correction::apply`] performs per input row.
+    pub fn kernel_evals_per_row(&self) -> usize {
+        self.num_inducing.iter().sum()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::gp::{refit, Kernel, MultiOutputGp, RefitConfig};
+    use rand::{Rng, SeedableRng};
+
+    /// The f32 planner path against the f64 cache it was copied from, on a refit of smooth
+    /// residual-like data, for every kernel.
+    #[test]
+    fn planner_correction_matches_the_f64_cache() {
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(3);
+        let (n, d, b) = (400, 3, 3);
+        let x = Mat::from_fn(n, d, |_, _| rng.random_range(-2.0..2.0));
+        let y = Mat::from_fn(n, b, |i, o| (x[(i, 0)] * (o as f64 + 1.0)).sin() * 0.3 + 0.1 * x[(i, 2)]);
+        let xq = Mat::from_fn(97, d, |_, _| rng.random_range(-2.5f64..2.5));
+        let xq32 = Mat::from_fn(97, d, |i, k| xq[(i, k)] as f32);
+        for kind in [KernelKind::Rbf, KernelKind::Matern12, KernelKind::Matern32, KernelKind::Matern52, KernelKind::SpectralMixture { q: 2 }] {
+            let mut model = MultiOutputGp::new(Kernel::new(kind, d), b, 0.05);
+            let cfg = RefitConfig { adam_steps: 20, m_max: 64, ..Default::default() };
+            let (cache, _) = refit(&mut model, x.as_ref(), y.as_ref(), &cfg, &mut rng).unwrap();
+            let want = cache.predict_mean(xq.as_ref());
+            let corr = Correction::from_cache(&cache).unwrap();
+            assert!(corr.is_finite());
+            assert_eq!(corr.num_inducing(), &[64, 64, 64]);
+            let mut next = Mat::<f32>::zeros(97, b - 1);
+            let mut rew = Mat::<f32>::from_fn(97, 1, |_, _| 1.0);
+            corr.apply(xq32.as_ref(), &mut next, &mut rew, &mut CorrectionScratch::default());
+            let scale: f64 = (0..b).flat_map(|o| (0..97).map(move |i| (o, i))).map(|(o, i)| want[(i, o)].abs()).fold(0.0, f64::max);
+            for i in 0..97 {
+                for o in 0..b - 1 {
+                    assert!((next[(i, o)] as f64 - want[(i, o)]).abs() < 1e-4 * (1.0 + scale), "{kind:?} ({i},{o}): {} vs {}", next[(i, o)], want[(i, o)]);
+                }
+                assert!((rew[(i, 0)] as f64 - 1.0 - want[(i, b - 1)]).abs() < 1e-4 * (1.0 + scale), "{kind:?} reward row {i}");
+            }
+        }
+    }
+}
