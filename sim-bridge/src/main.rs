@@ -81,6 +81,9 @@ struct RunArgs {
     /// Override the config's mode.
     #[arg(long, value_parser = ["lockstep", "realtime"])]
     mode: Option<String>,
+    /// Override the config's GP kernel: none (TD-MPC), rbf, matern12, matern32, matern52, sm.
+    #[arg(long)]
+    kernel: Option<String>,
     #[arg(long, value_enum, default_value_t = ResetProtocol::SameSeed)]
     reset: ResetProtocol,
     /// CSV with the reference's columns (default: results/<env>/run_seed<S>.csv).
@@ -161,6 +164,10 @@ mod bench;
 async fn run(args: RunArgs) -> anyhow::Result<()> {
     let mut env = gpmpc_envs::make(&args.env).map_err(anyhow::Error::msg)?;
     let mut file = load_run_file(&args)?;
+    if let Some(k) = &args.kernel {
+        file.agent.gp.kernel = k.clone();
+        file.agent.validate().map_err(|e| anyhow::anyhow!("--kernel: {e}"))?;
+    }
     if let Some(m) = &args.mode {
         file.agent.mode = if m == "lockstep" { Mode::Lockstep } else { Mode::Realtime };
     }
@@ -208,6 +215,7 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
     let mut sent: u64 = 0;
     let mut rows = Vec::new();
     let mut best = f64::NEG_INFINITY;
+    let mut refits_due = 0u64;
     for episode in 0..episodes {
         let seed = match (args.reset, episode) {
             (ResetProtocol::SameSeed, _) | (ResetProtocol::Fresh, 0) => Some(args.seed),
@@ -253,6 +261,12 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
         if ack.rejected > 0 {
             bail!("the server rejected {} transitions: {}", ack.rejected, ack.first_rejection);
         }
+        // As the reference logs it: the inducing points of the refit that follows this episode
+        // (the ones the next episode plans with), and the time once that refit is done.
+        if sent >= file.agent.training.seed_steps as u64 {
+            refits_due += 1;
+        }
+        let num_inducing_points = inducing_after_episode(&mut client, &session, &file.agent, sent, refits_due).await?;
         best = best.max(episode_reward);
         let row = EpisodeRow {
             episode: episode + 1,
@@ -260,7 +274,7 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
             env_step: steps_before,
             total_time: started.elapsed().as_secs_f64(),
             episode_reward,
-            num_inducing_points: 0,
+            num_inducing_points,
         };
         csv.write_row(&row)?;
         rows.push(row);
@@ -297,13 +311,44 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
     println!("CSV: {}", csv_path.display());
     if let Some(plot_path) = &args.plot {
         let label = format!("gpmpc seed {}", args.seed);
-        draw(&args.env, &[(label, rows)], plot_path, &["NA".to_string()], &args.reference_dir)?;
+        draw(&args.env, &[(label, rows)], plot_path, &[reference_method(&file.agent.gp.kernel).to_string()], &args.reference_dir)?;
         println!("plot: {}", plot_path.display());
     }
     if let Some(s) = embedded {
         s.shutdown().await?;
     }
     Ok(())
+}
+
+/// The reference's name for a kernel (`--kernel` of its train.py, the CSVs' file names).
+fn reference_method(kernel: &str) -> &'static str {
+    match kernel.to_ascii_lowercase().as_str() {
+        "rbf" => "RBF",
+        "matern" | "matern32" => "Matern",
+        "sm" => "SM",
+        _ => "NA",
+    }
+}
+
+/// In lockstep with the per-episode cadence: waits for the refit due at the end of the episode
+/// that just brought the session to `sent` transitions (`refits_due` since seeding), and
+/// returns its largest per-output inducing-point count (0 if it failed, while seeding, or
+/// without a GP).
+async fn inducing_after_episode(client: &mut GpmpcClient, session: &str, agent: &AgentConfig, sent: u64, refits_due: u64) -> anyhow::Result<u64> {
+    let largest = |gp: &proto::GpStatus| gp.num_inducing_points.iter().copied().max().unwrap_or(0) as u64;
+    let Some(mut gp) = client.status(session).await?.gp else { return Ok(0) };
+    if agent.mode != Mode::Lockstep || agent.gp.refit_every != 0 {
+        return Ok(largest(&gp));
+    }
+    let waited = Instant::now();
+    while gp.refits_done < refits_due {
+        if waited.elapsed().as_secs() > 600 {
+            bail!("the refit after {sent} transitions did not finish within 600 s");
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(5)).await;
+        gp = client.status(session).await?.gp.unwrap_or_default();
+    }
+    Ok(if gp.refit_transitions >= sent { largest(&gp) } else { 0 })
 }
 
 fn draw(env: &str, ours: &[(String, Vec<EpisodeRow>)], out: &Path, methods: &[String], reference_dir: &Path) -> anyhow::Result<()> {
