@@ -133,25 +133,22 @@ fn profile_value(p: Profile, r2: f32) -> f32 {
     }
 }
 
-/// One block of `B` rows starting at `i0` (`B` = [`KSUM_ROWS`] or a shorter tail).
+/// One full block of `B` rows starting at `i0`: fixed-length arrays, so LLVM keeps `r2` and
+/// `out` in vector registers and needs no bounds checks in the inner loops.
 #[inline(always)]
-fn ksum_block<const B: usize>(p: Profile, x: &[f32], n: usize, i0: usize, rows: usize, z: &[f32], d: usize, w: &[f32], acc: &mut [f32]) {
-    let mut out = [0.0f32; B];
+fn ksum_block<const B: usize>(p: Profile, x: &[f32], n: usize, i0: usize, z: &[f32], d: usize, w: &[f32], acc: &mut [f32; B]) {
     for (zj, &wj) in z.chunks_exact(d).zip(w) {
         let mut r2 = [0.0f32; B];
         for (k, &zk) in zj.iter().enumerate() {
-            let col = &x[k * n + i0..k * n + i0 + rows];
-            for l in 0..B.min(rows) {
+            let col: &[f32; B] = x[k * n + i0..k * n + i0 + B].try_into().expect("block inside the column");
+            for l in 0..B {
                 let t = col[l] - zk;
                 r2[l] = t.mul_add(t, r2[l]);
             }
         }
-        for l in 0..B.min(rows) {
-            out[l] = wj.mul_add(profile_value(p, r2[l]), out[l]);
+        for l in 0..B {
+            acc[l] = wj.mul_add(profile_value(p, r2[l]), acc[l]);
         }
-    }
-    for (a, o) in acc[i0..i0 + rows].iter_mut().zip(&out) {
-        *a += o;
     }
 }
 
@@ -159,11 +156,21 @@ fn ksum_block<const B: usize>(p: Profile, x: &[f32], n: usize, i0: usize, rows: 
 fn kernel_sum_body(p: Profile, x: &[f32], n: usize, z: &[f32], d: usize, w: &[f32], acc: &mut [f32]) {
     let mut i0 = 0;
     while i0 + KSUM_ROWS <= n {
-        ksum_block::<KSUM_ROWS>(p, x, n, i0, KSUM_ROWS, z, d, w, acc);
+        let block: &mut [f32; KSUM_ROWS] = (&mut acc[i0..i0 + KSUM_ROWS]).try_into().expect("full block");
+        ksum_block::<KSUM_ROWS>(p, x, n, i0, z, d, w, block);
         i0 += KSUM_ROWS;
     }
     if i0 < n {
-        ksum_block::<KSUM_ROWS>(p, x, n, i0, n - i0, z, d, w, acc);
+        // The tail, zero-padded to a full block (the padding rows' sums are discarded).
+        let rows = n - i0;
+        let mut padded = vec![0.0f32; d * KSUM_ROWS];
+        for k in 0..d {
+            padded[k * KSUM_ROWS..k * KSUM_ROWS + rows].copy_from_slice(&x[k * n + i0..k * n + n]);
+        }
+        let mut block = [0.0f32; KSUM_ROWS];
+        block[..rows].copy_from_slice(&acc[i0..n]);
+        ksum_block::<KSUM_ROWS>(p, &padded, KSUM_ROWS, 0, z, d, w, &mut block);
+        acc[i0..n].copy_from_slice(&block[..rows]);
     }
 }
 

@@ -1,12 +1,18 @@
 //! `sim-bridge bench`: the cost of one Plan at the default configuration, in-process and over
-//! loopback gRPC, beside the bare matrix products that plan performs.
+//! loopback gRPC, beside the bare matrix products that plan performs; then the GP correction:
+//! plans with and without it at m = 256 and 1,024, and full refits at the two sizes.
 
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use gpmpc_client::{proto, GpmpcClient, SessionSpec};
+use faer::Mat;
 use gpmpc_server::config::AgentConfig;
-use gpmpc_server::plan;
+use gpmpc_server::gp::{refit, InducingMode, Kernel, KernelKind, MultiOutputGp, RefitConfig};
+use gpmpc_server::plan::{self, PlanRequest};
+use gpmpc_server::world::correction::Correction;
+use gpmpc_server::world::Snapshot;
+use rand::{Rng, SeedableRng};
 use gpmpc_server::server::{self, ServerConfig};
 use gpmpc_server::session::{Session, SessionSpec as CoreSpec};
 use serde::Serialize;
@@ -25,6 +31,82 @@ struct Figures {
     in_process_p99_ms: f64,
     grpc_median_ms: f64,
     grpc_p99_ms: f64,
+}
+
+#[derive(Serialize)]
+struct CorrectedPlan {
+    shape: String,
+    kernel: String,
+    inducing_points: usize,
+    uncorrected_median_ms: f64,
+    corrected_median_ms: f64,
+    corrected_p99_ms: f64,
+    ratio: f64,
+    uncorrected_cpu_ms: f64,
+    corrected_cpu_ms: f64,
+    cpu_ratio: f64,
+}
+
+#[derive(Serialize)]
+struct RefitFigures {
+    label: String,
+    n: usize,
+    d: usize,
+    outputs: usize,
+    m_max: usize,
+    fps_candidates: usize,
+    inducing_points: usize,
+    hyper_step_s: f64,
+    fps_s: f64,
+    pivots_s: f64,
+    cache_s: f64,
+    total_s: f64,
+}
+
+#[derive(Serialize)]
+struct AllFigures {
+    plans: Vec<Figures>,
+    corrected_plans: Vec<CorrectedPlan>,
+    refits: Vec<RefitFigures>,
+}
+
+/// Smooth residual-like synthetic data: inputs in [-1, 1]^d, one sine target per output.
+fn synthetic(n: usize, d: usize, b: usize, seed: u64) -> (Mat<f64>, Mat<f64>) {
+    let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(seed);
+    let x = Mat::from_fn(n, d, |_, _| rng.random_range(-1.0..1.0));
+    let w = Mat::from_fn(d, b, |_, _| rng.random_range(-1.0..1.0));
+    let y = Mat::from_fn(n, b, |i, o| (2.0 * (0..d).map(|k| x[(i, k)] * w[(k, o)]).sum::<f64>()).sin());
+    (x, y)
+}
+
+/// A refit on synthetic data of the snapshot's shape, as the trainer runs it (one MLL step,
+/// pivoted Cholesky capped at `m`, one cache per output on all rows).
+fn timed_refit(kind: KernelKind, n: usize, d: usize, b: usize, m: usize, fps: usize) -> anyhow::Result<(gpmpc_server::gp::MultiOutputCache, gpmpc_server::gp::RefitReport)> {
+    let (x, y) = synthetic(n, d, b, 7);
+    let mut model = MultiOutputGp::new(Kernel::new(kind, d), b, 1e-3);
+    let cfg = RefitConfig {
+        subsample: 256,
+        adam_steps: 1,
+        m_max: m,
+        tol: 1e-6,
+        fps_candidates: fps,
+        inducing: InducingMode::Shared,
+        cache: gpmpc_server::gp::CacheOptions { keep_variance: false, ..Default::default() },
+        parallel_outputs: true,
+    };
+    let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(1);
+    Ok(refit(&mut model, x.as_ref(), y.as_ref(), &cfg, &mut rng)?)
+}
+
+/// User + system CPU seconds of this whole process (all threads), from /proc/self/stat: on a
+/// machine shared with other work it counts the plan's own work, not its waits for a core.
+fn process_cpu_s() -> f64 {
+    let Ok(stat) = std::fs::read_to_string("/proc/self/stat") else { return f64::NAN };
+    // Fields after the parenthesised command name; utime and stime are fields 14 and 15.
+    let rest = &stat[stat.rfind(')').map_or(0, |i| i + 2)..];
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let field = |i: usize| f.get(i).and_then(|v| v.parse::<f64>().ok()).unwrap_or(f64::NAN);
+    (field(11) + field(12)) / 100.0 // USER_HZ is 100 on Linux
 }
 
 fn percentile(sorted: &[Duration], q: f64) -> f64 {
@@ -47,7 +129,7 @@ fn time_n(n: usize, mut f: impl FnMut()) -> Vec<Duration> {
     v
 }
 
-pub async fn run(iters: usize, json: Option<PathBuf>) -> anyhow::Result<()> {
+pub async fn run(iters: usize, json: Option<PathBuf>, gp_only: bool) -> anyhow::Result<()> {
     anyhow::ensure!(iters >= 1, "--iters must be at least 1");
     let shapes = [("Pendulum-v1", 3usize, 1usize), ("HalfCheetah shape", 17, 6)];
     let make_pool = |n| rayon::ThreadPoolBuilder::new().num_threads(n).start_handler(|_| gpmpc_server::simd::flush_denormals()).build();
@@ -56,7 +138,7 @@ pub async fn run(iters: usize, json: Option<PathBuf>) -> anyhow::Result<()> {
     let running = server::start(ServerConfig { listen: ([127, 0, 0, 1], 0).into(), ..Default::default() }).await?;
     let mut client = GpmpcClient::connect(format!("http://{}", running.addr)).await?;
     let mut all = Vec::new();
-    for (label, ds, da) in shapes {
+    for (label, ds, da) in shapes.into_iter().filter(|_| !gp_only) {
         let mut cfg = AgentConfig::default();
         // No seeding phase: every timed call runs the full MPPI.
         cfg.training.seed_steps = 0;
@@ -130,8 +212,84 @@ pub async fn run(iters: usize, json: Option<PathBuf>) -> anyhow::Result<()> {
         all.push(f);
     }
     running.shutdown().await?;
+
+    // The GP correction: the same in-process plan with and without it.
+    let mut corrected_plans = Vec::new();
+    for (label, ds, da) in shapes {
+        let mut cfg = AgentConfig::default();
+        cfg.training.seed_steps = 0;
+        let spec = CoreSpec { name: "bench-gp".into(), obs_dim: ds, act_dim: da, action_low: vec![-1.0; da], action_high: vec![1.0; da], seed: 1, config: cfg.clone() };
+        let session = Session::start("bench-gp".into(), spec)?;
+        let base: Snapshot = (*session.current_snapshot()).clone();
+        session.shutdown();
+        let obs: Vec<f32> = (0..ds).map(|i| (i as f32 * 0.37).sin()).collect();
+        // Wall times, and CPU milliseconds per plan over the same calls.
+        let time_plan = |snap: &Snapshot| {
+            let mut rng = rand_pcg::Pcg64::seed_from_u64(3);
+            let req = PlanRequest { observation: &obs, warm_start: None, std_floor: 0.05, explore: true, deadline: None };
+            let cpu0 = process_cpu_s();
+            let t = pool.install(|| time_n(iters, || {
+                plan::plan(snap, &cfg.planner, &req, &mut rng).expect("no deadline");
+            }));
+            let cpu_ms = (process_cpu_s() - cpu0) * 1e3 / (iters + iters.min(10)) as f64;
+            (t, cpu_ms)
+        };
+        let (plain_t, plain_cpu) = time_plan(&base);
+        let plain = percentile(&plain_t, 0.5);
+        for kind in [KernelKind::Rbf, KernelKind::Matern32] {
+            for m in [256usize, 1024] {
+                let (cache, rep) = pool.install(|| timed_refit(kind, 4 * m, ds + da, ds + 1, m, 0))?;
+                let mut snap = base.clone();
+                snap.correction = Some(std::sync::Arc::new(Correction::from_cache(&cache).expect("outputs")));
+                let (t, cpu) = time_plan(&snap);
+                let c = CorrectedPlan {
+                    shape: label.into(),
+                    kernel: format!("{kind:?}"),
+                    inducing_points: rep.num_inducing[0],
+                    uncorrected_median_ms: plain,
+                    corrected_median_ms: percentile(&t, 0.5),
+                    corrected_p99_ms: percentile(&t, 0.99),
+                    ratio: percentile(&t, 0.5) / plain,
+                    uncorrected_cpu_ms: plain_cpu,
+                    corrected_cpu_ms: cpu,
+                    cpu_ratio: cpu / plain_cpu,
+                };
+                println!(
+                    "{:<18} {:<9} m {:>4}: plan without correction median {:.2} ms | with {:.2} ms (p99 {:.2}) = {:.2}x wall | CPU per plan {:.1} vs {:.1} ms = {:.2}x",
+                    c.shape, c.kernel, c.inducing_points, c.uncorrected_median_ms, c.corrected_median_ms, c.corrected_p99_ms, c.ratio,
+                    c.uncorrected_cpu_ms, c.corrected_cpu_ms, c.cpu_ratio
+                );
+                corrected_plans.push(c);
+            }
+        }
+    }
+
+    // Full refits: one MLL step + inducing points + caches, on the 2-thread pool.
+    let mut refits = Vec::new();
+    for (label, n, d, b, m, fps) in [("Pendulum n=3,200 m=256", 3200usize, 4usize, 4usize, 256usize, 0usize), ("Swimmer n=15,000 m=1,024 (4,096 FPS)", 15_000, 10, 9, 1024, 4096)] {
+        let (_, rep) = pool.install(|| timed_refit(KernelKind::Rbf, n, d, b, m, fps))?;
+        let r = RefitFigures {
+            label: label.into(),
+            n,
+            d,
+            outputs: b,
+            m_max: m,
+            fps_candidates: fps,
+            inducing_points: rep.num_inducing[0],
+            hyper_step_s: rep.hyper_s,
+            fps_s: rep.fps_s,
+            pivots_s: rep.pivots_s,
+            cache_s: rep.cache_s,
+            total_s: rep.total_s,
+        };
+        println!(
+            "refit {:<38} B {:>2}: total {:.2} s = MLL step {:.3} + FPS {:.2} + pivoted Cholesky {:.2} + caches {:.2} (m = {})",
+            r.label, b, r.total_s, r.hyper_step_s, r.fps_s, r.pivots_s, r.cache_s, r.inducing_points
+        );
+        refits.push(r);
+    }
     if let Some(p) = json {
-        std::fs::write(&p, serde_json::to_string_pretty(&all)?)?;
+        std::fs::write(&p, serde_json::to_string_pretty(&AllFigures { plans: all, corrected_plans, refits })?)?;
         println!("figures: {}", p.display());
     }
     Ok(())

@@ -60,6 +60,9 @@ enum Command {
         /// Also print the figures as JSON to this file.
         #[arg(long)]
         json: Option<PathBuf>,
+        /// Only the GP-correction figures (corrected plans and refits).
+        #[arg(long)]
+        gp_only: bool,
     },
 }
 
@@ -155,7 +158,7 @@ fn main() -> anyhow::Result<()> {
     match cli.command {
         Command::Run(args) => runtime.block_on(run(args)),
         Command::Plot { env, runs, out, methods, reference_dir } => plot_runs(&env, &runs, &out, &methods, &reference_dir),
-        Command::Bench { iters, json } => runtime.block_on(bench::run(iters, json)),
+        Command::Bench { iters, json, gp_only } => runtime.block_on(bench::run(iters, json, gp_only)),
     }
 }
 

@@ -15,7 +15,7 @@ use crate::config::AgentConfig;
 use crate::plan::{self, PlanError, PlanRequest};
 use crate::train::replay::{ReplayBuffer, StoredTransition};
 use crate::train::gp::GpStatus;
-use crate::train::{run_trainer, Progress, TrainingShared};
+use crate::train::{run_trainer, Fault, Progress, TrainingShared};
 use crate::world::{Losses, Snapshot, WorldModel};
 
 /// What a controller declares when it creates a session.
@@ -232,9 +232,22 @@ impl Session {
             plan_p50_us,
             plan_p99_us,
             plans_served: self.plans_served.load(Ordering::Relaxed),
-            trainer_state: self.training.state.lock().to_string(),
+            trainer_state: match &*self.training.refused.lock() {
+                None => self.training.state.lock().to_string(),
+                Some(why) => format!("{} (publication refused: {why})", self.training.state.lock()),
+            },
             gp: self.training.gp_status.lock().clone(),
         }
+    }
+
+    /// Arms a one-shot trainer fault (fault-injection tests; not reachable over the API).
+    pub fn inject_fault(&self, fault: Fault) {
+        self.training.inject(fault);
+    }
+
+    /// Whether the trainer owes nothing for what is stored (the lockstep condition).
+    pub fn caught_up(&self) -> bool {
+        self.training.progress.borrow().caught_up(&self.spec.config)
     }
 
     /// Stops the trainer and waits for it to finish its current update.
@@ -315,5 +328,109 @@ impl Registry {
         for s in sessions {
             s.shutdown();
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::Mode;
+
+    /// A small lockstep agent on a toy 2-d system; `kernel` "none" for the MLP alone.
+    fn session(kernel: &str) -> Arc<Session> {
+        let mut config = AgentConfig::default();
+        config.mode = Mode::Lockstep;
+        config.model.hidden_dim = 16;
+        config.training.batch_size = 8;
+        config.training.seed_steps = 20;
+        config.planner.num_samples = 32;
+        config.planner.num_policy_trajectories = 4;
+        config.planner.num_elites = 8;
+        config.gp.kernel = kernel.into();
+        config.gp.num_inducing_points = 16;
+        config.gp.mll_subsample = 16;
+        let spec = SessionSpec { name: "t".into(), obs_dim: 2, act_dim: 1, action_low: vec![-2.0], action_high: vec![2.0], seed: 3, config };
+        Session::start("t".into(), spec).unwrap()
+    }
+
+    /// One 20-step episode of s' = 0.9 s + 0.1 a, r = −|s|², truncated at its end; then waits
+    /// until the trainer owes nothing.
+    fn episode(s: &Session, e: u64) {
+        let ts = (0..20u64).map(|t| {
+            let x = [(t as f32 * 0.3 + e as f32).sin(), (t as f32 * 0.2).cos()];
+            let a = (t as f32 * 0.7).sin();
+            StoredTransition {
+                episode: e,
+                step: t,
+                obs: x.to_vec(),
+                action: vec![a * 0.5],
+                reward: -(x[0] * x[0] + x[1] * x[1]),
+                next_obs: vec![0.9 * x[0] + 0.1 * a, 0.9 * x[1]],
+                terminated: false,
+                truncated: t == 19,
+            }
+        });
+        s.store(ts);
+        let t0 = Instant::now();
+        while !s.caught_up() {
+            assert!(t0.elapsed() < Duration::from_secs(60), "trainer did not catch up");
+            std::thread::sleep(Duration::from_millis(2));
+        }
+    }
+
+    fn assert_plans_ok(s: &Session) {
+        for _ in 0..5 {
+            let p = s.plan(&[0.3, -0.2], false, true, None).unwrap();
+            assert!(p.action.iter().all(|a| a.is_finite() && (-2.0..=2.0).contains(a)), "{:?}", p.action);
+            assert!(p.value.is_finite());
+        }
+    }
+
+    #[test]
+    fn a_non_finite_model_is_never_published() {
+        // MLP alone: the first publication after seeding is poisoned and refused.
+        let s = session("none");
+        s.inject_fault(Fault::NonFiniteWeights);
+        episode(&s, 0);
+        assert_eq!(s.current_snapshot().version, 0, "the poisoned model was published");
+        assert!(s.status().trainer_state.contains("non-finite"), "{}", s.status().trainer_state);
+        assert_plans_ok(&s);
+        episode(&s, 1);
+        assert!(s.current_snapshot().version >= 1 && s.current_snapshot().is_finite());
+        s.shutdown();
+
+        // With a GP: a refit published with poisoned weights is refused, the last good pair kept.
+        let s = session("rbf");
+        episode(&s, 0);
+        let good = s.current_snapshot();
+        assert!(good.correction.is_some());
+        s.inject_fault(Fault::NonFiniteWeights);
+        episode(&s, 1);
+        let gp = s.status().gp.unwrap();
+        assert_eq!(s.current_snapshot().version, good.version);
+        assert_eq!((gp.refits_done, gp.refits_failed), (2, 1), "{gp:?}");
+        assert!(gp.active && gp.last_error.contains("non-finite"), "{gp:?}");
+        assert_plans_ok(&s);
+        s.shutdown();
+    }
+
+    #[test]
+    fn a_failed_cholesky_keeps_the_last_good_snapshot_until_a_refit_succeeds() {
+        let s = session("matern32");
+        episode(&s, 0);
+        let good = s.current_snapshot();
+        assert!(good.correction.is_some() && s.status().gp.unwrap().active);
+        s.inject_fault(Fault::FailingCholesky);
+        episode(&s, 1);
+        let gp = s.status().gp.unwrap();
+        assert_eq!(s.current_snapshot().version, good.version, "a failed refit was published");
+        assert!(Arc::ptr_eq(&s.current_snapshot(), &good));
+        assert!(gp.last_error.contains("not positive definite"), "{gp:?}");
+        assert_plans_ok(&s);
+        episode(&s, 2);
+        let gp = s.status().gp.unwrap();
+        assert!(s.current_snapshot().version > good.version && gp.last_error.is_empty(), "{gp:?}");
+        assert_eq!((gp.refits_done, gp.refits_failed), (3, 1));
+        s.shutdown();
     }
 }

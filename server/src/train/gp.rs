@@ -15,7 +15,7 @@ use rand_pcg::Pcg64;
 
 use super::replay::ReplayBuffer;
 use crate::config::GpConfig;
-use crate::gp::{refit, CacheOptions, GpError, InducingMode, Kernel, KernelKind, MultiOutputGp, RefitConfig, RefitReport};
+use crate::gp::{psd_safe_cholesky, refit, CacheOptions, GpError, InducingMode, Kernel, KernelKind, MultiOutputGp, RefitConfig, RefitReport};
 use crate::world::correction::Correction;
 use crate::world::infer::MlpScratch;
 use crate::world::{Snapshot, WorldModel};
@@ -110,8 +110,14 @@ impl GpFitter {
 
     /// Refits on every held transition against `snapshot`'s dynamics and reward and returns
     /// the correction for exactly that snapshot. Nothing non-finite comes back.
-    pub fn refit(&mut self, replay: &parking_lot::Mutex<ReplayBuffer>, snapshot: &Snapshot) -> Result<(Correction, RefitReport, u64), GpError> {
+    /// `inject_failing_cholesky` (fault injection) makes the factorisation of an indefinite
+    /// matrix stand in for K_ZZ's, so the refit fails with the error a real one would.
+    pub fn refit(&mut self, replay: &parking_lot::Mutex<ReplayBuffer>, snapshot: &Snapshot, inject_failing_cholesky: bool) -> Result<(Correction, RefitReport, u64), GpError> {
         let started = Instant::now();
+        if inject_failing_cholesky {
+            let indefinite = Mat::<f64>::from_fn(4, 4, |i, j| if i == j { -1.0 } else { 0.0 });
+            psd_safe_cholesky(indefinite.as_ref(), &self.refit_cfg.cache.jitter, faer::Par::Seq, "K(Z,Z)")?;
+        }
         let ((x32, y32), stored) = {
             let replay = replay.lock();
             let all: Vec<usize> = (0..replay.len()).collect();

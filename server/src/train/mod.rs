@@ -52,6 +52,15 @@ impl Progress {
     }
 }
 
+/// A fault a test arms (one-shot) to check that what it breaks never reaches the planner.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Fault {
+    /// The next model to be published gets a NaN weight.
+    NonFiniteWeights,
+    /// The next refit's inducing-point Cholesky fails as an indefinite K_ZZ would.
+    FailingCholesky,
+}
+
 #[derive(Debug, Clone, PartialEq)]
 pub enum TrainerState {
     Seeding,
@@ -82,6 +91,9 @@ pub struct TrainingShared {
     pub state: Mutex<TrainerState>,
     pub updates_done: AtomicU64,
     pub gp_status: Mutex<Option<GpStatus>>,
+    faults: Mutex<Vec<Fault>>,
+    /// Why the latest refused publication was refused (kept until a later one succeeds).
+    pub refused: Mutex<Option<String>>,
     wake: Condvar,
     wake_lock: Mutex<()>,
     shutdown: AtomicBool,
@@ -100,6 +112,8 @@ impl TrainingShared {
             state: Mutex::new(TrainerState::Seeding),
             updates_done: AtomicU64::new(0),
             gp_status: Mutex::new(gp_status),
+            faults: Mutex::new(Vec::new()),
+            refused: Mutex::new(None),
             wake: Condvar::new(),
             wake_lock: Mutex::new(()),
             shutdown: AtomicBool::new(false),
@@ -119,6 +133,24 @@ impl TrainingShared {
         });
         let _guard = self.wake_lock.lock();
         self.wake.notify_one();
+    }
+
+    /// Arms `fault` for the trainer's next publication or refit (fault-injection tests).
+    pub fn inject(&self, fault: Fault) {
+        self.faults.lock().push(fault);
+    }
+
+    fn take_fault(&self, fault: Fault) -> bool {
+        let mut f = self.faults.lock();
+        let hit = f.iter().position(|x| *x == fault);
+        hit.map(|i| f.remove(i)).is_some()
+    }
+
+    /// The injected NaN of [`Fault::NonFiniteWeights`], if armed.
+    fn maybe_poison(&self, snap: &mut Snapshot) {
+        if self.take_fault(Fault::NonFiniteWeights) {
+            snap.dynamics.layers[0].bias[0] = f32::NAN;
+        }
     }
 
     pub fn stop(&self) {
@@ -174,7 +206,10 @@ pub fn run_trainer(shared: Arc<TrainingShared>, mut model: WorldModel, seed: u64
             } else if done >= cfg.training.updates_due(trigger) || p.starved {
                 refit_trigger = None;
                 let snap = model.snapshot(version + 1, done);
-                let outcome = snap.map_err(|e| e.to_string()).and_then(|snap| pool.install(|| fitter.refit(&shared.replay, &snap)).map(|r| (snap, r)).map_err(|e| e.to_string()));
+                let failing = shared.take_fault(Fault::FailingCholesky);
+                let outcome = snap
+                    .map_err(|e| e.to_string())
+                    .and_then(|snap| pool.install(|| fitter.refit(&shared.replay, &snap, failing)).map(|r| (snap, r)).map_err(|e| e.to_string()));
                 let mut status = shared.gp_status.lock();
                 let st = status.get_or_insert_with(GpStatus::default);
                 st.refits_done += 1;
@@ -182,6 +217,7 @@ pub fn run_trainer(shared: Arc<TrainingShared>, mut model: WorldModel, seed: u64
                 match outcome {
                     Ok((mut snap, (correction, report, stored))) => {
                         snap.correction = Some(Arc::new(correction));
+                        shared.maybe_poison(&mut snap);
                         if snap.is_finite() {
                             version += 1;
                             st.active = true;
@@ -249,14 +285,19 @@ pub fn run_trainer(shared: Arc<TrainingShared>, mut model: WorldModel, seed: u64
         shared.updates_done.store(done, Ordering::SeqCst);
         // Once a correction is live, weights travel only with the refit fitted to them.
         if !gp_published && (done == due || done % PUBLISH_EVERY == 0) {
-            match model.snapshot(version + 1, done) {
+            let snap = model.snapshot(version + 1, done).map(|mut s| {
+                shared.maybe_poison(&mut s);
+                s
+            });
+            match snap {
                 Ok(snap) if snap.is_finite() && outcome.losses.is_finite() => {
                     version += 1;
                     shared.snapshot.store(Arc::new(snap));
+                    *shared.refused.lock() = None;
                 }
                 Ok(_) => {
                     tracing::warn!(updates = done, "model has non-finite weights or losses; not published");
-                    *shared.state.lock() = TrainerState::Failed("non-finite model; last good snapshot kept".into());
+                    *shared.refused.lock() = Some(format!("model after {done} updates was non-finite; last good snapshot kept"));
                 }
                 Err(e) => tracing::error!(error = %e, "snapshot export failed"),
             }
