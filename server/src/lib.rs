@@ -4,7 +4,8 @@
 //! - [`world`]: the TD-MPC world model (hand-written training and faer inference snapshots),
 //! - [`plan`]: MPPI over a snapshot,
 //! - [`train`]: the replay buffer and the background trainer,
-//! - [`session`]: one controller's agent, and the registry of all of them.
+//! - [`session`]: one controller's agent, and the registry of all of them,
+//! - [`store`]: the data directory (transition logs, checkpoints), for restarts.
 //!
 //! [`rpc`] is the thin tonic layer over them and [`server`] assembles the process.
 
@@ -15,5 +16,6 @@ pub mod rpc;
 pub mod server;
 pub mod session;
 pub mod simd;
+pub mod store;
 pub mod train;
 pub mod world;

@@ -3,6 +3,7 @@
 //! the sim-bridge's embedded server alike.
 
 use std::net::SocketAddr;
+use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -12,7 +13,9 @@ use tokio::net::TcpListener;
 use tokio_stream::wrappers::TcpListenerStream;
 
 use crate::rpc::PlannerService;
+use crate::session::durable::Durability;
 use crate::session::Registry;
+use crate::store::{DurabilityConfig, Store};
 
 /// Limits on what clients may ask for.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
@@ -62,11 +65,21 @@ pub struct ServerConfig {
     /// Threads of the planning pool (plans also split each rollout step over two of them).
     pub plan_threads: usize,
     pub limits: Limits,
+    /// Where sessions are kept (transition logs, checkpoints) and restored from at start.
+    /// Unset: in memory only, a restart loses every session.
+    pub data_dir: Option<PathBuf>,
+    pub durability: DurabilityConfig,
 }
 
 impl Default for ServerConfig {
     fn default() -> Self {
-        Self { listen: ([127, 0, 0, 1], 50051).into(), plan_threads: 2, limits: Limits::default() }
+        Self {
+            listen: ([127, 0, 0, 1], 50051).into(),
+            plan_threads: 2,
+            limits: Limits::default(),
+            data_dir: None,
+            durability: DurabilityConfig::default(),
+        }
     }
 }
 
@@ -75,6 +88,8 @@ impl ServerConfig {
         let cfg: ServerConfig = toml::from_str(text)?;
         anyhow::ensure!(cfg.plan_threads >= 1 && cfg.plan_threads <= 256, "plan_threads: must be in 1..=256");
         anyhow::ensure!(cfg.limits.max_message_bytes >= 1024, "limits.max_message_bytes: must be at least 1024");
+        anyhow::ensure!(cfg.durability.checkpoint_every_updates >= 1, "durability.checkpoint_every_updates: must be at least 1");
+        anyhow::ensure!(cfg.durability.keep_checkpoints >= 1, "durability.keep_checkpoints: must be at least 1");
         Ok(cfg)
     }
 }
@@ -106,11 +121,22 @@ impl RunningServer {
     }
 }
 
-/// Binds `config.listen` (port 0 picks a free one) and starts serving in the background.
+/// Restores the sessions of `config.data_dir` (if set), binds `config.listen` (port 0 picks a
+/// free one) and starts serving in the background.
 pub async fn start(config: ServerConfig) -> anyhow::Result<RunningServer> {
+    let durability = match &config.data_dir {
+        Some(dir) => Some(Durability { store: Store::open(dir)?, config: config.durability.clone() }),
+        None => None,
+    };
+    let registry = Arc::new(Registry::with_durability(config.limits.max_sessions, durability));
+    // Before listening: the first call already sees every restored session.
+    let restoring = registry.clone();
+    let restored = tokio::task::spawn_blocking(move || restoring.restore_all()).await??;
+    if let Some(dir) = &config.data_dir {
+        tracing::info!(data_dir = %dir.display(), sessions = restored, fsync = ?config.durability.fsync, "sessions restored");
+    }
     let listener = TcpListener::bind(config.listen).await?;
     let addr = listener.local_addr()?;
-    let registry = Arc::new(Registry::new(config.limits.max_sessions));
     let pool = Arc::new(
         rayon::ThreadPoolBuilder::new()
             .num_threads(config.plan_threads)
@@ -164,5 +190,11 @@ mod tests {
         assert!(err.contains("max_sesions"), "{err}");
         let err = ServerConfig::from_toml("listen = \"nowhere\"").unwrap_err().to_string();
         assert!(err.contains("listen"), "{err}");
+        let err = ServerConfig::from_toml("[durability]\nfsync = \"sometimes\"").unwrap_err().to_string();
+        assert!(err.contains("fsync") || err.contains("sometimes"), "{err}");
+        let err = ServerConfig::from_toml("[durability]\ncheckpoint_every_updates = 0").unwrap_err().to_string();
+        assert!(err.contains("checkpoint_every_updates"), "{err}");
+        let cfg = ServerConfig::from_toml("data_dir = \"/var/lib/gpmpc\"\n[durability]\nfsync = \"never\"").unwrap();
+        assert_eq!((cfg.data_dir.unwrap().to_str(), cfg.durability.fsync), (Some("/var/lib/gpmpc"), crate::store::FsyncPolicy::Never));
     }
 }

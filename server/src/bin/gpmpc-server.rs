@@ -22,6 +22,9 @@ struct Args {
     /// Threads of the planning pool (overrides the file).
     #[arg(long)]
     plan_threads: Option<usize>,
+    /// Data directory: sessions are kept there and restored at start (overrides the file).
+    #[arg(long)]
+    data_dir: Option<PathBuf>,
     /// Print the address actually bound (useful with port 0) as the first stdout line.
     #[arg(long)]
     print_addr: bool,
@@ -42,6 +45,9 @@ fn main() -> anyhow::Result<()> {
     };
     if let Some(l) = args.listen {
         config.listen = l;
+    }
+    if let Some(d) = args.data_dir {
+        config.data_dir = Some(d);
     }
     if let Some(n) = args.plan_threads {
         anyhow::ensure!(n >= 1, "--plan-threads must be at least 1");

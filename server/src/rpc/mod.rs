@@ -170,6 +170,8 @@ impl Planner for PlannerService {
 
     async fn stream_transitions(&self, request: Request<Streaming<pb::Transition>>) -> Result<Response<pb::StreamTransitionsResponse>, Status> {
         let mut stream = request.into_inner();
+        // Sessions this stream stored into: made durable before the acknowledgement.
+        let mut touched: Vec<Arc<Session>> = Vec::new();
         let (mut accepted, mut rejected) = (0u64, 0u64);
         let mut first_rejection = String::new();
         let mut reject = |why: String, rejected: &mut u64| {
@@ -195,11 +197,25 @@ impl Planner for PlannerService {
                 }
             };
             match to_stored(&session, &t) {
-                Ok(stored) => {
-                    session.store(std::iter::once(stored));
-                    accepted += 1;
-                }
+                Ok(stored) => match session.store(std::iter::once(stored)) {
+                    Ok(_) => {
+                        accepted += 1;
+                        if !touched.iter().any(|s| Arc::ptr_eq(s, &session)) {
+                            touched.push(session);
+                        }
+                    }
+                    Err(e) => reject(format!("transition {} (episode {}, step {}): storage: {e}", accepted + rejected, t.episode, t.step), &mut rejected),
+                },
                 Err(why) => reject(format!("transition {} (episode {}, step {}): {why}", accepted + rejected, t.episode, t.step), &mut rejected),
+            }
+        }
+        if !touched.is_empty() {
+            let synced = tokio::task::spawn_blocking(move || touched.iter().try_for_each(|s| s.sync().map_err(|e| format!("session {}: {e}", s.id))))
+                .await
+                .map_err(|e| Status::internal(format!("storage: the sync panicked: {e}")))?;
+            if let Err(why) = synced {
+                tracing::error!(error = %why, "transitions could not be made durable");
+                return Err(Status::internal(format!("storage: the stream's {accepted} transitions are not known to be durable: {why}")));
             }
         }
         Ok(Response::new(pb::StreamTransitionsResponse { accepted, rejected, first_rejection }))
@@ -223,6 +239,9 @@ impl Planner for PlannerService {
             observation_dim: session.spec.obs_dim as u32,
             action_dim: session.spec.act_dim as u32,
             trainer_state: s.trainer_state,
+            checkpoint_model_version: s.checkpoint_version,
+            checkpoint_updates: s.checkpoint_updates,
+            durability: s.durability,
         }))
     }
 

@@ -1,5 +1,8 @@
 //! One controller's world: its spec, replay and trainer, the current model snapshot, and the
-//! planner's warm start. The registry owns every session by id.
+//! planner's warm start. The registry owns every session by id, and (with a data directory)
+//! keeps each one on disk and restores them all at start ([`durable`]).
+
+pub mod durable;
 
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -14,11 +17,13 @@ use rand_pcg::Pcg64;
 use crate::config::AgentConfig;
 use crate::plan::{self, PlanError, PlanRequest};
 use crate::train::replay::{ReplayBuffer, StoredTransition};
-use crate::train::{run_trainer, Progress, TrainingShared};
-use crate::world::{Losses, Snapshot, WorldModel};
+use crate::store::LogError;
+use crate::train::{Progress, TrainingShared};
+use crate::world::{Losses, Snapshot};
+use durable::{Durable, Launch};
 
-/// What a controller declares when it creates a session.
-#[derive(Debug, Clone, PartialEq)]
+/// What a controller declares when it creates a session (persisted as its `spec.json`).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct SessionSpec {
     pub name: String,
     pub obs_dim: usize,
@@ -50,6 +55,12 @@ pub struct StatusReport {
     pub plan_p99_us: u64,
     pub plans_served: u64,
     pub trainer_state: String,
+    /// Version and updates of the latest checkpoint (0 without a data directory).
+    pub checkpoint_version: u64,
+    pub checkpoint_updates: u64,
+    /// What the last start restored, and any storage problem since (empty without a data
+    /// directory).
+    pub durability: String,
 }
 
 /// Latencies of the most recent plans, for status percentiles.
@@ -91,28 +102,31 @@ pub struct Session {
     planner: Mutex<PlannerState>,
     latencies: Mutex<LatencyWindow>,
     plans_served: AtomicU64,
+    durable: Option<Durable>,
 }
 
 impl Session {
-    /// Builds the agent and starts its trainer thread.
+    /// Builds the agent and starts its trainer thread (in memory only).
     pub fn start(id: String, spec: SessionSpec) -> anyhow::Result<Arc<Self>> {
-        let mut init_rng = Pcg64::seed_from_u64(spec.seed);
-        let model = WorldModel::new(spec.obs_dim, spec.act_dim, &spec.config, &mut init_rng)?;
+        Self::launch(id, spec, Launch::default())
+    }
+
+    fn new_replay(spec: &SessionSpec) -> ReplayBuffer {
         let t = &spec.config.training;
-        let replay = ReplayBuffer::new(
-            t.replay_capacity as usize,
-            spec.config.planner.horizon as usize,
-            spec.obs_dim,
-            spec.act_dim,
-            t.per_alpha,
-            t.per_beta,
-        );
-        let training = TrainingShared::new(spec.config.clone(), replay, model.snapshot(0, 0)?);
+        ReplayBuffer::new(t.replay_capacity as usize, spec.config.planner.horizon as usize, spec.obs_dim, spec.act_dim, t.per_alpha, t.per_beta)
+    }
+
+    /// Starts the session from what `launch` gives (a restored replay, model and position, a
+    /// log to append to), or fresh where it gives nothing.
+    fn launch(id: String, spec: SessionSpec, launch: Launch) -> anyhow::Result<Arc<Self>> {
+        let parts = durable::prepare(&id, &spec, launch)?;
+        let training = TrainingShared::new(spec.config.clone(), parts.replay, parts.model.snapshot(parts.version, parts.updates)?);
+        durable::restore_position(&training, &parts.position);
         let thread_shared = training.clone();
-        let seed = spec.seed;
+        let (model, rng, checkpointing) = (parts.model, parts.rng, parts.checkpointing);
         let handle = std::thread::Builder::new()
             .name(format!("trainer-{id}"))
-            .spawn(move || run_trainer(thread_shared, model, seed))?;
+            .spawn(move || crate::train::run_trainer_with(thread_shared, model, rng, checkpointing))?;
         Ok(Arc::new(Self {
             id,
             planner: Mutex::new(PlannerState { warm_start: None, rng: Pcg64::seed_from_u64(spec.seed ^ 0x706c_616e) }),
@@ -121,6 +135,7 @@ impl Session {
             trainer: Mutex::new(Some(handle)),
             latencies: Mutex::new(LatencyWindow { samples: Vec::new(), next: 0 }),
             plans_served: AtomicU64::new(0),
+            durable: parts.durable,
         }))
     }
 
@@ -157,17 +172,42 @@ impl Session {
             .collect()
     }
 
-    /// Appends validated transitions; returns the number now stored.
-    pub fn store(&self, transitions: impl IntoIterator<Item = StoredTransition>) -> u64 {
+    /// Appends validated transitions to the log (with a data directory) and the replay;
+    /// returns the number now stored. A transition the log refuses enters neither.
+    pub fn store(&self, transitions: impl IntoIterator<Item = StoredTransition>) -> Result<u64, LogError> {
+        // The log's lock is taken first and held across the replay push, so that the log's
+        // order is the replay's (sequences are sampled across neighbouring transitions).
+        let mut log = self.durable.as_ref().map(|d| d.log.lock());
+        let mut record = Vec::new();
+        let mut failed = None;
         let stored = {
             let mut replay = self.training.replay.lock();
             for t in transitions {
+                if let Some(log) = log.as_mut() {
+                    crate::store::encode_transition(&t, &mut record);
+                    if let Err(e) = log.append(&record) {
+                        failed = Some(e);
+                        break;
+                    }
+                }
                 replay.push(t);
             }
             replay.stored()
         };
+        drop(log);
         self.training.notify_stored(stored);
-        stored
+        match failed {
+            Some(e) => Err(e),
+            None => Ok(stored),
+        }
+    }
+
+    /// Makes every transition stored so far durable, as the fsync policy says (blocking).
+    pub fn sync(&self) -> Result<(), LogError> {
+        match &self.durable {
+            Some(d) => d.sync(),
+            None => Ok(()),
+        }
     }
 
     /// Plans one action (blocking; run it on the compute pool).
@@ -214,6 +254,7 @@ impl Session {
     pub fn status(&self) -> StatusReport {
         let p = *self.training.progress.borrow();
         let [plan_p50_us, plan_p99_us] = self.latencies.lock().percentiles([0.5, 0.99]);
+        let ck = self.training.checkpoint.lock().clone();
         StatusReport {
             model_version: self.training.snapshot.load().version,
             transitions_stored: p.stored,
@@ -224,6 +265,13 @@ impl Session {
             plan_p99_us,
             plans_served: self.plans_served.load(Ordering::Relaxed),
             trainer_state: self.training.state.lock().to_string(),
+            checkpoint_version: ck.version,
+            checkpoint_updates: ck.updates,
+            durability: match (&self.durable, &ck.error) {
+                (Some(d), Some(e)) => format!("{}; {e}", d.recovery),
+                (Some(d), None) => d.recovery.clone(),
+                (None, _) => String::new(),
+            },
         }
     }
 
@@ -250,6 +298,7 @@ pub enum RegistryError {
 pub struct Registry {
     max_sessions: usize,
     inner: RwLock<RegistryInner>,
+    durability: Option<durable::Durability>,
 }
 
 #[derive(Default)]
@@ -260,7 +309,12 @@ struct RegistryInner {
 
 impl Registry {
     pub fn new(max_sessions: usize) -> Self {
-        Self { max_sessions, inner: RwLock::new(RegistryInner::default()) }
+        Self::with_durability(max_sessions, None)
+    }
+
+    /// A registry that keeps its sessions on disk (restore them with [`Self::restore_all`]).
+    pub fn with_durability(max_sessions: usize, durability: Option<durable::Durability>) -> Self {
+        Self { max_sessions, inner: RwLock::new(RegistryInner::default()), durability }
     }
 
     /// Returns the session and whether it was created now (false: an identical one existed).
@@ -275,7 +329,7 @@ impl Registry {
         }
         let id = uuid::Uuid::new_v4().to_string();
         let name = spec.name.clone();
-        let session = Session::start(id.clone(), spec)?;
+        let session = self.start_new(id.clone(), spec)?;
         inner.by_name.insert(name, id.clone());
         inner.by_id.insert(id, session.clone());
         Ok((session, true))
@@ -297,6 +351,7 @@ impl Registry {
         inner.by_name.remove(&s.spec.name);
         drop(inner);
         s.shutdown();
+        self.forget(&s.id);
         Some(s)
     }
 

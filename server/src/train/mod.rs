@@ -20,6 +20,35 @@ use replay::ReplayBuffer;
 /// blocks (the first block after seeding is 800 updates on Pendulum).
 const PUBLISH_EVERY: u64 = 50;
 
+/// The trainer's position when it hands a checkpoint to be saved.
+pub struct TrainerPosition<'a> {
+    /// Version of the published snapshot the model's weights are.
+    pub version: u64,
+    pub updates_done: u64,
+    pub stored: u64,
+    pub losses: Losses,
+    pub rng: &'a rand_pcg::Pcg64,
+}
+
+/// Periodic checkpoints of the trainer's state. The session supplies where they go; the
+/// trainer only decides when (always of a just-published model, so a restored snapshot is
+/// exactly one that was served).
+pub struct Checkpointing {
+    /// Checkpoint after a publication once this many updates have passed since the last one
+    /// (and once more when the trainer stops).
+    pub every_updates: u64,
+    pub save: Box<dyn FnMut(&WorldModel, &TrainerPosition) -> anyhow::Result<()> + Send>,
+}
+
+/// The latest checkpoint, for status.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct CheckpointStatus {
+    pub version: u64,
+    pub updates: u64,
+    /// Set when the latest attempt failed (the previous checkpoint stays the one restored).
+    pub error: Option<String>,
+}
+
 /// What lockstep waiters watch.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct Progress {
@@ -58,6 +87,7 @@ pub struct TrainingShared {
     pub losses: Mutex<Losses>,
     pub state: Mutex<TrainerState>,
     pub updates_done: AtomicU64,
+    pub checkpoint: Mutex<CheckpointStatus>,
     wake: Condvar,
     wake_lock: Mutex<()>,
     shutdown: AtomicBool,
@@ -74,6 +104,7 @@ impl TrainingShared {
             losses: Mutex::new(Losses::default()),
             state: Mutex::new(TrainerState::Seeding),
             updates_done: AtomicU64::new(0),
+            checkpoint: Mutex::new(CheckpointStatus::default()),
             wake: Condvar::new(),
             wake_lock: Mutex::new(()),
             shutdown: AtomicBool::new(false),
@@ -98,13 +129,60 @@ impl TrainingShared {
     }
 }
 
+/// The trainer's RNG for a session seed (before any checkpoint restores a later state).
+pub fn trainer_rng(seed: u64) -> rand_pcg::Pcg64 {
+    rand_pcg::Pcg64::seed_from_u64(seed ^ 0x7261_696e_6572)
+}
+
 /// The trainer loop: one gradient update at a time while updates are due.
-pub fn run_trainer(shared: Arc<TrainingShared>, mut model: WorldModel, seed: u64) {
-    let mut rng = rand_pcg::Pcg64::seed_from_u64(seed ^ 0x7261_696e_6572);
+pub fn run_trainer(shared: Arc<TrainingShared>, model: WorldModel, seed: u64) {
+    run_trainer_with(shared, model, trainer_rng(seed), None)
+}
+
+impl Checkpointing {
+    fn save(&mut self, shared: &TrainingShared, model: &WorldModel, version: u64, done: u64, rng: &rand_pcg::Pcg64) {
+        let pos = TrainerPosition { version, updates_done: done, stored: shared.progress.borrow().stored, losses: *shared.losses.lock(), rng };
+        let started = std::time::Instant::now();
+        let result = (self.save)(model, &pos);
+        let mut st = shared.checkpoint.lock();
+        match result {
+            Ok(()) => {
+                tracing::debug!(version, updates = done, ms = started.elapsed().as_millis() as u64, "checkpoint saved");
+                *st = CheckpointStatus { version, updates: done, error: None };
+            }
+            Err(e) => {
+                tracing::error!(version, updates = done, error = %e, "checkpoint failed; the previous one stays");
+                st.error = Some(format!("checkpoint at {done} updates failed: {e}"));
+            }
+        }
+    }
+}
+
+/// [`run_trainer`] from a given RNG state, checkpointing when `checkpointing` is given.
+/// The starting version and update count are the shared snapshot's and `updates_done`.
+pub fn run_trainer_with(shared: Arc<TrainingShared>, mut model: WorldModel, mut rng: rand_pcg::Pcg64, mut checkpointing: Option<Checkpointing>) {
     let mut version = shared.snapshot.load().version;
     let batch_size = shared.config.training.batch_size as usize;
     loop {
         if shared.shutdown.load(Ordering::SeqCst) {
+            if let Some(ck) = checkpointing.as_mut() {
+                let done = shared.updates_done.load(Ordering::SeqCst);
+                if done > shared.checkpoint.lock().updates {
+                    // Publish what the updates since the last publication made, so that the
+                    // checkpoint is of a served model.
+                    let current = shared.snapshot.load_full();
+                    if current.updates < done {
+                        match model.snapshot(version + 1, done) {
+                            Ok(snap) if snap.is_finite() => {
+                                version += 1;
+                                shared.snapshot.store(Arc::new(snap));
+                            }
+                            _ => return,
+                        }
+                    }
+                    ck.save(&shared, &model, version, done, &rng);
+                }
+            }
             return;
         }
         let done = shared.updates_done.load(Ordering::SeqCst);
@@ -145,6 +223,11 @@ pub fn run_trainer(shared: Arc<TrainingShared>, mut model: WorldModel, seed: u64
                 Ok(snap) if snap.is_finite() && outcome.losses.is_finite() => {
                     version += 1;
                     shared.snapshot.store(Arc::new(snap));
+                    if let Some(ck) = checkpointing.as_mut() {
+                        if done >= shared.checkpoint.lock().updates + ck.every_updates {
+                            ck.save(&shared, &model, version, done, &rng);
+                        }
+                    }
                 }
                 Ok(_) => {
                     tracing::warn!(updates = done, "model has non-finite weights or losses; not published");

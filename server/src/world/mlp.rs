@@ -104,6 +104,61 @@ impl Params {
     }
 }
 
+/// One tensor of a saved model, in PyTorch's layout (row-major; a weight is `out × in`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct NamedTensor {
+    pub name: String,
+    pub shape: Vec<usize>,
+    pub data: Vec<f32>,
+}
+
+impl Params {
+    /// The tensors of these parameters under `prefix`, named as `torch.nn.Sequential` would
+    /// name them (`0.weight`, `0.bias`, ..., `ln.weight`/`ln.bias` for a Q's LayerNorm), so a
+    /// checkpoint reads naturally from Python.
+    pub fn named(&self, prefix: &str) -> Vec<NamedTensor> {
+        let mut out = Vec::new();
+        for l in 0..3 {
+            let w = &self.w[l];
+            // Stored transposed (`in × out`, column-major): its columns are the rows of `out × in`.
+            let data = (0..w.ncols()).flat_map(|j| w.col_as_slice(j).iter().copied()).collect();
+            out.push(NamedTensor { name: format!("{prefix}{l}.weight"), shape: vec![w.ncols(), w.nrows()], data });
+            out.push(NamedTensor { name: format!("{prefix}{l}.bias"), shape: vec![self.b[l].len()], data: self.b[l].clone() });
+        }
+        if !self.gamma.is_empty() {
+            out.push(NamedTensor { name: format!("{prefix}ln.weight"), shape: vec![self.gamma.len()], data: self.gamma.clone() });
+            out.push(NamedTensor { name: format!("{prefix}ln.bias"), shape: vec![self.beta.len()], data: self.beta.clone() });
+        }
+        out
+    }
+
+    /// Parameters of the same shapes as `self`, read from `tensors` (names as [`Self::named`]).
+    pub fn from_named(&self, prefix: &str, tensors: &std::collections::HashMap<String, NamedTensor>) -> Result<Params, String> {
+        let mut out = self.clone();
+        for want in self.named(prefix) {
+            let got = tensors.get(&want.name).ok_or_else(|| format!("tensor {} is missing", want.name))?;
+            if got.shape != want.shape || got.data.len() != want.data.len() {
+                return Err(format!("tensor {}: shape {:?}, this session needs {:?}", want.name, got.shape, want.shape));
+            }
+            let rest = &want.name[prefix.len()..];
+            match rest {
+                "ln.weight" => out.gamma.copy_from_slice(&got.data),
+                "ln.bias" => out.beta.copy_from_slice(&got.data),
+                _ => {
+                    let l: usize = rest[..1].parse().map_err(|_| format!("tensor {}: unknown name", want.name))?;
+                    if rest.ends_with("weight") {
+                        let (o, i) = (want.shape[0], want.shape[1]);
+                        out.w[l] = Mat::from_fn(i, o, |r, c| got.data[c * i + r]);
+                    } else {
+                        out.b[l].copy_from_slice(&got.data);
+                    }
+                }
+            }
+        }
+        Ok(out)
+    }
+}
+
 /// A row-orthonormal (or column-orthonormal) `rows × cols` matrix, as torch's `orthogonal_`.
 ///
 /// Modified Gram–Schmidt on Gaussian vectors: the layers are at most a few hundred wide, so a
@@ -360,6 +415,15 @@ pub struct Adam {
 impl Adam {
     pub fn new(net: &Net, lr: f32) -> Self {
         Self { lr, t: 0, m: Params::zeros_like(&net.p), v: Params::zeros_like(&net.p) }
+    }
+
+    /// Steps taken, first and second moments (torch's `step`, `exp_avg`, `exp_avg_sq`).
+    pub fn state(&self) -> (i32, &Params, &Params) {
+        (self.t, &self.m, &self.v)
+    }
+
+    pub fn set_state(&mut self, t: i32, m: Params, v: Params) {
+        (self.t, self.m, self.v) = (t, m, v);
     }
 
     pub fn step(&mut self, net: &mut Net, grads: &Params) {

@@ -9,7 +9,8 @@ pub mod infer;
 pub mod mlp;
 mod nets;
 
-pub use nets::{Batch, Losses, UpdateOutcome, WorldModel};
+pub use mlp::NamedTensor;
+pub use nets::{Batch, Losses, ModelState, UpdateOutcome, WorldModel};
 
 use infer::InferenceMlp;
 

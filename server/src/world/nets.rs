@@ -5,7 +5,7 @@ use rand::Rng;
 use rand_distr::StandardNormal;
 
 use super::infer::state_action;
-use super::mlp::{clip_grad_norm, Adam, Kind, Net, Params, Tape};
+use super::mlp::{clip_grad_norm, Adam, Kind, NamedTensor, Net, Params, Tape};
 use super::Snapshot;
 use crate::config::{AgentConfig, TrainingConfig};
 
@@ -50,6 +50,13 @@ pub struct UpdateOutcome {
     pub losses: Losses,
     /// New priorities of the sampled sequences, `[b]`.
     pub priorities: Vec<f32>,
+}
+
+/// A world model's training state as named tensors (see [`WorldModel::export_state`]).
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct ModelState {
+    pub tensors: Vec<NamedTensor>,
+    pub adam_steps: Vec<(String, i32)>,
 }
 
 struct Trained {
@@ -139,6 +146,60 @@ impl WorldModel {
             q2: self.q2.net.to_inference(),
             policy: self.policy.net.to_inference(),
         })
+    }
+
+    /// Everything training continues from: each network's weights (`dynamics.0.weight`, ...),
+    /// its Adam moments (`optim.dynamics.exp_avg.0.weight`, `...exp_avg_sq...`), the target
+    /// Qs (`q1_target.*`), and each optimiser's step count.
+    pub fn export_state(&self) -> ModelState {
+        let mut tensors = Vec::new();
+        let mut adam_steps = Vec::new();
+        for (name, t) in self.trained() {
+            let (step, m, v) = t.opt.state();
+            tensors.extend(t.net.p.named(&format!("{name}.")));
+            tensors.extend(m.named(&format!("optim.{name}.exp_avg.")));
+            tensors.extend(v.named(&format!("optim.{name}.exp_avg_sq.")));
+            adam_steps.push((name.to_string(), step));
+        }
+        tensors.extend(self.q1_target.p.named("q1_target."));
+        tensors.extend(self.q2_target.p.named("q2_target."));
+        ModelState { tensors, adam_steps }
+    }
+
+    /// Replaces weights, moments, targets and steps with `state`'s. Every tensor this model has
+    /// must be there with its shape (else nothing changes); tensors it does not know are left
+    /// to their owners (a GP section, say).
+    pub fn import_state(&mut self, state: &ModelState) -> Result<(), String> {
+        let by_name: std::collections::HashMap<String, NamedTensor> = state.tensors.iter().map(|t| (t.name.clone(), t.clone())).collect();
+        let steps: std::collections::HashMap<&str, i32> = state.adam_steps.iter().map(|(n, s)| (n.as_str(), *s)).collect();
+        let mut loaded = Vec::new();
+        for (name, t) in self.trained() {
+            let step = *steps.get(name).ok_or_else(|| format!("optimiser step of {name} is missing"))?;
+            let (_, m, v) = t.opt.state();
+            loaded.push((
+                t.net.p.from_named(&format!("{name}."), &by_name)?,
+                step,
+                m.from_named(&format!("optim.{name}.exp_avg."), &by_name)?,
+                v.from_named(&format!("optim.{name}.exp_avg_sq."), &by_name)?,
+            ));
+        }
+        let q1t = self.q1_target.p.from_named("q1_target.", &by_name)?;
+        let q2t = self.q2_target.p.from_named("q2_target.", &by_name)?;
+        for (t, (p, step, m, v)) in self.trained_mut().into_iter().zip(loaded) {
+            t.net.p = p;
+            t.opt.set_state(step, m, v);
+        }
+        self.q1_target.p = q1t;
+        self.q2_target.p = q2t;
+        Ok(())
+    }
+
+    fn trained(&self) -> [(&'static str, &Trained); 5] {
+        [("dynamics", &self.dynamics), ("reward", &self.reward), ("q1", &self.q1), ("q2", &self.q2), ("policy", &self.policy)]
+    }
+
+    fn trained_mut(&mut self) -> [&mut Trained; 5] {
+        [&mut self.dynamics, &mut self.reward, &mut self.q1, &mut self.q2, &mut self.policy]
     }
 
     /// π(z) plus clipped Gaussian noise, clamped to [-1, 1]; also returns the pass-through
@@ -338,5 +399,41 @@ mod tests {
         assert!(last.dynamics < 0.2 * first.dynamics, "dynamics {first:?} -> {last:?}");
         assert!(last.reward < 0.2 * first.reward, "reward {first:?} -> {last:?}");
         assert!(wm.snapshot(1, 301).unwrap().is_finite());
+    }
+
+    #[test]
+    fn exported_state_continues_training_exactly() {
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(11);
+        let mut cfg = AgentConfig::default();
+        cfg.model.hidden_dim = 16;
+        let (ds, da) = (3, 2);
+        let mut a = WorldModel::new(ds, da, &cfg, &mut rng).unwrap();
+        for _ in 0..5 {
+            a.update(&batch(3, 8, ds, da, &mut rng), &mut rng).unwrap();
+        }
+        let state = a.export_state();
+        let names: Vec<&str> = state.tensors.iter().map(|t| t.name.as_str()).collect();
+        for n in ["dynamics.0.weight", "q1.ln.weight", "optim.policy.exp_avg_sq.2.bias", "q2_target.1.weight"] {
+            assert!(names.contains(&n), "{n} not in {names:?}");
+        }
+        let w = state.tensors.iter().find(|t| t.name == "dynamics.0.weight").unwrap();
+        assert_eq!(w.shape, vec![16, ds + da], "PyTorch layout: out x in");
+        // A model built from another seed, given the state, continues identically.
+        let mut b = WorldModel::new(ds, da, &cfg, &mut rand_pcg::Pcg64::seed_from_u64(99)).unwrap();
+        b.import_state(&state).unwrap();
+        assert_eq!(b.export_state(), state);
+        let next = batch(3, 8, ds, da, &mut rng);
+        let (mut ra, mut rb) = (rand_pcg::Pcg64::seed_from_u64(5), rand_pcg::Pcg64::seed_from_u64(5));
+        let (la, lb) = (a.update(&next, &mut ra).unwrap().losses, b.update(&next, &mut rb).unwrap().losses);
+        assert_eq!(la, lb);
+        assert_eq!(a.export_state(), b.export_state());
+        // A wrong shape or a missing tensor is refused and changes nothing.
+        let mut wrong = state.clone();
+        wrong.tensors.retain(|t| t.name != "q1_target.2.bias");
+        let before = b.export_state();
+        assert!(b.import_state(&wrong).unwrap_err().contains("q1_target.2.bias"));
+        let other = WorldModel::new(ds + 1, da, &cfg, &mut rng).unwrap().export_state();
+        assert!(b.import_state(&other).unwrap_err().contains("shape"));
+        assert_eq!(b.export_state(), before);
     }
 }
