@@ -61,4 +61,5 @@ EXPOSE 50051
 STOPSIGNAL SIGTERM
 ENTRYPOINT ["/usr/local/bin/gpmpc-server"]
 # deploy/server.toml listens on loopback; inside a container it must listen on every address.
-CMD ["--config", "/etc/gpmpc/server.toml", "--listen", "0.0.0.0:50051"]
+# Sessions are kept in the volume and restored when the container restarts.
+CMD ["--config", "/etc/gpmpc/server.toml", "--listen", "0.0.0.0:50051", "--data-dir", "/var/lib/gpmpc"]

@@ -12,6 +12,8 @@ data:
     # In a pod the server must listen on every address (probes and the Services reach the pod IP).
     listen = "0.0.0.0:50051"
     plan_threads = 2              # = the container's CPU limit: one plan uses both threads
+    # The replica's own volume (the StatefulSet's claim "data"): sessions survive a restart.
+    data_dir = "/var/lib/gpmpc"
 
     [limits]
     # A 2-CPU replica serves about 20 plans/s at the default Pendulum configuration

@@ -98,6 +98,15 @@ fn main() -> anyhow::Result<()> {
         rt.block_on(run("data_dir, fsync before_ack", Some(base.join(format!("ack-{per_stream}"))), FsyncPolicy::BeforeAck, n, per_stream))?;
     }
 
+    // Restoring what the last 200-per-stream run stored: start() reads every log before it listens.
+    let dir = base.join("ack-200");
+    let t0 = Instant::now();
+    let restored = rt.block_on(server::start(ServerConfig { listen: ([127, 0, 0, 1], 0).into(), data_dir: Some(dir), ..ServerConfig::default() }))?;
+    let took = t0.elapsed();
+    let stored = restored.registry.list().iter().map(|s| s.status().transitions_stored).sum::<u64>();
+    rt.block_on(restored.shutdown())?;
+    println!("\nrestart: {stored} transitions restored from the log and serving after {:.1} ms", took.as_secs_f64() * 1e3);
+
     // One checkpoint at the default size (hidden 256, Pendulum dims).
     let model = WorldModel::new(3, 1, &AgentConfig::default(), &mut rand_pcg::Pcg64::seed_from_u64(1))?;
     let dir = base.join("checkpoints");
@@ -123,7 +132,7 @@ fn main() -> anyhow::Result<()> {
         bytes = std::fs::metadata(path)?.len();
     }
     times.sort();
-    println!("\ncheckpoint at hidden 256: {:.1} MB, export + encode + write + fsync + rename median {:.1} ms, max {:.1} ms", bytes as f64 / 1e6, pct(&times, 0.5), pct(&times, 1.0));
+    println!("checkpoint at hidden 256: {:.1} MB, export + encode + write + fsync + rename median {:.1} ms, max {:.1} ms", bytes as f64 / 1e6, pct(&times, 0.5), pct(&times, 1.0));
     let _ = std::fs::remove_dir_all(&base);
     Ok(())
 }

@@ -147,7 +147,10 @@ async fn configmap_server_toml_starts_the_server_and_the_probes_match_it() {
     let config = dir.join("server.toml");
     std::fs::write(&config, m["server_toml"].as_str().unwrap()).unwrap();
     let start = Instant::now();
-    let server = ServerProcess::start(&["--config", config.to_str().unwrap()]);
+    // Its data_dir is the replica's volume; here a temporary one stands in (the flag overrides).
+    assert!(m["server_toml"].as_str().unwrap().contains(&format!("data_dir = \"{}\"", m["data_mount"].as_str().unwrap())), "{}", m["server_toml"]);
+    let data = dir.join("data");
+    let server = ServerProcess::start(&["--config", config.to_str().unwrap(), "--data-dir", data.to_str().unwrap()]);
     eprintln!("gpmpc-server started with the ConfigMap's server.toml at {} in {:.1?}", server.url, start.elapsed());
 
     // The probes' questions, asked of that server: every probed service is SERVING.
@@ -194,7 +197,7 @@ fn systemd_unit_has_restart_data_dir_and_hardening() {
     let unit = std::fs::read_to_string(unit_file()).unwrap();
     let lines: Vec<&str> = unit.lines().map(str::trim).collect();
     for want in [
-        "ExecStart=/usr/local/bin/gpmpc-server --config /etc/gpmpc/server.toml",
+        "ExecStart=/usr/local/bin/gpmpc-server --config /etc/gpmpc/server.toml --data-dir /var/lib/gpmpc",
         "Restart=on-failure",
         "DynamicUser=yes",
         "StateDirectory=gpmpc",
