@@ -91,15 +91,27 @@ fn main() -> anyhow::Result<()> {
     println!("{total} Pendulum transitions per row, data directories under {}\n", base.display());
     println!("| storage | transitions per stream | transitions/s | ack p50 (ms) | ack p99 (ms) |");
     println!("|---|---|---|---|---|");
-    for per_stream in [200u64, 1] {
-        let n = if per_stream == 1 { total / 10 } else { total };
-        rt.block_on(run("memory only", None, FsyncPolicy::BeforeAck, n, per_stream))?;
-        rt.block_on(run("data_dir, fsync never", Some(base.join(format!("never-{per_stream}"))), FsyncPolicy::Never, n, per_stream))?;
-        rt.block_on(run("data_dir, fsync before_ack", Some(base.join(format!("ack-{per_stream}"))), FsyncPolicy::BeforeAck, n, per_stream))?;
+    // Two rounds in alternating order: on a shared machine the spread between rounds is the
+    // noise to read the differences against.
+    for round in 0..2 {
+        for per_stream in [200u64, 1] {
+            let n = if per_stream == 1 { total / 10 } else { total };
+            let mut runs: Vec<(&str, Option<PathBuf>, FsyncPolicy)> = vec![
+                ("memory only", None, FsyncPolicy::BeforeAck),
+                ("data_dir, fsync never", Some(base.join(format!("never-{per_stream}-{round}"))), FsyncPolicy::Never),
+                ("data_dir, fsync before_ack", Some(base.join(format!("ack-{per_stream}-{round}"))), FsyncPolicy::BeforeAck),
+            ];
+            if round == 1 {
+                runs.reverse();
+            }
+            for (label, dir, fsync) in runs {
+                rt.block_on(run(label, dir, fsync, n, per_stream))?;
+            }
+        }
     }
 
     // Restoring what the last 200-per-stream run stored: start() reads every log before it listens.
-    let dir = base.join("ack-200");
+    let dir = base.join("ack-200-1");
     let t0 = Instant::now();
     let restored = rt.block_on(server::start(ServerConfig { listen: ([127, 0, 0, 1], 0).into(), data_dir: Some(dir), ..ServerConfig::default() }))?;
     let took = t0.elapsed();
