@@ -348,7 +348,7 @@ fn status_text(s: &SessionStatus) -> String {
         ),
         None => "-".into(),
     };
-    let rows = [
+    let mut rows = vec![
         ("session id", s.session_id.clone()),
         ("name", s.name.clone()),
         ("mode", mode_name(s.mode).to_owned()),
@@ -364,6 +364,11 @@ fn status_text(s: &SessionStatus) -> String {
         ("plan latency p50", fmt_us(s.plan_latency_p50_us)),
         ("plan latency p99", fmt_us(s.plan_latency_p99_us)),
     ];
+    // Only a server with a data directory keeps sessions on disk.
+    if !s.durability.is_empty() {
+        rows.push(("latest checkpoint", format!("model version {}, {} updates", s.checkpoint_model_version, s.checkpoint_updates)));
+        rows.push(("durability", s.durability.clone()));
+    }
     let w = rows.iter().map(|(k, _)| k.len()).max().unwrap_or(0) + 1;
     rows.iter().map(|(k, v)| format!("{:<w$} {v}\n", format!("{k}:"), w = w)).collect()
 }
@@ -389,6 +394,9 @@ fn status_json(s: &SessionStatus) -> serde_json::Value {
         "observation_dim": s.observation_dim,
         "action_dim": s.action_dim,
         "trainer_state": s.trainer_state,
+        "checkpoint_model_version": s.checkpoint_model_version,
+        "checkpoint_updates": s.checkpoint_updates,
+        "durability": s.durability,
     })
 }
 
