@@ -105,7 +105,7 @@ pub(super) fn prepare(_id: &str, spec: &SessionSpec, launch: Launch) -> anyhow::
             m.updates_done,
             Losses { reward: m.losses[0], value: m.losses[1], dynamics: m.losses[2], policy: m.losses[3] },
             m.trainer_rng.clone().unwrap_or_else(|| trainer_rng(spec.seed)),
-            Some(CheckpointStatus { version: m.model_version, updates: m.updates_done, error: None }),
+            Some(CheckpointStatus { version: m.model_version, updates: m.updates_done, error: None, attempted: m.updates_done }),
         ),
         None => (0, 0, Losses::default(), trainer_rng(spec.seed), None),
     };

@@ -47,6 +47,8 @@ pub struct CheckpointStatus {
     pub updates: u64,
     /// Set when the latest attempt failed (the previous checkpoint stays the one restored).
     pub error: Option<String>,
+    /// Updates at the latest attempt: after a failure the next try waits another period.
+    pub attempted: u64,
 }
 
 /// What lockstep waiters watch.
@@ -148,11 +150,12 @@ impl Checkpointing {
         match result {
             Ok(()) => {
                 tracing::debug!(version, updates = done, ms = started.elapsed().as_millis() as u64, "checkpoint saved");
-                *st = CheckpointStatus { version, updates: done, error: None };
+                *st = CheckpointStatus { version, updates: done, error: None, attempted: done };
             }
             Err(e) => {
                 tracing::error!(version, updates = done, error = %e, "checkpoint failed; the previous one stays");
                 st.error = Some(format!("checkpoint at {done} updates failed: {e}"));
+                st.attempted = done;
             }
         }
     }
@@ -224,7 +227,8 @@ pub fn run_trainer_with(shared: Arc<TrainingShared>, mut model: WorldModel, mut 
                     version += 1;
                     shared.snapshot.store(Arc::new(snap));
                     if let Some(ck) = checkpointing.as_mut() {
-                        if done >= shared.checkpoint.lock().updates + ck.every_updates {
+                        let last = { let st = shared.checkpoint.lock(); st.updates.max(st.attempted) };
+                        if done >= last + ck.every_updates {
                             ck.save(&shared, &model, version, done, &rng);
                         }
                     }
