@@ -253,3 +253,88 @@ impl Registry {
         Ok(restored)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::AgentConfig;
+    use crate::train::replay::StoredTransition;
+    use crate::world::Snapshot;
+    use std::time::{Duration, Instant};
+
+    fn spec() -> SessionSpec {
+        let mut config = AgentConfig::default();
+        config.model.hidden_dim = 16;
+        config.training.batch_size = 8;
+        config.training.seed_steps = 10;
+        config.training.initial_updates = Some(10);
+        config.planner.num_samples = 16;
+        config.planner.num_elites = 4;
+        config.planner.num_policy_trajectories = 2;
+        SessionSpec { name: "restore".into(), obs_dim: 2, act_dim: 1, action_low: vec![-1.0], action_high: vec![1.0], seed: 5, config }
+    }
+
+    fn transition(i: u64) -> StoredTransition {
+        let x = i as f32 * 0.1;
+        StoredTransition { episode: i / 20, step: i % 20, obs: vec![x.sin(), x.cos()], action: vec![(x * 3.0).sin()], reward: -x.sin().abs(), next_obs: vec![(x + 0.1).sin(), (x + 0.1).cos()], terminated: false }
+    }
+
+    fn registry(dir: &std::path::Path) -> Registry {
+        let config = DurabilityConfig { checkpoint_every_updates: 7, ..DurabilityConfig::default() };
+        Registry::with_durability(4, Some(Durability { store: Store::open(dir).unwrap(), config }))
+    }
+
+    fn weights(s: &Snapshot) -> Vec<(Vec<f32>, Vec<f32>)> {
+        [&s.dynamics, &s.reward, &s.q1, &s.q2, &s.policy]
+            .iter()
+            .flat_map(|m| m.layers.iter())
+            .map(|l| ((0..l.weight_t.ncols()).flat_map(|j| l.weight_t.col_as_slice(j).to_vec()).collect(), l.bias.clone()))
+            .collect()
+    }
+
+    #[test]
+    fn a_stopped_and_restored_session_has_the_published_weights_replay_and_position() {
+        let dir = std::env::temp_dir().join(format!("gpmpc-restore-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let reg = registry(&dir);
+        let (s, created) = reg.create(spec()).unwrap();
+        assert!(created);
+        s.store((0..40).map(transition)).unwrap();
+        s.sync().unwrap();
+        let deadline = Instant::now() + Duration::from_secs(60);
+        while s.status().updates_done < s.status().updates_due {
+            assert!(Instant::now() < deadline, "{:?}", s.status().trainer_state);
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        let (before, status) = (s.current_snapshot(), s.status());
+        assert!(before.version >= 1 && status.updates_done == 40);
+        reg.shutdown_all();
+        let ck = s.status();
+        assert_eq!((ck.checkpoint_version, ck.checkpoint_updates), (before.version, 40), "a stop checkpoints the published model");
+
+        let reg = registry(&dir);
+        assert_eq!(reg.restore_all().unwrap(), 1);
+        let r = reg.get(&s.id).expect("restored under its id");
+        assert_eq!(r.spec, spec());
+        let (after, st) = (r.current_snapshot(), r.status());
+        assert_eq!((after.version, after.updates), (before.version, before.updates));
+        assert_eq!(weights(&after), weights(&before), "the restored snapshot is the published one, bit for bit");
+        assert_eq!((st.transitions_stored, st.updates_done, st.losses), (40, 40, status.losses));
+        assert!(st.durability.contains("restored 40 transitions") && st.durability.contains("40 updates"), "{}", st.durability);
+        // The replay is back: the trainer samples from it as soon as updates are due again.
+        r.store((40..45).map(transition)).unwrap();
+        let deadline = Instant::now() + Duration::from_secs(60);
+        while r.status().updates_done < 45 {
+            assert!(Instant::now() < deadline, "{:?}", r.status());
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        // Creating it again by name finds it; deleting it removes its folder.
+        let (again, created) = reg.create(spec()).unwrap();
+        assert!(!created && again.id == s.id);
+        reg.remove(&s.id).unwrap();
+        assert!(!dir.join("sessions").join(&s.id).exists());
+        reg.shutdown_all();
+        assert_eq!(registry(&dir).restore_all().unwrap(), 0);
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}
