@@ -154,6 +154,12 @@ impl CheckpointDir {
                 return (None, problems);
             }
         };
+        // A checkpoint being written when the server died: never renamed, never complete.
+        if let Ok(entries) = std::fs::read_dir(&self.dir) {
+            for path in entries.flatten().map(|e| e.path()).filter(|p| p.extension().is_some_and(|x| x == "tmp")) {
+                let _ = std::fs::remove_file(path);
+            }
+        }
         for (_, path) in files.into_iter().rev() {
             let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
             let loaded = std::fs::read(&path).map_err(|e| e.to_string()).and_then(|b| decode(&b)).and_then(|ck| accept(&ck).map(|()| ck));
@@ -235,6 +241,11 @@ mod tests {
         assert_eq!(names, vec![20, 30]);
         let (got, problems) = cd.load_latest(|_| Ok(()));
         assert_eq!((got.unwrap().0.meta.updates_done, problems.len()), (30, 0));
+        // An interrupted write leaves only a temporary file: ignored, then removed.
+        std::fs::write(dir.join("ckpt-000000000040.tmp"), b"half a checkpoint").unwrap();
+        let (got, problems) = cd.load_latest(|_| Ok(()));
+        assert_eq!((got.unwrap().0.meta.updates_done, problems.len()), (30, 0));
+        assert!(!dir.join("ckpt-000000000040.tmp").exists());
         // Corrupt the newest: the one before it is used, and the problem is named.
         let newest = dir.join("ckpt-000000000030.safetensors");
         let mut b = std::fs::read(&newest).unwrap();
