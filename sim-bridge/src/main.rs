@@ -345,8 +345,10 @@ async fn inducing_after_episode(client: &mut GpmpcClient, session: &str, agent: 
     }
     let waited = Instant::now();
     while gp.refits_done < refits_due {
-        if waited.elapsed().as_secs() > 600 {
-            bail!("the refit after {sent} transitions did not finish within 600 s");
+        // As long as a lockstep plan would wait for it: an hour covers the largest config on a
+        // loaded machine; longer means the trainer is stuck.
+        if waited.elapsed().as_secs() > 3600 {
+            bail!("the refit after {sent} transitions did not finish within an hour");
         }
         tokio::time::sleep(std::time::Duration::from_millis(5)).await;
         gp = client.status(session).await?.gp.unwrap_or_default();

@@ -14,8 +14,9 @@
 //!   B = I + L⁻¹ C L⁻ᵀ  (B ⪰ I, so it always factors),  K_ZZ + C = L B Lᵀ,
 //! the usual stable form of the DTC/Titsias posterior; a = L⁻ᵀ B⁻¹ L⁻¹ c is the same vector.
 //!
-//! C is accumulated over blocks of rows of X (C += K_Zb K_bZ, lower triangle only), so K_ZX
-//! is never materialised: n = 15,000, m = 1,024 needs one 1,024-row block (8 MB) at a time.
+//! B is accumulated over blocks of rows of X (B += σ⁻² A Aᵀ with A = L⁻¹ K_Zb, lower triangle
+//! only), so K_ZX is never materialised: n = 15,000, m = 1,024 needs one 1,024-row block (8 MB)
+//! at a time, and B stays a Gram matrix plus I however ill-conditioned K_ZZ is.
 
 use faer::linalg::matmul::matmul;
 use faer::linalg::matmul::triangular::{matmul as tri_matmul, BlockStructure};
@@ -93,12 +94,16 @@ impl VariationalCache {
         let l_zz = psd_safe_cholesky(kzz.as_ref(), &opts.jitter, par, "K_ZZ")?;
         drop(kzz);
 
-        // C (lower triangle) and c, accumulated block by block, both already × σ⁻².
+        // B = I + L⁻¹ C L⁻ᵀ and L⁻¹ c, accumulated block by block as σ⁻² A Aᵀ and σ⁻² A r with
+        // A = L⁻¹ K_Zb: B is then a Gram matrix plus I by construction, so rounding cannot make
+        // it indefinite (forming C first and solving on both sides did, at m = 256 on Pendulum
+        // data with K_ZZ near its jitter floor).
         let inv_noise = 1.0 / noise;
-        let mut cmat = Mat::<f64>::zeros(m, m);
+        let mut bmat = Mat::<f64>::zeros(m, m);
         let mut cvec = Mat::<f64>::zeros(m, 1);
         let block = opts.block_rows.max(1);
         let mut kb = Mat::<f64>::zeros(block.min(n), m);
+        let mut at = Mat::<f64>::zeros(m, block.min(n));
         let mut rb = vec![0.0; block.min(n)];
         let mut start = 0;
         while start < n {
@@ -106,44 +111,36 @@ impl VariationalCache {
             let b = end - start;
             if kb.nrows() != b {
                 kb = Mat::zeros(b, m);
+                at = Mat::zeros(m, b);
             }
             kernel.cross_prepared(&xp, start..end, &zp, &mut kb);
+            at.copy_from(kb.transpose());
+            l_zz.solve_l_in_place(at.as_mut(), par);
             rb.truncate(0);
             rb.extend(y[start..end].iter().map(|v| v - mean));
             tri_matmul(
-                cmat.as_mut(),
+                bmat.as_mut(),
                 BlockStructure::TriangularLower,
                 Accum::Add,
-                kb.as_ref().transpose(),
+                at.as_ref(),
                 BlockStructure::Rectangular,
-                kb.as_ref(),
+                at.as_ref().transpose(),
                 BlockStructure::Rectangular,
                 inv_noise,
                 par,
             );
-            matmul(cvec.as_mut(), Accum::Add, kb.as_ref().transpose(), MatRef::from_column_major_slice(&rb, b, 1), inv_noise, par);
+            matmul(cvec.as_mut(), Accum::Add, at.as_ref(), MatRef::from_column_major_slice(&rb, b, 1), inv_noise, par);
             after_faer();
             start = end;
         }
-        drop(kb);
-        for j in 0..m {
-            for i in j + 1..m {
-                cmat[(j, i)] = cmat[(i, j)];
-            }
-        }
-        // B = I + L⁻¹ C L⁻ᵀ: T = L⁻¹ C, then L⁻¹ Tᵀ (C symmetric ⇒ Tᵀ = C L⁻ᵀ).
-        l_zz.solve_l_in_place(cmat.as_mut(), par);
-        let mut bmat = cmat.transpose().to_owned();
-        drop(cmat);
-        l_zz.solve_l_in_place(bmat.as_mut(), par);
+        drop((kb, at));
         for i in 0..m {
             bmat[(i, i)] += 1.0;
         }
         let l_b = psd_safe_cholesky(bmat.as_ref(), &opts.jitter, par, "I + L⁻¹CL⁻ᵀ")?;
         drop(bmat);
 
-        // a = L⁻ᵀ B⁻¹ L⁻¹ c.
-        l_zz.solve_l_in_place(cvec.as_mut(), par);
+        // a = L⁻ᵀ B⁻¹ (L⁻¹ c).
         l_b.solve_in_place(cvec.as_mut(), par);
         l_zz.solve_lt_in_place(cvec.as_mut(), par);
         let a: Vec<f64> = cvec.col_as_slice(0).to_vec();
