@@ -61,6 +61,7 @@ struct RefitFigures {
     pivots_s: f64,
     cache_s: f64,
     total_s: f64,
+    cpu_s: f64,
 }
 
 #[derive(Serialize)]
@@ -267,7 +268,9 @@ pub async fn run(iters: usize, json: Option<PathBuf>, gp_only: bool) -> anyhow::
     // Full refits: one MLL step + inducing points + caches, on the 2-thread pool.
     let mut refits = Vec::new();
     for (label, n, d, b, m, fps) in [("Pendulum n=3,200 m=256", 3200usize, 4usize, 4usize, 256usize, 0usize), ("Swimmer n=15,000 m=1,024 (4,096 FPS)", 15_000, 10, 9, 1024, 4096)] {
+        let cpu0 = process_cpu_s();
         let (_, rep) = pool.install(|| timed_refit(KernelKind::Rbf, n, d, b, m, fps))?;
+        let cpu_s = process_cpu_s() - cpu0;
         let r = RefitFigures {
             label: label.into(),
             n,
@@ -281,10 +284,11 @@ pub async fn run(iters: usize, json: Option<PathBuf>, gp_only: bool) -> anyhow::
             pivots_s: rep.pivots_s,
             cache_s: rep.cache_s,
             total_s: rep.total_s,
+            cpu_s,
         };
         println!(
-            "refit {:<38} B {:>2}: total {:.2} s = MLL step {:.3} + FPS {:.2} + pivoted Cholesky {:.2} + caches {:.2} (m = {})",
-            r.label, b, r.total_s, r.hyper_step_s, r.fps_s, r.pivots_s, r.cache_s, r.inducing_points
+            "refit {:<38} B {:>2}: total {:.2} s = MLL step {:.3} + FPS {:.2} + pivoted Cholesky {:.2} + caches {:.2} (m = {}); CPU {:.2} s",
+            r.label, b, r.total_s, r.hyper_step_s, r.fps_s, r.pivots_s, r.cache_s, r.inducing_points, r.cpu_s
         );
         refits.push(r);
     }
