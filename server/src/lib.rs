@@ -7,9 +7,12 @@
 //! - [`session`]: one controller's agent, and the registry of all of them.
 //!
 //! [`rpc`] is the thin tonic layer over them and [`server`] assembles the process.
+//! [`metrics`] holds the Prometheus figures (no networking); [`metrics_http`] serves them.
 
 pub mod config;
 pub mod gp;
+pub mod metrics;
+pub mod metrics_http;
 pub mod plan;
 pub mod rpc;
 pub mod server;

@@ -3,6 +3,7 @@
 //! the sim-bridge's embedded server alike.
 
 use std::net::SocketAddr;
+use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -11,6 +12,9 @@ use serde::Deserialize;
 use tokio::net::TcpListener;
 use tokio_stream::wrappers::TcpListenerStream;
 
+use tonic::service::interceptor::InterceptedService;
+
+use crate::rpc::auth::BearerAuth;
 use crate::rpc::PlannerService;
 use crate::session::Registry;
 
@@ -27,6 +31,14 @@ pub struct Limits {
     /// How long a lockstep plan without a deadline may wait for the trainer.
     #[serde(with = "secs")]
     pub lockstep_wait_limit: Duration,
+    /// Plans admitted to the planning pool at once, queued or running, over all sessions;
+    /// one more is refused at once with RESOURCE_EXHAUSTED instead of queuing without bound.
+    pub max_queued_plans: usize,
+    /// Plans of one session in flight at once (lockstep waits included), so that one
+    /// session's flood cannot take every slot of the queue from the others.
+    pub max_plans_per_session: usize,
+    /// HTTP/2 streams (concurrent calls) per client connection.
+    pub max_concurrent_streams: u32,
 }
 
 mod secs {
@@ -50,8 +62,73 @@ impl Default for Limits {
             max_replay_capacity: 2_000_000,
             max_message_bytes: 1 << 20,
             lockstep_wait_limit: Duration::from_secs(600),
+            max_queued_plans: 8,
+            max_plans_per_session: 4,
+            max_concurrent_streams: 128,
         }
     }
+}
+
+/// A value that never appears in logs or `Debug` output (bearer tokens).
+#[derive(Clone, PartialEq, Eq, Deserialize)]
+#[serde(transparent)]
+pub struct Secret(pub String);
+
+impl std::fmt::Debug for Secret {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("\"<redacted>\"")
+    }
+}
+
+/// Serving over TLS (rustls): PEM files of the certificate chain and its private key.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TlsConfig {
+    pub cert: PathBuf,
+    pub key: PathBuf,
+}
+
+/// Bearer-token authentication of every RPC except `grpc.health.v1.Health`. Off while no
+/// token is configured.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct AuthConfig {
+    /// Tokens accepted (`authorization: Bearer <token>`).
+    pub tokens: Vec<Secret>,
+    /// An environment variable read at start for more tokens, comma-separated; a secret
+    /// store can fill it without the tokens ever being written into the config file.
+    pub tokens_env: String,
+}
+
+impl Default for AuthConfig {
+    fn default() -> Self {
+        Self { tokens: Vec::new(), tokens_env: "GPMPC_TOKENS".into() }
+    }
+}
+
+impl AuthConfig {
+    /// The file's tokens plus those in `tokens_env`, each checked (messages never quote a token).
+    pub fn resolve(&self) -> anyhow::Result<Vec<Secret>> {
+        let mut tokens = self.tokens.clone();
+        for (i, t) in tokens.iter().enumerate() {
+            check_token(&t.0).map_err(|why| anyhow::anyhow!("auth.tokens[{i}]: {why}"))?;
+        }
+        if let Ok(list) = std::env::var(&self.tokens_env) {
+            for (i, t) in list.split(',').map(str::trim).filter(|t| !t.is_empty()).enumerate() {
+                check_token(t).map_err(|why| anyhow::anyhow!("{} (token {i}): {why}", self.tokens_env))?;
+                tokens.push(Secret(t.to_owned()));
+            }
+        }
+        Ok(tokens)
+    }
+}
+
+fn check_token(t: &str) -> Result<(), &'static str> {
+    // Visible ASCII only, so that every token is a valid header value as it is.
+    if t.len() < 16 || t.len() > 1024 || !t.bytes().all(|b| b.is_ascii_graphic()) {
+        return Err("a token must be 16 to 1024 visible ASCII characters");
+    }
+    Ok(())
 }
 
 /// The server's configuration file (TOML); command-line flags override it.
@@ -61,30 +138,62 @@ pub struct ServerConfig {
     pub listen: SocketAddr,
     /// Threads of the planning pool (plans also split each rollout step over two of them).
     pub plan_threads: usize,
+    /// Address of the Prometheus `/metrics` HTTP endpoint; none: not served.
+    pub metrics_listen: Option<SocketAddr>,
     pub limits: Limits,
+    pub tls: Option<TlsConfig>,
+    pub auth: AuthConfig,
 }
 
 impl Default for ServerConfig {
     fn default() -> Self {
-        Self { listen: ([127, 0, 0, 1], 50051).into(), plan_threads: 2, limits: Limits::default() }
+        Self {
+            listen: ([127, 0, 0, 1], 50051).into(),
+            plan_threads: 2,
+            metrics_listen: None,
+            limits: Limits::default(),
+            tls: None,
+            auth: AuthConfig::default(),
+        }
     }
 }
 
 impl ServerConfig {
     pub fn from_toml(text: &str) -> anyhow::Result<Self> {
         let cfg: ServerConfig = toml::from_str(text)?;
-        anyhow::ensure!(cfg.plan_threads >= 1 && cfg.plan_threads <= 256, "plan_threads: must be in 1..=256");
-        anyhow::ensure!(cfg.limits.max_message_bytes >= 1024, "limits.max_message_bytes: must be at least 1024");
+        cfg.validate()?;
         Ok(cfg)
+    }
+
+    /// Checks every value the file may set; the error names the key.
+    pub fn validate(&self) -> anyhow::Result<()> {
+        let l = &self.limits;
+        anyhow::ensure!(self.plan_threads >= 1 && self.plan_threads <= 256, "plan_threads: must be in 1..=256");
+        anyhow::ensure!(l.max_message_bytes >= 1024, "limits.max_message_bytes: must be at least 1024");
+        anyhow::ensure!(l.max_sessions >= 1, "limits.max_sessions: must be at least 1");
+        anyhow::ensure!(l.max_observation_dim >= 1, "limits.max_observation_dim: must be at least 1");
+        anyhow::ensure!(l.max_action_dim >= 1, "limits.max_action_dim: must be at least 1");
+        anyhow::ensure!(l.max_replay_capacity >= 2, "limits.max_replay_capacity: must be at least 2");
+        anyhow::ensure!((1..=1 << 20).contains(&l.max_queued_plans), "limits.max_queued_plans: must be in 1..=1048576");
+        anyhow::ensure!((1..=1 << 20).contains(&l.max_plans_per_session), "limits.max_plans_per_session: must be in 1..=1048576");
+        anyhow::ensure!(l.max_concurrent_streams >= 1, "limits.max_concurrent_streams: must be at least 1");
+        anyhow::ensure!(!self.auth.tokens_env.is_empty(), "auth.tokens_env: must name an environment variable");
+        for (i, t) in self.auth.tokens.iter().enumerate() {
+            check_token(&t.0).map_err(|why| anyhow::anyhow!("auth.tokens[{i}]: {why}"))?;
+        }
+        Ok(())
     }
 }
 
 /// A running server: its address and the means to stop it.
 pub struct RunningServer {
     pub addr: SocketAddr,
+    /// Where `/metrics` is served, when `metrics_listen` is set.
+    pub metrics_addr: Option<SocketAddr>,
     pub registry: Arc<Registry>,
     shutdown: Option<tokio::sync::oneshot::Sender<()>>,
     task: tokio::task::JoinHandle<Result<(), tonic::transport::Error>>,
+    metrics_task: Option<tokio::task::JoinHandle<()>>,
 }
 
 impl RunningServer {
@@ -92,6 +201,9 @@ impl RunningServer {
     pub async fn shutdown(mut self) -> anyhow::Result<()> {
         if let Some(tx) = self.shutdown.take() {
             let _ = tx.send(());
+        }
+        if let Some(t) = self.metrics_task.take() {
+            t.abort();
         }
         self.task.await??;
         let registry = self.registry.clone();
@@ -108,6 +220,16 @@ impl RunningServer {
 
 /// Binds `config.listen` (port 0 picks a free one) and starts serving in the background.
 pub async fn start(config: ServerConfig) -> anyhow::Result<RunningServer> {
+    config.validate()?;
+    let tokens = config.auth.resolve()?;
+    let tls = match &config.tls {
+        Some(t) => {
+            let read = |p: &PathBuf, key: &str| std::fs::read(p).map_err(|e| anyhow::anyhow!("tls.{key}: {}: {e}", p.display()));
+            let identity = tonic::transport::Identity::from_pem(read(&t.cert, "cert")?, read(&t.key, "key")?);
+            Some(tonic::transport::ServerTlsConfig::new().identity(identity))
+        }
+        None => None,
+    };
     let listener = TcpListener::bind(config.listen).await?;
     let addr = listener.local_addr()?;
     let registry = Arc::new(Registry::new(config.limits.max_sessions));
@@ -121,6 +243,7 @@ pub async fn start(config: ServerConfig) -> anyhow::Result<RunningServer> {
     let service = PlannerService::new(registry.clone(), pool, config.limits.clone());
     let max = config.limits.max_message_bytes;
     let planner = PlannerServer::new(service).max_decoding_message_size(max).max_encoding_message_size(max);
+    let auth = BearerAuth::new(tokens.iter().map(|t| t.0.as_bytes().to_vec()).collect());
 
     let (health_reporter, health_service) = tonic_health::server::health_reporter();
     health_reporter.set_serving::<PlannerServer<PlannerService>>().await;
@@ -129,21 +252,46 @@ pub async fn start(config: ServerConfig) -> anyhow::Result<RunningServer> {
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
         .build_v1()?;
 
+    let (metrics_addr, metrics_task) = match config.metrics_listen {
+        Some(at) => {
+            let (bound, task) = crate::metrics_http::serve(at, registry.clone()).await?;
+            (Some(bound), Some(task))
+        }
+        None => (None, None),
+    };
+
+    let mut builder = tonic::transport::Server::builder()
+        .tcp_nodelay(true)
+        .max_concurrent_streams(config.limits.max_concurrent_streams);
+    if let Some(tls) = tls {
+        builder = builder.tls_config(tls)?;
+    }
     let (tx, rx) = tokio::sync::oneshot::channel::<()>();
     let incoming = TcpListenerStream::new(listener);
+    let router = builder
+        // Health stays open: load balancers and kubelet probes carry no token.
+        .add_service(health_service)
+        .add_service(InterceptedService::new(reflection, auth.clone()))
+        .add_service(InterceptedService::new(planner, auth.clone()));
     let task = tokio::spawn(async move {
-        tonic::transport::Server::builder()
-            .tcp_nodelay(true)
-            .add_service(health_service)
-            .add_service(reflection)
-            .add_service(planner)
+        router
             .serve_with_incoming_shutdown(incoming, async {
                 let _ = rx.await;
             })
             .await
     });
-    tracing::info!(%addr, plan_threads = config.plan_threads, "gpmpc server listening");
-    Ok(RunningServer { addr, registry, shutdown: Some(tx), task })
+    tracing::info!(
+        %addr,
+        plan_threads = config.plan_threads,
+        tls = config.tls.is_some(),
+        auth = if auth.enabled() { "bearer tokens" } else { "off" },
+        metrics = ?metrics_addr,
+        "gpmpc server listening"
+    );
+    if !addr.ip().is_loopback() && !auth.enabled() {
+        tracing::warn!(%addr, "listening beyond loopback without authentication");
+    }
+    Ok(RunningServer { addr, metrics_addr, registry, shutdown: Some(tx), task, metrics_task })
 }
 
 #[cfg(test)]

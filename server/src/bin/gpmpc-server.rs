@@ -22,7 +22,11 @@ struct Args {
     /// Threads of the planning pool (overrides the file).
     #[arg(long)]
     plan_threads: Option<usize>,
-    /// Print the address actually bound (useful with port 0) as the first stdout line.
+    /// Address of the Prometheus /metrics endpoint (overrides the file's `metrics_listen`).
+    #[arg(long)]
+    metrics_listen: Option<SocketAddr>,
+    /// Print the address actually bound (useful with port 0) as the first stdout line, and
+    /// the metrics endpoint's as a second line `metrics <addr>` when it is served.
     #[arg(long)]
     print_addr: bool,
 }
@@ -43,6 +47,9 @@ fn main() -> anyhow::Result<()> {
     if let Some(l) = args.listen {
         config.listen = l;
     }
+    if let Some(m) = args.metrics_listen {
+        config.metrics_listen = Some(m);
+    }
     if let Some(n) = args.plan_threads {
         anyhow::ensure!(n >= 1, "--plan-threads must be at least 1");
         config.plan_threads = n;
@@ -52,6 +59,9 @@ fn main() -> anyhow::Result<()> {
         let running = server::start(config).await?;
         if args.print_addr {
             println!("{}", running.addr);
+            if let Some(m) = running.metrics_addr {
+                println!("metrics {m}");
+            }
         }
         running.serve_until(shutdown_signal()).await?;
         tracing::info!("gpmpc server stopped");

@@ -1,6 +1,10 @@
-//! The gRPC layer: the `gpmpc.v1.Planner` service. It validates, finds the session, and hands
-//! the work to the learning core; plans run on the compute pool, never on tokio's workers.
+//! The gRPC layer: the `gpmpc.v1.Planner` service. It validates, finds the session, admits
+//! the plan past the overload bounds (`admission`), and hands the work to the learning core;
+//! plans run on the compute pool, never on tokio's workers. `auth` is the bearer-token check
+//! in front of it.
 
+pub mod admission;
+pub mod auth;
 pub mod validate;
 
 use std::sync::Arc;
@@ -11,11 +15,12 @@ use gpmpc_proto::v1::planner_server::Planner;
 use tokio_stream::StreamExt;
 use tonic::{Request, Response, Status, Streaming};
 
-use crate::config::{AgentConfig, Mode};
+use crate::config::Mode;
+use crate::metrics::metrics;
 use crate::plan::PlanError;
 use crate::server::Limits;
-use crate::session::{Registry, RegistryError, Session, SessionSpec};
-use crate::train::replay::StoredTransition;
+use crate::session::{Registry, RegistryError, Session};
+use admission::Admission;
 
 /// Margin kept before the caller's deadline, so our DEADLINE_EXCEEDED reaches the client
 /// before tonic's own timeout layer cancels the call.
@@ -25,16 +30,33 @@ pub struct PlannerService {
     registry: Arc<Registry>,
     pool: Arc<rayon::ThreadPool>,
     limits: Limits,
+    admission: Admission,
 }
 
 impl PlannerService {
     pub fn new(registry: Arc<Registry>, pool: Arc<rayon::ThreadPool>, limits: Limits) -> Self {
-        Self { registry, pool, limits }
+        let admission = Admission::new(limits.max_queued_plans, limits.max_plans_per_session);
+        Self { registry, pool, limits, admission }
     }
 
     fn session(&self, id: &str) -> Result<Arc<Session>, Status> {
         validate::session_id(id)?;
         self.registry.get(id).ok_or_else(|| Status::not_found(format!("session_id: no session {id:?}")))
+    }
+}
+
+/// Counts an answered RPC by method and code.
+fn counted<T>(method: &str, r: Result<Response<T>, Status>) -> Result<Response<T>, Status> {
+    metrics().count_rpc(method, r.as_ref().map_or_else(|s| s.code(), |_| tonic::Code::Ok));
+    r
+}
+
+/// Decrements a gauge when dropped (a lockstep wait that ends in any way).
+struct GaugeGuard(&'static prometheus_client::metrics::gauge::Gauge);
+
+impl Drop for GaugeGuard {
+    fn drop(&mut self) {
+        self.0.dec();
     }
 }
 
@@ -59,42 +81,42 @@ fn deadline_exceeded(what: &str) -> Status {
     Status::deadline_exceeded(format!("{what} could not finish before the request deadline"))
 }
 
-fn to_stored(session: &Session, t: &pb::Transition) -> Result<StoredTransition, String> {
-    let (ds, da) = (session.spec.obs_dim, session.spec.act_dim);
-    let check = |field: &str, v: &[f32], n: usize| validate::finite_vector(field, v, n).map_err(|s| s.message().to_string());
-    check("observation", &t.observation, ds)?;
-    check("action", &t.action, da)?;
-    check("next_observation", &t.next_observation, ds)?;
-    if !t.reward.is_finite() || t.reward.abs() > f32::MAX as f64 {
-        return Err(format!("reward: must be a finite f32, got {}", t.reward));
-    }
-    Ok(StoredTransition {
-        episode: t.episode,
-        step: t.step,
-        obs: t.observation.clone(),
-        action: session.normalize_action(&t.action),
-        reward: t.reward as f32,
-        next_obs: t.next_observation.clone(),
-        terminated: t.terminated,
-    })
-}
-
 #[tonic::async_trait]
 impl Planner for PlannerService {
     async fn create_session(&self, request: Request<pb::CreateSessionRequest>) -> Result<Response<pb::CreateSessionResponse>, Status> {
-        let r = request.into_inner();
-        validate::session_name(&r.name)?;
-        let obs_dim = validate::observation_dim(r.observation_dim, &self.limits)?;
-        let act_dim = validate::action_dim(r.action_dim, &self.limits)?;
-        validate::bounds(&r.action_low, &r.action_high, act_dim)?;
-        let config = AgentConfig::from_proto(r.config.as_ref()).map_err(|e| validate::invalid(&format!("config.{}", e.field), e.reason))?;
-        if config.training.replay_capacity as usize > self.limits.max_replay_capacity {
-            return Err(validate::invalid(
-                "config.training.replay_capacity",
-                format!("exceeds this server's limit of {}", self.limits.max_replay_capacity),
-            ));
+        counted("CreateSession", self.create_session_inner(request.into_inner()).await)
+    }
+
+    async fn plan(&self, request: Request<pb::PlanRequest>) -> Result<Response<pb::PlanResponse>, Status> {
+        let received = Instant::now();
+        let r = counted("Plan", self.plan_inner(request, received).await);
+        if r.is_ok() {
+            metrics().plan_duration.observe(received.elapsed().as_secs_f64());
         }
-        let spec = SessionSpec { name: r.name, obs_dim, act_dim, action_low: r.action_low, action_high: r.action_high, seed: r.seed, config };
+        r
+    }
+
+    async fn stream_transitions(&self, request: Request<Streaming<pb::Transition>>) -> Result<Response<pb::StreamTransitionsResponse>, Status> {
+        counted("StreamTransitions", self.stream_transitions_inner(request).await)
+    }
+
+    async fn get_status(&self, request: Request<pb::GetStatusRequest>) -> Result<Response<pb::SessionStatus>, Status> {
+        counted("GetStatus", self.get_status_inner(request))
+    }
+
+    async fn list_sessions(&self, _request: Request<pb::ListSessionsRequest>) -> Result<Response<pb::ListSessionsResponse>, Status> {
+        counted("ListSessions", self.list_sessions_inner())
+    }
+
+    async fn delete_session(&self, request: Request<pb::DeleteSessionRequest>) -> Result<Response<pb::DeleteSessionResponse>, Status> {
+        counted("DeleteSession", self.delete_session_inner(request.into_inner()).await)
+    }
+}
+
+impl PlannerService {
+    async fn create_session_inner(&self, r: pb::CreateSessionRequest) -> Result<Response<pb::CreateSessionResponse>, Status> {
+        let spec = validate::create_request(r, &self.limits)?;
+        let (obs_dim, act_dim) = (spec.obs_dim, spec.act_dim);
         let registry = self.registry.clone();
         let created = tokio::task::spawn_blocking(move || registry.create(spec))
             .await
@@ -118,11 +140,11 @@ impl Planner for PlannerService {
         }
     }
 
-    async fn plan(&self, request: Request<pb::PlanRequest>) -> Result<Response<pb::PlanResponse>, Status> {
-        let received = Instant::now();
+    async fn plan_inner(&self, request: Request<pb::PlanRequest>, received: Instant) -> Result<Response<pb::PlanResponse>, Status> {
         let deadline = deadline_of(&request, received);
         let r = request.into_inner();
-        let session = self.session(&r.session_id)?;
+        validate::session_id(&r.session_id)?;
+        let (session, session_permit) = self.admission.enter_session(&self.registry, &r.session_id)?;
         validate::finite_vector("observation", &r.observation, session.spec.obs_dim)?;
 
         if session.config().mode != Mode::Lockstep && r.wait_for_transitions.is_some() {
@@ -131,21 +153,35 @@ impl Planner for PlannerService {
         if session.config().mode == Mode::Lockstep {
             let wait_until = deadline.unwrap_or(received + self.limits.lockstep_wait_limit);
             let mut progress = session.progress();
+            let mut deleted = session_permit.deleted();
             let want = r.wait_for_transitions.unwrap_or(0);
+            metrics().lockstep_waiters.inc();
+            let _waiting = GaugeGuard(&metrics().lockstep_waiters);
             let caught_up = progress.wait_for(|p| p.stored >= want && (p.starved || p.updates_done >= session.updates_due_for(p.stored)));
-            let waited = tokio::time::timeout_at(wait_until.into(), caught_up).await.map(|r| r.is_ok());
-            match waited {
-                Ok(true) => {}
-                Ok(false) => return Err(Status::not_found(format!("session_id: session {:?} was deleted", r.session_id))),
-                Err(_) => return Err(deadline_exceeded("waiting for the lockstep trainer")),
+            let gone = || Status::not_found(format!("session_id: session {:?} was deleted while this plan waited for it", r.session_id));
+            tokio::select! {
+                waited = caught_up => if waited.is_err() { return Err(gone()) },
+                _ = deleted.wait_for(|d| *d) => return Err(gone()),
+                _ = tokio::time::sleep_until(wait_until.into()) => return Err(deadline_exceeded("waiting for the lockstep trainer")),
             }
         }
 
+        let pool_permit = self.admission.enter_pool()?;
         let (tx, rx) = tokio::sync::oneshot::channel();
         let job_session = session.clone();
         let obs = r.observation;
         let (episode_start, explore) = (r.episode_start, r.explore);
+        let admitted = Instant::now();
         self.pool.spawn(move || {
+            // The permits leave with the job: a plan whose caller gave up still holds its
+            // place until the pool has dropped it, so the bound is the pool's true queue.
+            let _permits = (session_permit, pool_permit);
+            metrics().plan_queue_wait.observe(admitted.elapsed().as_secs_f64());
+            if tx.is_closed() {
+                return; // the caller went away (deadline or cancel) while this waited
+            }
+            metrics().plans_running.inc();
+            let _running = GaugeGuard(&metrics().plans_running);
             let _ = tx.send(job_session.plan(&obs, episode_start, explore, deadline));
         });
         let outcome = match deadline {
@@ -168,12 +204,13 @@ impl Planner for PlannerService {
         }
     }
 
-    async fn stream_transitions(&self, request: Request<Streaming<pb::Transition>>) -> Result<Response<pb::StreamTransitionsResponse>, Status> {
+    async fn stream_transitions_inner(&self, request: Request<Streaming<pb::Transition>>) -> Result<Response<pb::StreamTransitionsResponse>, Status> {
         let mut stream = request.into_inner();
         let (mut accepted, mut rejected) = (0u64, 0u64);
         let mut first_rejection = String::new();
         let mut reject = |why: String, rejected: &mut u64| {
             *rejected += 1;
+            metrics().transitions_rejected.inc();
             if first_rejection.is_empty() {
                 first_rejection = why;
             }
@@ -194,10 +231,11 @@ impl Planner for PlannerService {
                     continue;
                 }
             };
-            match to_stored(&session, &t) {
+            match validate::transition(&session.spec, &t) {
                 Ok(stored) => {
                     session.store(std::iter::once(stored));
                     accepted += 1;
+                    metrics().transitions_accepted.inc();
                 }
                 Err(why) => reject(format!("transition {} (episode {}, step {}): {why}", accepted + rejected, t.episode, t.step), &mut rejected),
             }
@@ -205,7 +243,7 @@ impl Planner for PlannerService {
         Ok(Response::new(pb::StreamTransitionsResponse { accepted, rejected, first_rejection }))
     }
 
-    async fn get_status(&self, request: Request<pb::GetStatusRequest>) -> Result<Response<pb::SessionStatus>, Status> {
+    fn get_status_inner(&self, request: Request<pb::GetStatusRequest>) -> Result<Response<pb::SessionStatus>, Status> {
         let session = self.session(&request.into_inner().session_id)?;
         let s = session.status();
         Ok(Response::new(pb::SessionStatus {
@@ -226,7 +264,7 @@ impl Planner for PlannerService {
         }))
     }
 
-    async fn list_sessions(&self, _request: Request<pb::ListSessionsRequest>) -> Result<Response<pb::ListSessionsResponse>, Status> {
+    fn list_sessions_inner(&self) -> Result<Response<pb::ListSessionsResponse>, Status> {
         let sessions = self
             .registry
             .list()
@@ -246,8 +284,8 @@ impl Planner for PlannerService {
         Ok(Response::new(pb::ListSessionsResponse { sessions }))
     }
 
-    async fn delete_session(&self, request: Request<pb::DeleteSessionRequest>) -> Result<Response<pb::DeleteSessionResponse>, Status> {
-        let id = request.into_inner().session_id;
+    async fn delete_session_inner(&self, r: pb::DeleteSessionRequest) -> Result<Response<pb::DeleteSessionResponse>, Status> {
+        let id = r.session_id;
         validate::session_id(&id)?;
         let registry = self.registry.clone();
         let removed = tokio::task::spawn_blocking(move || registry.remove(&id).map(|s| s.id.clone()))
@@ -255,6 +293,7 @@ impl Planner for PlannerService {
             .map_err(|e| Status::internal(format!("delete panicked: {e}")))?;
         match removed {
             Some(id) => {
+                self.admission.session_deleted(&id);
                 tracing::info!(session = %id, "session deleted");
                 Ok(Response::new(pb::DeleteSessionResponse {}))
             }
