@@ -61,7 +61,8 @@ use std::time::Duration;
 
 use tokio::sync::mpsc;
 use tokio::task::JoinHandle;
-use tonic::transport::{Channel, Endpoint};
+use tonic::service::interceptor::InterceptedService;
+use tonic::transport::{Certificate, Channel, ClientTlsConfig, Endpoint};
 use tonic::{Code, Status};
 
 pub mod load;
@@ -142,10 +143,90 @@ pub struct CreatedSession {
     pub config: Option<EffectiveConfig>,
 }
 
+/// How to reach a server that is secured: a bearer token sent with every call, and the CA
+/// certificate (PEM) that signed the server's TLS certificate. An `https://` URL turns TLS
+/// on; without `ca_cert_pem` the system's roots are trusted.
+#[derive(Clone, Default)]
+pub struct ConnectOptions {
+    pub token: Option<String>,
+    pub ca_cert_pem: Option<Vec<u8>>,
+    /// Name the server's certificate must carry, when it is not the URL's host.
+    pub tls_domain: Option<String>,
+    /// `None`: [`DEFAULT_CONNECT_TIMEOUT`].
+    pub connect_timeout: Option<Duration>,
+}
+
+impl std::fmt::Debug for ConnectOptions {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        // The token never appears in logs or error output.
+        f.debug_struct("ConnectOptions")
+            .field("token", &self.token.as_ref().map(|_| "<redacted>"))
+            .field("ca_cert_pem", &self.ca_cert_pem.as_ref().map(|p| p.len()))
+            .field("tls_domain", &self.tls_domain)
+            .field("connect_timeout", &self.connect_timeout)
+            .finish()
+    }
+}
+
+impl ConnectOptions {
+    /// Reads `GPMPC_TOKEN` and `GPMPC_CA_CERT` (a path to a PEM file), where set.
+    pub fn from_env() -> Result<Self, ClientError> {
+        let token = std::env::var("GPMPC_TOKEN").ok().filter(|t| !t.is_empty());
+        let ca_cert_pem = match std::env::var("GPMPC_CA_CERT").ok().filter(|p| !p.is_empty()) {
+            Some(path) => Some(read_ca(&path)?),
+            None => None,
+        };
+        Ok(Self { token, ca_cert_pem, ..Default::default() })
+    }
+}
+
+/// Reads a PEM CA certificate file, with the path in the error.
+pub fn read_ca(path: impl AsRef<std::path::Path>) -> Result<Vec<u8>, ClientError> {
+    let path = path.as_ref();
+    std::fs::read(path).map_err(|e| ClientError::InvalidArgument(format!("CA certificate {}: {e}", path.display())))
+}
+
+/// Adds `authorization: Bearer <token>` to every call (nothing without a token).
+#[derive(Clone, Default)]
+pub struct BearerToken(Option<tonic::metadata::MetadataValue<tonic::metadata::Ascii>>);
+
+impl BearerToken {
+    pub fn new(token: Option<&str>) -> Result<Self, ClientError> {
+        match token {
+            None => Ok(Self(None)),
+            Some(t) => {
+                let mut v: tonic::metadata::MetadataValue<tonic::metadata::Ascii> = format!("Bearer {t}")
+                    .parse()
+                    .map_err(|_| ClientError::InvalidArgument("token: must be visible ASCII".into()))?;
+                v.set_sensitive(true);
+                Ok(Self(Some(v)))
+            }
+        }
+    }
+}
+
+impl std::fmt::Debug for BearerToken {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(if self.0.is_some() { "BearerToken(<redacted>)" } else { "BearerToken(none)" })
+    }
+}
+
+impl tonic::service::Interceptor for BearerToken {
+    fn call(&mut self, mut req: tonic::Request<()>) -> Result<tonic::Request<()>, Status> {
+        if let Some(v) = &self.0 {
+            req.metadata_mut().insert("authorization", v.clone());
+        }
+        Ok(req)
+    }
+}
+
+/// The generated client over a channel that adds the bearer token.
+pub type RawClient = PlannerClient<InterceptedService<Channel, BearerToken>>;
+
 /// A typed client of the `gpmpc.v1.Planner` service. Clones share one channel.
 #[derive(Debug, Clone)]
 pub struct GpmpcClient {
-    inner: PlannerClient<Channel>,
+    inner: RawClient,
 }
 
 impl GpmpcClient {
@@ -160,24 +241,48 @@ impl GpmpcClient {
         url: impl Into<String>,
         connect_timeout: Duration,
     ) -> Result<Self, ClientError> {
-        let endpoint = endpoint(url)?
-            .connect_timeout(connect_timeout)
+        Self::connect_with(url, ConnectOptions { connect_timeout: Some(connect_timeout), ..Default::default() }).await
+    }
+
+    /// Connects with a token and/or TLS (an `https://` URL).
+    pub async fn connect_with(url: impl Into<String>, options: ConnectOptions) -> Result<Self, ClientError> {
+        let mut endpoint = endpoint(url)?
+            .connect_timeout(options.connect_timeout.unwrap_or(DEFAULT_CONNECT_TIMEOUT))
             .tcp_nodelay(true);
+        if endpoint.uri().scheme_str() == Some("https") {
+            let mut tls = ClientTlsConfig::new();
+            tls = match &options.ca_cert_pem {
+                Some(pem) => tls.ca_certificate(Certificate::from_pem(pem)),
+                None => tls.with_native_roots(),
+            };
+            if let Some(d) = &options.tls_domain {
+                tls = tls.domain_name(d.clone());
+            }
+            endpoint = endpoint.tls_config(tls)?;
+        } else if options.ca_cert_pem.is_some() {
+            return Err(ClientError::InvalidArgument("a CA certificate was given for a plain-text URL; use https://".into()));
+        }
+        let token = BearerToken::new(options.token.as_deref())?;
         let channel = endpoint.connect().await?;
-        Ok(Self::from_channel(channel))
+        Ok(Self { inner: PlannerClient::with_interceptor(channel, token) })
     }
 
     /// Wraps an existing channel (e.g. one built with [`Endpoint::connect_lazy`]).
     pub fn from_channel(channel: Channel) -> Self {
-        GpmpcClient { inner: PlannerClient::new(channel) }
+        Self::from_channel_with_token(channel, BearerToken::default())
+    }
+
+    /// Wraps an existing channel; every call carries `token`.
+    pub fn from_channel_with_token(channel: Channel, token: BearerToken) -> Self {
+        GpmpcClient { inner: PlannerClient::with_interceptor(channel, token) }
     }
 
     /// The generated client, for calls this wrapper does not cover.
-    pub fn inner(&mut self) -> &mut PlannerClient<Channel> {
+    pub fn inner(&mut self) -> &mut RawClient {
         &mut self.inner
     }
 
-    pub fn into_inner(self) -> PlannerClient<Channel> {
+    pub fn into_inner(self) -> RawClient {
         self.inner
     }
 

@@ -3,8 +3,12 @@
 //! [`run`] starts [`LoadConfig::concurrency`] tokio tasks, each on a clone of the client (all
 //! clones share one channel), that send `Plan` requests back to back with uniformly random
 //! observations in `[-1, 1]` of the session's observation dimension, until
-//! [`LoadConfig::duration`] has passed. A call still in flight when the window closes is
-//! abandoned (cancelled) and not counted, so a run never lasts much longer than its duration.
+//! [`LoadConfig::duration`] has passed. With several sessions, caller `i` drives session
+//! `i mod n`, and the report breaks the figures down per session. A caller refused with
+//! RESOURCE_EXHAUSTED (the server's overload answer) waits [`LoadConfig::backoff`] before
+//! its next call, as a well-behaved controller would, instead of spinning on refusals.
+//! A call still in flight when the window closes is abandoned (cancelled) and not counted,
+//! so a run never lasts much longer than its duration.
 
 use std::collections::BTreeMap;
 use std::time::Duration;
@@ -21,7 +25,8 @@ use crate::{code_name, ClientError, GpmpcClient};
 /// What to run.
 #[derive(Debug, Clone)]
 pub struct LoadConfig {
-    pub session_id: String,
+    /// Sessions to drive (at least one), spread over the callers round-robin.
+    pub session_ids: Vec<String>,
     /// Concurrent callers (at least 1).
     pub concurrency: usize,
     /// Length of the measurement window (more than zero).
@@ -30,6 +35,8 @@ pub struct LoadConfig {
     pub timeout: Option<Duration>,
     /// Seed of the observations; caller `i` uses a stream derived from `seed` and `i`.
     pub seed: u64,
+    /// Pause of a caller after a RESOURCE_EXHAUSTED answer.
+    pub backoff: Duration,
 }
 
 /// The outcome of a run. Latencies are client-side wall times of the calls that succeeded,
@@ -51,17 +58,36 @@ pub struct LoadReport {
     pub throughput_per_s: f64,
     /// Wall time of the run, in seconds.
     pub duration_s: f64,
+    /// Client-side latency of the RESOURCE_EXHAUSTED answers (how fast overload is refused).
+    pub overload_p50_us: u64,
+    pub overload_p99_us: u64,
+    pub overload_max_us: u64,
+    /// The same figures for each session, by session id (only when more than one is driven).
+    #[serde(skip_serializing_if = "BTreeMap::is_empty")]
+    pub per_session: BTreeMap<String, LoadReport>,
 }
 
 impl LoadReport {
     /// Builds a report from the latencies of the successful calls (any order), the error
     /// counts and the wall time of the run.
     pub fn from_samples(
-        mut latencies_us: Vec<u64>,
+        latencies_us: Vec<u64>,
         errors_by_code: BTreeMap<String, u64>,
         elapsed: Duration,
     ) -> Self {
+        Self::from_samples_with_overload(latencies_us, errors_by_code, Vec::new(), elapsed)
+    }
+
+    /// [`from_samples`](Self::from_samples) plus the latencies of the RESOURCE_EXHAUSTED
+    /// answers.
+    pub fn from_samples_with_overload(
+        mut latencies_us: Vec<u64>,
+        errors_by_code: BTreeMap<String, u64>,
+        mut overload_us: Vec<u64>,
+        elapsed: Duration,
+    ) -> Self {
         latencies_us.sort_unstable();
+        overload_us.sort_unstable();
         let ok = latencies_us.len() as u64;
         let errors: u64 = errors_by_code.values().sum();
         let duration_s = elapsed.as_secs_f64();
@@ -81,6 +107,10 @@ impl LoadReport {
             mean_us,
             throughput_per_s: if duration_s > 0.0 { ok as f64 / duration_s } else { 0.0 },
             duration_s,
+            overload_p50_us: percentile(&overload_us, 50.0),
+            overload_p99_us: percentile(&overload_us, 99.0),
+            overload_max_us: overload_us.last().copied().unwrap_or(0),
+            per_session: BTreeMap::new(),
         }
     }
 }
@@ -101,6 +131,17 @@ pub fn percentile(sorted: &[u64], p: f64) -> u64 {
 struct Samples {
     latencies_us: Vec<u64>,
     errors_by_code: BTreeMap<String, u64>,
+    overload_us: Vec<u64>,
+}
+
+impl Samples {
+    fn absorb(&mut self, other: &Samples) {
+        self.latencies_us.extend(&other.latencies_us);
+        self.overload_us.extend(&other.overload_us);
+        for (code, n) in &other.errors_by_code {
+            *self.errors_by_code.entry(code.clone()).or_insert(0) += n;
+        }
+    }
 }
 
 /// Runs the load described by `config` against `client` (which is cloned, not used).
@@ -113,33 +154,47 @@ pub async fn run(client: &GpmpcClient, config: &LoadConfig) -> Result<LoadReport
     if config.duration.is_zero() {
         return Err(ClientError::InvalidArgument("duration must be more than zero".into()));
     }
-    let mut probe = client.clone();
-    let status = probe.status(&config.session_id).await?;
-    let dim = status.observation_dim as usize;
+    if config.session_ids.is_empty() {
+        return Err(ClientError::InvalidArgument("at least one session is needed".into()));
+    }
+    let mut dims = Vec::new();
+    for id in &config.session_ids {
+        let mut probe = client.clone();
+        dims.push(probe.status(id).await?.observation_dim as usize);
+    }
 
     let start = Instant::now();
     let deadline = start + config.duration;
     let mut tasks = JoinSet::new();
     for i in 0..config.concurrency {
         let client = client.clone();
-        let session_id = config.session_id.clone();
-        let timeout = config.timeout;
+        let which = i % config.session_ids.len();
+        let session_id = config.session_ids[which].clone();
+        let (timeout, backoff) = (config.timeout, config.backoff);
         let seed = mix_seed(config.seed, i as u64);
-        tasks.spawn(caller(client, session_id, dim, deadline, timeout, seed));
+        let dim = dims[which];
+        tasks.spawn(async move { (which, caller(client, session_id, dim, deadline, timeout, backoff, seed).await) });
     }
 
-    let mut latencies_us = Vec::new();
-    let mut errors_by_code = BTreeMap::new();
+    let mut all = Samples::default();
+    let mut by_session: Vec<Samples> = config.session_ids.iter().map(|_| Samples::default()).collect();
     while let Some(joined) = tasks.join_next().await {
-        let samples = joined.map_err(|e| {
+        let (which, samples) = joined.map_err(|e| {
             ClientError::Rpc(tonic::Status::internal(format!("load task failed: {e}")))
         })?;
-        latencies_us.extend(samples.latencies_us);
-        for (code, n) in samples.errors_by_code {
-            *errors_by_code.entry(code).or_insert(0) += n;
+        all.absorb(&samples);
+        by_session[which].absorb(&samples);
+    }
+    let elapsed = start.elapsed();
+    let mut report = LoadReport::from_samples_with_overload(all.latencies_us, all.errors_by_code, all.overload_us, elapsed);
+    if config.session_ids.len() > 1 {
+        for (id, s) in config.session_ids.iter().zip(by_session) {
+            report
+                .per_session
+                .insert(id.clone(), LoadReport::from_samples_with_overload(s.latencies_us, s.errors_by_code, s.overload_us, elapsed));
         }
     }
-    Ok(LoadReport::from_samples(latencies_us, errors_by_code, start.elapsed()))
+    Ok(report)
 }
 
 async fn caller(
@@ -148,6 +203,7 @@ async fn caller(
     dim: usize,
     deadline: Instant,
     timeout: Option<Duration>,
+    backoff: Duration,
     seed: u64,
 ) -> Samples {
     let mut rng = StdRng::seed_from_u64(seed);
@@ -169,7 +225,18 @@ async fn caller(
         let us = u64::try_from(t0.elapsed().as_micros()).unwrap_or(u64::MAX);
         match result {
             Ok(_) => samples.latencies_us.push(us),
-            Err(s) => *samples.errors_by_code.entry(code_name(s.code()).to_owned()).or_insert(0) += 1,
+            Err(s) => {
+                *samples.errors_by_code.entry(code_name(s.code()).to_owned()).or_insert(0) += 1;
+                if s.code() == tonic::Code::ResourceExhausted {
+                    samples.overload_us.push(us);
+                    if !backoff.is_zero() {
+                        tokio::select! {
+                            _ = tokio::time::sleep(backoff) => {}
+                            _ = tokio::time::sleep_until(deadline) => break,
+                        }
+                    }
+                }
+            }
         }
     }
     samples
@@ -239,11 +306,12 @@ mod tests {
         let channel = tonic::transport::Endpoint::from_static("http://127.0.0.1:1").connect_lazy();
         let client = GpmpcClient::from_channel(channel);
         let mut cfg = LoadConfig {
-            session_id: "s".into(),
+            session_ids: vec!["s".into()],
             concurrency: 0,
             duration: Duration::from_millis(10),
             timeout: None,
             seed: 0,
+            backoff: Duration::ZERO,
         };
         assert!(matches!(run(&client, &cfg).await, Err(ClientError::InvalidArgument(_))));
         cfg.concurrency = 1;

@@ -75,6 +75,12 @@ struct RunArgs {
     /// Server URL; without it an embedded server is started in this process.
     #[arg(long)]
     server: Option<String>,
+    /// Bearer token for a secured server.
+    #[arg(long, env = "GPMPC_TOKEN", hide_env_values = true, value_name = "TOKEN")]
+    token: Option<String>,
+    /// PEM file of the CA that signed the server's certificate (with an https:// URL).
+    #[arg(long, env = "GPMPC_CA_CERT", value_name = "PATH")]
+    ca_cert: Option<PathBuf>,
     /// Env/agent configuration (default: configs/<ENV>.toml, built in).
     #[arg(long)]
     config: Option<PathBuf>,
@@ -168,14 +174,24 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
 
     let embedded = match &args.server {
         Some(_) => None,
-        None => Some(server::start(ServerConfig { listen: ([127, 0, 0, 1], 0).into(), ..Default::default() }).await?),
+        // The embedded server is private to this process: no tokens, whatever the environment says.
+        None => {
+            let mut config = ServerConfig { listen: ([127, 0, 0, 1], 0).into(), ..Default::default() };
+            config.auth.tokens_env = "GPMPC_SIM_BRIDGE_EMBEDDED_NO_TOKENS".into();
+            Some(server::start(config).await?)
+        }
     };
     let url = match (&args.server, &embedded) {
         (Some(u), _) => u.clone(),
         (None, Some(s)) => format!("http://{}", s.addr),
         _ => unreachable!(),
     };
-    let mut client = GpmpcClient::connect(url.clone()).await.with_context(|| format!("connecting to {url}"))?;
+    let options = gpmpc_client::ConnectOptions {
+        token: args.token.clone(),
+        ca_cert_pem: args.ca_cert.as_ref().map(gpmpc_client::read_ca).transpose()?,
+        ..Default::default()
+    };
+    let mut client = GpmpcClient::connect_with(url.clone(), options).await.with_context(|| format!("connecting to {url}"))?;
     let protocol = match args.reset {
         ResetProtocol::SameSeed => "same-seed",
         ResetProtocol::Fresh => "fresh",

@@ -187,7 +187,7 @@ async fn cli_load_reports_latency_and_throughput() {
 }
 
 fn load_config(session_id: &str, concurrency: usize, duration: Duration, timeout: Option<Duration>) -> LoadConfig {
-    LoadConfig { session_id: session_id.into(), concurrency, duration, timeout, seed: 3 }
+    LoadConfig { session_ids: vec![session_id.into()], concurrency, duration, timeout, seed: 3, backoff: Duration::ZERO }
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

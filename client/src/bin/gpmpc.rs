@@ -6,7 +6,7 @@ use std::time::Duration;
 use clap::{Parser, Subcommand};
 use gpmpc_client::load::{self, LoadConfig, LoadReport};
 use gpmpc_client::proto::{Mode, PlanRequest, PlanResponse, SessionStatus, SessionSummary};
-use gpmpc_client::{code_name, ClientError, GpmpcClient};
+use gpmpc_client::{code_name, read_ca, ClientError, ConnectOptions, GpmpcClient};
 
 #[derive(Debug, Parser)]
 #[command(name = "gpmpc", version, about = "Client of the gpmpc GP-TD-MPC planning service")]
@@ -20,6 +20,19 @@ struct Cli {
         value_name = "URL"
     )]
     server: String,
+
+    /// Bearer token sent with every call (prefer the environment variable: a flag shows in
+    /// the process list).
+    #[arg(long, global = true, env = "GPMPC_TOKEN", hide_env_values = true, value_name = "TOKEN")]
+    token: Option<String>,
+
+    /// PEM file of the CA that signed the server's TLS certificate (with an https:// URL).
+    #[arg(long, global = true, env = "GPMPC_CA_CERT", value_name = "PATH")]
+    ca_cert: Option<std::path::PathBuf>,
+
+    /// Name the server's certificate carries, when it is not the URL's host.
+    #[arg(long, global = true, value_name = "NAME")]
+    tls_domain: Option<String>,
 
     #[command(subcommand)]
     command: Command,
@@ -62,9 +75,9 @@ enum Command {
     /// Send Plan requests with random observations from concurrent callers and report
     /// latency and throughput.
     Load {
-        /// Session id.
-        #[arg(long, value_name = "ID")]
-        session: String,
+        /// Session id; repeat it to drive several sessions at once (callers round-robin).
+        #[arg(long = "session", value_name = "ID", required = true)]
+        sessions: Vec<String>,
         /// Concurrent callers.
         #[arg(long, default_value_t = 1, value_name = "C")]
         concurrency: usize,
@@ -77,6 +90,9 @@ enum Command {
         /// Seed of the random observations.
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// Pause of a caller after a RESOURCE_EXHAUSTED (overload) answer, in milliseconds.
+        #[arg(long, default_value_t = 5, value_name = "N")]
+        backoff_ms: u64,
         /// Print the report as JSON on stdout.
         #[arg(long)]
         json: bool,
@@ -100,7 +116,13 @@ async fn main() -> ExitCode {
 }
 
 async fn run(cli: Cli) -> Result<(), ClientError> {
-    let mut client = match GpmpcClient::connect(cli.server.clone()).await {
+    let options = ConnectOptions {
+        token: cli.token.clone(),
+        ca_cert_pem: cli.ca_cert.as_ref().map(read_ca).transpose()?,
+        tls_domain: cli.tls_domain.clone(),
+        connect_timeout: None,
+    };
+    let mut client = match GpmpcClient::connect_with(cli.server.clone(), options).await {
         Ok(c) => c,
         Err(ClientError::Transport(e)) => {
             return Err(ClientError::InvalidArgument(format!(
@@ -139,13 +161,14 @@ async fn run(cli: Cli) -> Result<(), ClientError> {
                 print!("{}", plan_text(&resp));
             }
         }
-        Command::Load { session, concurrency, duration, timeout_ms, seed, json } => {
+        Command::Load { sessions, concurrency, duration, timeout_ms, seed, backoff_ms, json } => {
             let config = LoadConfig {
-                session_id: session,
+                session_ids: sessions,
                 concurrency,
                 duration,
                 timeout: timeout_ms.map(Duration::from_millis),
                 seed,
+                backoff: Duration::from_millis(backoff_ms),
             };
             if !json {
                 eprintln!(
@@ -438,6 +461,24 @@ fn load_text(r: &LoadReport) -> String {
             out.push_str(&format!("  {code}: {n}\n"));
         }
     }
+    if r.errors_by_code.contains_key("RESOURCE_EXHAUSTED") {
+        out.push_str(&format!(
+            "overload:   refused in p50 {}  p99 {}  max {}\n",
+            fmt_us(r.overload_p50_us),
+            fmt_us(r.overload_p99_us),
+            fmt_us(r.overload_max_us)
+        ));
+    }
+    for (id, s) in &r.per_session {
+        let errors: Vec<String> = s.errors_by_code.iter().map(|(c, n)| format!("{c} {n}")).collect();
+        out.push_str(&format!(
+            "session {id}: {} ok, p50 {}  p99 {}, errors: {}\n",
+            s.ok,
+            fmt_us(s.p50_us),
+            fmt_us(s.p99_us),
+            if errors.is_empty() { "none".into() } else { errors.join(", ") }
+        ));
+    }
     out
 }
 
@@ -501,12 +542,13 @@ mod tests {
             other => panic!("{other:?}"),
         }
         let cli = Cli::try_parse_from([
-            "gpmpc", "load", "--session", "s", "--concurrency", "8", "--duration", "500ms", "--json",
+            "gpmpc", "load", "--session", "s", "--session", "t", "--concurrency", "8", "--duration", "500ms", "--json",
         ])
         .unwrap();
         match cli.command {
-            Command::Load { concurrency, duration, json, .. } => {
+            Command::Load { sessions, concurrency, duration, json, backoff_ms, .. } => {
                 assert_eq!((concurrency, duration, json), (8, Duration::from_millis(500), true));
+                assert_eq!((sessions, backoff_ms), (vec!["s".to_string(), "t".to_string()], 5));
             }
             other => panic!("{other:?}"),
         }
