@@ -46,10 +46,10 @@ mod secs {
     use std::time::Duration;
     pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Duration, D::Error> {
         let s = f64::deserialize(d)?;
-        if !(s.is_finite() && s > 0.0) {
-            return Err(serde::de::Error::custom("must be a positive number of seconds"));
+        match Duration::try_from_secs_f64(s) {
+            Ok(d) if !d.is_zero() => Ok(d),
+            _ => Err(serde::de::Error::custom("must be a positive, finite number of seconds")),
         }
-        Ok(Duration::from_secs_f64(s))
     }
 }
 

@@ -183,3 +183,51 @@ fn bad_input_from_python_gets_the_documented_codes() {
     assert_eq!(line("still_serving"), "still_serving OK");
     assert_eq!(line("stored"), "stored 1", "only the valid transition was stored");
 }
+
+/// The Python client against a server with TLS and bearer tokens: no token and a wrong token
+/// are UNAUTHENTICATED, the right one (argument or `GPMPC_TOKEN`) works over TLS with the
+/// test CA (`ca_cert` / `GPMPC_CA_CERT`).
+const SECURED: &str = r#"
+import os, sys
+import grpc, gpmpc
+
+url, ca, token = sys.argv[1], sys.argv[2], sys.argv[3]
+
+def code(f):
+    try:
+        f()
+    except grpc.RpcError as e:
+        return e.code().name
+    return "OK"
+
+print("no_token", code(lambda: gpmpc.Client(url, ca_cert=ca).list_sessions()))
+print("wrong_token", code(lambda: gpmpc.Client(url, ca_cert=ca, token="x" * 20).list_sessions()))
+c = gpmpc.Client(url, ca_cert=ca, token=token)
+s = c.create_session("py-secured", 3, [-2.0], [2.0], seed=1)
+print("plan", code(lambda: c.plan(s.session_id, [1.0, 0.0, 0.0], episode_start=True)))
+r = c.stream_transitions([gpmpc.Transition(s.session_id, 0, 0, [1.0, 0.0, 0.0], [0.0], -1.0, [1.0, 0.0, 0.0])])
+print("stream", r.accepted)
+os.environ["GPMPC_TOKEN"], os.environ["GPMPC_CA_CERT"] = token, ca
+print("from_env", code(lambda: gpmpc.Client(url).status(s.session_id)))
+"#;
+
+#[test]
+fn python_client_sends_the_token_over_tls() {
+    let py = venv_python();
+    let dir = TempDir::new("py-tls");
+    let pki = common::make_pki(&dir);
+    let token = "python-token-0123456789abcdef";
+    let cfg = dir.join("server.toml");
+    std::fs::write(&cfg, format!("[tls]\ncert = {:?}\nkey = {:?}\n[auth]\ntokens = [\"{token}\"]\n", pki.cert, pki.key)).unwrap();
+    let server = ServerProcess::start(&["--config", cfg.to_str().unwrap()]);
+    let url = server.url.replace("http://127.0.0.1", "https://localhost");
+    let out = run_bounded(
+        Command::new(py).args(["-c", SECURED, &url, pki.ca.to_str().unwrap(), token]).env_remove("GPMPC_TOKEN").current_dir(std::env::temp_dir()),
+        SNIPPET_TIMEOUT,
+    );
+    assert!(out.status.success(), "the secured snippet failed:\n{}", text(&out));
+    let printed = stdout(&out);
+    for want in ["no_token UNAUTHENTICATED", "wrong_token UNAUTHENTICATED", "plan OK", "stream 1", "from_env OK"] {
+        assert!(printed.lines().any(|l| l == want), "no {want:?} line in:\n{printed}");
+    }
+}

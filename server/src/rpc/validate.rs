@@ -116,3 +116,261 @@ pub fn transition(spec: &SessionSpec, t: &pb::Transition) -> Result<StoredTransi
         terminated: t.terminated,
     })
 }
+
+/// Property tests of every validation path: arbitrary requests never panic, a refusal is
+/// INVALID_ARGUMENT naming a field, and whatever is accepted satisfies what the learning core
+/// relies on (so nothing invalid can reach a replay or a session).
+#[cfg(test)]
+mod props {
+    use super::*;
+    use proptest::prelude::*;
+
+    /// Floats a careless or hostile client might send: ordinary values, the extremes, NaN,
+    /// infinities, subnormals and anything else.
+    fn nasty_f32() -> impl Strategy<Value = f32> {
+        prop_oneof![
+            4 => -10.0f32..10.0,
+            1 => Just(f32::NAN),
+            1 => Just(f32::INFINITY),
+            1 => Just(f32::NEG_INFINITY),
+            1 => Just(f32::MAX),
+            1 => Just(-f32::MAX),
+            1 => Just(f32::MIN_POSITIVE / 4.0),
+            2 => any::<f32>(),
+        ]
+    }
+
+    fn nasty_f64() -> impl Strategy<Value = f64> {
+        prop_oneof![
+            4 => -1e3f64..1e3,
+            1 => Just(f64::NAN),
+            1 => Just(f64::INFINITY),
+            1 => Just(f64::MAX),
+            1 => Just(f32::MAX as f64 * 1.5),
+            1 => Just(-(f32::MAX as f64)),
+            2 => any::<f64>(),
+        ]
+    }
+
+    fn nasty_vec(max_len: usize) -> impl Strategy<Value = Vec<f32>> {
+        proptest::collection::vec(nasty_f32(), 0..=max_len)
+    }
+
+    fn name() -> impl Strategy<Value = String> {
+        prop_oneof![
+            proptest::collection::vec(proptest::sample::select(b"abcXYZ019._-".to_vec()), 0..140).prop_map(|b| String::from_utf8(b).unwrap()),
+            proptest::collection::vec(any::<char>(), 0..20).prop_map(String::from_iter),
+        ]
+    }
+
+    fn opt_u32() -> impl Strategy<Value = Option<u32>> {
+        proptest::option::of(prop_oneof![0u32..20, 0u32..2000, Just(u32::MAX), any::<u32>()])
+    }
+
+    fn opt_f32() -> impl Strategy<Value = Option<f32>> {
+        proptest::option::of(prop_oneof![0.0f32..1.0, nasty_f32()])
+    }
+
+    fn agent_config() -> impl Strategy<Value = Option<pb::AgentConfig>> {
+        let planner = (proptest::collection::vec(opt_u32(), 6), proptest::collection::vec(opt_f32(), 7)).prop_map(|(u, f)| pb::PlannerConfig {
+            iterations: u[0],
+            num_samples: u[1],
+            num_policy_trajectories: u[2],
+            num_elites: u[3],
+            horizon: u[4],
+            std_schedule_steps: u[5],
+            temperature: f[0],
+            momentum: f[1],
+            max_std: f[2],
+            min_std: f[3],
+            std_schedule_start: f[4],
+            std_schedule_end: f[5],
+            discount: f[6],
+            ..Default::default()
+        });
+        let training = (proptest::collection::vec(opt_u32(), 4), proptest::collection::vec(opt_f32(), 10)).prop_map(|(u, f)| pb::TrainingConfig {
+            batch_size: u[0],
+            seed_steps: u[1],
+            initial_updates: u[2],
+            replay_capacity: u[3],
+            learning_rate: f[0],
+            grad_clip_norm: f[1],
+            tau: f[2],
+            rho: f[3],
+            reward_coef: f[4],
+            value_coef: f[5],
+            consistency_coef: f[6],
+            per_alpha: f[7],
+            per_beta: f[8],
+            updates_per_step: f[9],
+            ..Default::default()
+        });
+        let model = opt_u32().prop_map(|hidden_dim| pb::ModelConfig { hidden_dim, ..Default::default() });
+        proptest::option::of(
+            (proptest::option::of(planner), proptest::option::of(model), proptest::option::of(training), prop_oneof![0i32..3, any::<i32>()])
+                .prop_map(|(planner, model, training, mode)| pb::AgentConfig { planner, model, training, mode, ..Default::default() }),
+        )
+    }
+
+    fn arb_create_request() -> impl Strategy<Value = pb::CreateSessionRequest> {
+        (name(), prop_oneof![0u32..6, any::<u32>()], prop_oneof![0u32..4, any::<u32>()], nasty_vec(4), nasty_vec(4), any::<u64>(), agent_config()).prop_map(
+            |(name, observation_dim, action_dim, action_low, action_high, seed, config)| pb::CreateSessionRequest {
+                name,
+                observation_dim,
+                action_dim,
+                action_low,
+                action_high,
+                seed,
+                config,
+            },
+        )
+    }
+
+    fn small_limits() -> Limits {
+        Limits { max_observation_dim: 5, max_action_dim: 3, max_replay_capacity: 10_000, ..Limits::default() }
+    }
+
+    /// A valid spec (what `create_request` accepted) for the transition properties.
+    fn spec() -> impl Strategy<Value = SessionSpec> {
+        (1usize..5, proptest::collection::vec((-5.0f32..5.0, 0.01f32..5.0), 1..4)).prop_map(|(obs_dim, b)| SessionSpec {
+            name: "p".into(),
+            obs_dim,
+            act_dim: b.len(),
+            action_low: b.iter().map(|(lo, _)| *lo).collect(),
+            action_high: b.iter().map(|(lo, w)| lo + w).collect(),
+            seed: 0,
+            config: AgentConfig::default(),
+        })
+    }
+
+    fn transition_for(spec: SessionSpec) -> impl Strategy<Value = (SessionSpec, pb::Transition)> {
+        let (ds, da) = (spec.obs_dim, spec.act_dim);
+        // Mostly the right lengths, so the finiteness checks are reached too.
+        let sized = move |n: usize| prop_oneof![3 => proptest::collection::vec(nasty_f32(), n), 1 => nasty_vec(n + 2)];
+        (sized(ds), sized(da), sized(ds), nasty_f64(), any::<u64>(), any::<u64>(), any::<bool>()).prop_map(move |(o, a, n, r, episode, step, terminated)| {
+            let t = pb::Transition {
+                session_id: "s".into(),
+                episode,
+                step,
+                observation: o,
+                action: a,
+                reward: r,
+                next_observation: n,
+                terminated,
+                truncated: false,
+            };
+            (spec.clone(), t)
+        })
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(2000))]
+
+        #[test]
+        fn create_requests_are_accepted_only_when_sound(r in arb_create_request()) {
+            let limits = small_limits();
+            match super::create_request(r.clone(), &limits) {
+                Ok(spec) => {
+                    prop_assert!(!spec.name.is_empty() && spec.name.len() <= 128);
+                    prop_assert!(spec.name.bytes().all(|b| b.is_ascii_alphanumeric() || b"._-".contains(&b)));
+                    prop_assert!((1..=limits.max_observation_dim).contains(&spec.obs_dim));
+                    prop_assert!((1..=limits.max_action_dim).contains(&spec.act_dim));
+                    prop_assert_eq!(spec.action_low.len(), spec.act_dim);
+                    prop_assert_eq!(spec.action_high.len(), spec.act_dim);
+                    for (lo, hi) in spec.action_low.iter().zip(&spec.action_high) {
+                        prop_assert!(lo.is_finite() && hi.is_finite() && lo < hi && (hi - lo).is_finite());
+                    }
+                    prop_assert!(spec.config.validate().is_ok());
+                    prop_assert!(spec.config.training.replay_capacity as usize <= limits.max_replay_capacity);
+                    prop_assert!(spec.config.planner.horizon >= 1);
+                }
+                Err(s) => {
+                    prop_assert_eq!(s.code(), tonic::Code::InvalidArgument);
+                    let known = ["name:", "observation_dim:", "action_dim:", "action_low", "action_high", "config."];
+                    prop_assert!(known.iter().any(|k| s.message().starts_with(k)), "unnamed field: {}", s.message());
+                }
+            }
+        }
+
+        #[test]
+        fn transitions_reach_the_replay_only_when_valid((spec, t) in spec().prop_flat_map(transition_for)) {
+            let normalised: Vec<f32> = t.action.iter().zip(spec.action_low.iter().zip(&spec.action_high)).map(|(a, (lo, hi))| 2.0 * (a - lo) / (hi - lo) - 1.0).collect();
+            let valid = t.observation.len() == spec.obs_dim
+                && t.next_observation.len() == spec.obs_dim
+                && t.action.len() == spec.act_dim
+                && t.observation.iter().chain(&t.next_observation).chain(&t.action).all(|v| v.is_finite())
+                && t.reward.is_finite()
+                && t.reward.abs() <= f32::MAX as f64
+                && normalised.iter().all(|a| a.is_finite());
+            let result = transition(&spec, &t);
+            prop_assert_eq!(result.is_ok(), valid, "{:?}", result.as_ref().err());
+            match result {
+                Ok(s) => {
+                    prop_assert_eq!(&s.obs, &t.observation);
+                    prop_assert_eq!(&s.next_obs, &t.next_observation);
+                    prop_assert_eq!(&s.action, &normalised);
+                    prop_assert!(s.reward.is_finite());
+                    prop_assert_eq!((s.episode, s.step, s.terminated), (t.episode, t.step, t.terminated));
+                    // What the replay stores is what the trainer can use.
+                    let mut replay = crate::train::replay::ReplayBuffer::new(16, 1, spec.obs_dim, spec.act_dim, 0.6, 0.4);
+                    replay.push(s);
+                    prop_assert_eq!(replay.stored(), 1);
+                }
+                Err(why) => {
+                    let known = ["observation", "action", "next_observation", "reward"];
+                    prop_assert!(known.iter().any(|k| why.starts_with(k)), "unnamed field: {}", why);
+                }
+            }
+        }
+
+        #[test]
+        fn plan_observations_and_session_ids(v in nasty_vec(6), n in 0usize..6, id in name()) {
+            match finite_vector("observation", &v, n) {
+                Ok(()) => prop_assert!(v.len() == n && v.iter().all(|x| x.is_finite())),
+                Err(s) => {
+                    prop_assert_eq!(s.code(), tonic::Code::InvalidArgument);
+                    prop_assert!(s.message().starts_with("observation"));
+                    if v.len() == n {
+                        let i = v.iter().position(|x| !x.is_finite()).unwrap();
+                        let want = format!("observation[{i}]:");
+                        prop_assert!(s.message().starts_with(&want));
+                    }
+                }
+            }
+            match session_id(&id) {
+                Ok(()) => prop_assert!(!id.is_empty() && id.len() <= 128),
+                Err(s) => prop_assert!(s.message().starts_with("session_id:")),
+            }
+        }
+
+        #[test]
+        fn agent_config_toml_never_panics(text in proptest::collection::vec(any::<char>(), 0..200).prop_map(String::from_iter)) {
+            let _ = AgentConfig::from_toml(&text);
+        }
+
+        #[test]
+        fn server_config_is_accepted_only_when_sound(
+            threads in prop_oneof![0i64..4, any::<i64>()],
+            queued in prop_oneof![0i64..20, any::<i64>()],
+            per_session in prop_oneof![0i64..20, any::<i64>()],
+            message in prop_oneof![0i64..5000, any::<i64>()],
+            streams in prop_oneof![0i64..3, any::<i64>()],
+            wait in prop_oneof![-1.0f64..5.0, Just(f64::NAN), Just(f64::INFINITY), Just(1e300), Just(1e-300)],
+            token in proptest::collection::vec(any::<char>(), 0..30).prop_map(String::from_iter),
+            junk in proptest::collection::vec(any::<char>(), 0..40).prop_map(String::from_iter),
+        ) {
+            let text = format!(
+                "plan_threads = {threads}\n[limits]\nmax_queued_plans = {queued}\nmax_plans_per_session = {per_session}\nmax_message_bytes = {message}\nmax_concurrent_streams = {streams}\nlockstep_wait_limit = {wait:?}\n[auth]\ntokens = [{token:?}]\n"
+            );
+            if let Ok(cfg) = crate::server::ServerConfig::from_toml(&text) {
+                prop_assert!((1..=256).contains(&cfg.plan_threads));
+                prop_assert!(cfg.limits.max_queued_plans >= 1 && cfg.limits.max_plans_per_session >= 1);
+                prop_assert!(cfg.limits.max_message_bytes >= 1024 && cfg.limits.max_concurrent_streams >= 1);
+                prop_assert!(cfg.limits.lockstep_wait_limit > std::time::Duration::ZERO);
+                prop_assert!(cfg.auth.tokens.iter().all(|t| t.0.len() >= 16 && t.0.bytes().all(|b| b.is_ascii_graphic())));
+            }
+            let _ = crate::server::ServerConfig::from_toml(&junk);
+            let _ = crate::server::ServerConfig::from_toml(&format!("{text}{junk}"));
+        }
+    }
+}

@@ -9,6 +9,7 @@ unknown configuration key) raise `ValueError`.
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass
 from typing import Any, Iterable, Iterator, List, Mapping, Optional, Sequence, Union
 
@@ -260,23 +261,70 @@ def _target(url: str) -> tuple:
     return url.rstrip("/"), False
 
 
+class _BearerToken(grpc.UnaryUnaryClientInterceptor, grpc.StreamUnaryClientInterceptor):
+    """Adds `authorization: Bearer <token>` to every call (the server's token check)."""
+
+    def __init__(self, token: str):
+        self._header = ("authorization", f"Bearer {token}")
+
+    def _with_token(self, details):
+        metadata = list(details.metadata or []) + [self._header]
+        return details._replace(metadata=metadata) if hasattr(details, "_replace") else _Details(details, metadata)
+
+    def intercept_unary_unary(self, continuation, details, request):
+        return continuation(self._with_token(details), request)
+
+    def intercept_stream_unary(self, continuation, details, request_iterator):
+        return continuation(self._with_token(details), request_iterator)
+
+
+class _Details(grpc.ClientCallDetails):
+    def __init__(self, d, metadata):
+        self.method, self.timeout, self.credentials = d.method, d.timeout, d.credentials
+        self.wait_for_ready, self.compression = getattr(d, "wait_for_ready", None), getattr(d, "compression", None)
+        self.metadata = metadata
+
+
 class Client:
     """A client of one gpmpc server. `url`: `http://127.0.0.1:50051` or `127.0.0.1:50051`
-    (plaintext), `https://...` (TLS with the system roots).
+    (plaintext), `https://...` (TLS: with the system roots, or the CA certificate in the PEM
+    file `ca_cert`).
+
+    `token`: the bearer token of a server that requires one. Both default to the environment
+    (`GPMPC_TOKEN`, `GPMPC_CA_CERT`), as for the `gpmpc` command-line tool.
 
     The channel connects lazily; a call to an unreachable server raises UNAVAILABLE. Use it as
     a context manager, or call close()."""
 
-    def __init__(self, url: str, *, options: Optional[Sequence[tuple]] = None):
+    def __init__(
+        self,
+        url: str,
+        *,
+        options: Optional[Sequence[tuple]] = None,
+        token: Optional[str] = None,
+        ca_cert: Optional[str] = None,
+    ):
         target, secure = _target(url)
         opts = list(options or [])
+        token = token if token is not None else (os.environ.get("GPMPC_TOKEN") or None)
+        ca_cert = ca_cert if ca_cert is not None else (os.environ.get("GPMPC_CA_CERT") or None)
         if secure:
-            self._channel = grpc.secure_channel(target, grpc.ssl_channel_credentials(), options=opts)
+            roots = None
+            if ca_cert:
+                with open(ca_cert, "rb") as f:
+                    roots = f.read()
+            creds = grpc.ssl_channel_credentials(root_certificates=roots)
+            self._channel = grpc.secure_channel(target, creds, options=opts)
         else:
+            if ca_cert:
+                raise ValueError("a CA certificate was given for a plain-text URL; use https://")
             self._channel = grpc.insecure_channel(target, options=opts)
         self.url = url
+        channel = self._channel
+        if token:
+            channel = grpc.intercept_channel(channel, _BearerToken(token))
         #: The generated stub, for calls this wrapper does not cover.
-        self.stub = pb_grpc.PlannerStub(self._channel)
+        self.stub = pb_grpc.PlannerStub(channel)
 
     # -- lifecycle
 
