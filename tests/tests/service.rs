@@ -410,7 +410,7 @@ async fn metrics_endpoint_reports_real_figures() {
     assert_eq!(sample(&body, &format!("gpmpc_session_model_version{labels}")), Some(version as f64));
     assert_eq!(sample(&body, "gpmpc_sessions"), Some(1.0));
     assert_eq!(sample(&body, "gpmpc_plan_queue_capacity"), Some(8.0));
-    assert_eq!(sample(&body, "gpmpc_plans_admitted"), Some(0.0));
+    assert_eq!(sample(&body, "gpmpc_plans_admitted"), Some(0.0), "{body}");
     assert_eq!(sample(&body, "gpmpc_gp_refit_duration_seconds_count"), Some(0.0), "exposed; the GP refit is not wired yet");
 
     // A deleted session's series vanish; other paths are 404.

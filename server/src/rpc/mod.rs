@@ -175,14 +175,17 @@ impl PlannerService {
         self.pool.spawn(move || {
             // The permits leave with the job: a plan whose caller gave up still holds its
             // place until the pool has dropped it, so the bound is the pool's true queue.
-            let _permits = (session_permit, pool_permit);
+            let permits = (session_permit, pool_permit);
             metrics().plan_queue_wait.observe(admitted.elapsed().as_secs_f64());
             if tx.is_closed() {
                 return; // the caller went away (deadline or cancel) while this waited
             }
             metrics().plans_running.inc();
-            let _running = GaugeGuard(&metrics().plans_running);
-            let _ = tx.send(job_session.plan(&obs, episode_start, explore, deadline));
+            let running = GaugeGuard(&metrics().plans_running);
+            let result = job_session.plan(&obs, episode_start, explore, deadline);
+            // Released before the answer leaves, so the caller's next plan finds its place free.
+            drop((running, permits));
+            let _ = tx.send(result);
         });
         let outcome = match deadline {
             Some(d) => match tokio::time::timeout_at(d.into(), rx).await {
