@@ -15,6 +15,7 @@ pub mod metrics;
 pub mod metrics_http;
 pub mod plan;
 pub mod rpc;
+pub mod sched;
 pub mod server;
 pub mod session;
 pub mod simd;

@@ -140,6 +140,11 @@ pub struct ServerConfig {
     pub plan_threads: usize,
     /// Address of the Prometheus `/metrics` HTTP endpoint; none: not served.
     pub metrics_listen: Option<SocketAddr>,
+    /// Nice value of the planning threads (0..=19): below the RPC threads, so that answers
+    /// (refusals above all) are not queued behind plans on saturated cores.
+    pub plan_nice: i32,
+    /// Nice value of the trainer threads (0..=19): below planning, so training yields to plans.
+    pub trainer_nice: i32,
     pub limits: Limits,
     pub tls: Option<TlsConfig>,
     pub auth: AuthConfig,
@@ -151,6 +156,8 @@ impl Default for ServerConfig {
             listen: ([127, 0, 0, 1], 50051).into(),
             plan_threads: 2,
             metrics_listen: None,
+            plan_nice: 5,
+            trainer_nice: 15,
             limits: Limits::default(),
             tls: None,
             auth: AuthConfig::default(),
@@ -169,6 +176,8 @@ impl ServerConfig {
     pub fn validate(&self) -> anyhow::Result<()> {
         let l = &self.limits;
         anyhow::ensure!(self.plan_threads >= 1 && self.plan_threads <= 256, "plan_threads: must be in 1..=256");
+        anyhow::ensure!((0..=19).contains(&self.plan_nice), "plan_nice: must be in 0..=19");
+        anyhow::ensure!((0..=19).contains(&self.trainer_nice), "trainer_nice: must be in 0..=19");
         anyhow::ensure!(l.max_message_bytes >= 1024, "limits.max_message_bytes: must be at least 1024");
         anyhow::ensure!(l.max_sessions >= 1, "limits.max_sessions: must be at least 1");
         anyhow::ensure!(l.max_observation_dim >= 1, "limits.max_observation_dim: must be at least 1");
@@ -233,11 +242,16 @@ pub async fn start(config: ServerConfig) -> anyhow::Result<RunningServer> {
     let listener = TcpListener::bind(config.listen).await?;
     let addr = listener.local_addr()?;
     let registry = Arc::new(Registry::new(config.limits.max_sessions));
+    crate::sched::set_trainer_nice(config.trainer_nice);
+    let plan_nice = config.plan_nice;
     let pool = Arc::new(
         rayon::ThreadPoolBuilder::new()
             .num_threads(config.plan_threads)
             .thread_name(|i| format!("plan-{i}"))
-            .start_handler(|_| crate::simd::flush_denormals())
+            .start_handler(move |_| {
+                crate::simd::flush_denormals();
+                crate::sched::set_current_thread_nice(plan_nice);
+            })
             .build()?,
     );
     let service = PlannerService::new(registry.clone(), pool, config.limits.clone());

@@ -17,6 +17,9 @@ use gpmpc_client::proto::{self, AgentConfig, TrainingConfig};
 use gpmpc_client::{ConnectOptions, GpmpcClient};
 use tonic::Code;
 
+/// The flood tests measure latencies on two shared cores: one at a time.
+static FLOODS: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
+
 const TOKEN: &str = "test-token-0123456789abcdef";
 const ENV_TOKEN: &str = "env-token-fedcba9876543210";
 
@@ -260,6 +263,7 @@ fn pct(sorted: &[u64], p: f64) -> u64 {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_saturated_pool_refuses_within_10_ms() {
+    let _alone = FLOODS.lock().await;
     let config = "plan_threads = 2\n[limits]\nmax_queued_plans = 2\nmax_plans_per_session = 64\n";
     let server = Server::start(config, TempDir::new("overload"), &[]);
     let mut c = server.client().await;
@@ -277,11 +281,13 @@ async fn a_saturated_pool_refuses_within_10_ms() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn one_sessions_flood_does_not_starve_another() {
+    let _alone = FLOODS.lock().await;
     let config = "[limits]\nmax_queued_plans = 8\nmax_plans_per_session = 3\n";
     let server = Server::start(config, TempDir::new("fair"), &[]);
     let mut c = server.client().await;
-    let noisy = c.create_session(pendulum_spec("noisy", full_planner())).await.unwrap().session_id;
-    let quiet = c.create_session(pendulum_spec("quiet", full_planner())).await.unwrap().session_id;
+    // Small plans (a few ms), so the figures do not hang on how busy the shared cores are.
+    let noisy = c.create_session(pendulum_spec("noisy", small_config(proto::Mode::Realtime, 0))).await.unwrap().session_id;
+    let quiet = c.create_session(pendulum_spec("quiet", small_config(proto::Mode::Realtime, 0))).await.unwrap().session_id;
 
     let flood_client = c.clone();
     let noisy_id = noisy.clone();

@@ -112,7 +112,10 @@ impl Session {
         let seed = spec.seed;
         let handle = std::thread::Builder::new()
             .name(format!("trainer-{id}"))
-            .spawn(move || run_trainer(thread_shared, model, seed))?;
+            .spawn(move || {
+                crate::sched::enter_trainer_thread();
+                run_trainer(thread_shared, model, seed)
+            })?;
         Ok(Arc::new(Self {
             id,
             planner: Mutex::new(PlannerState { warm_start: None, rng: Pcg64::seed_from_u64(spec.seed ^ 0x706c_616e) }),

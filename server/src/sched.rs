@@ -1,0 +1,72 @@
+//! Thread priorities. The threads that answer RPCs (tokio's) keep the default priority; the
+//! planning pool runs a little below them, so a refusal or a status answer is not stuck behind
+//! a plan on a saturated machine; trainers run below planning, so one session's training does
+//! not slow another session's plans. Linux `nice` values per thread (Linux gives each thread
+//! its own nice value; elsewhere this is a no-op). Lowering needs no privilege.
+
+use std::sync::atomic::{AtomicI32, Ordering};
+
+static TRAINER_NICE: AtomicI32 = AtomicI32::new(0);
+
+/// The nice value trainer threads started from now on give themselves.
+pub fn set_trainer_nice(nice: i32) {
+    TRAINER_NICE.store(nice, Ordering::Relaxed);
+}
+
+/// Called first thing on a new trainer thread.
+pub fn enter_trainer_thread() {
+    set_current_thread_nice(TRAINER_NICE.load(Ordering::Relaxed));
+}
+
+/// Sets the calling thread's nice value (0..=19); failures are logged, never fatal.
+pub fn set_current_thread_nice(nice: i32) {
+    if nice == 0 {
+        return;
+    }
+    #[cfg(target_os = "linux")]
+    {
+        // SAFETY: plain syscalls on the calling thread's own id.
+        let rc = unsafe {
+            let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
+            libc::setpriority(libc::PRIO_PROCESS, tid, nice)
+        };
+        if rc != 0 {
+            tracing::warn!(nice, error = %std::io::Error::last_os_error(), "could not set the thread's nice value");
+        }
+    }
+}
+
+/// The calling thread's nice value (for tests and diagnostics).
+pub fn current_thread_nice() -> Option<i32> {
+    #[cfg(target_os = "linux")]
+    {
+        // SAFETY: as above; errno is cleared first because -1 is also a valid nice value.
+        unsafe {
+            *libc::__errno_location() = 0;
+            let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
+            let v = libc::getpriority(libc::PRIO_PROCESS, tid);
+            if *libc::__errno_location() == 0 {
+                return Some(v);
+            }
+        }
+    }
+    None
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn a_thread_lowers_only_itself() {
+        let before = super::current_thread_nice();
+        let inside = std::thread::spawn(|| {
+            super::set_current_thread_nice(7);
+            super::current_thread_nice()
+        })
+        .join()
+        .unwrap();
+        if before.is_some_and(|b| b <= 7) {
+            assert_eq!(inside, Some(7));
+        }
+        assert_eq!(super::current_thread_nice(), before);
+    }
+}
