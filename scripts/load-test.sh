@@ -3,17 +3,20 @@
 # training two sessions at the same time, both sessions driven at once. Writes one JSON
 # report per level (and the trainers' progress around it) to results/load/.
 #
-#   scripts/load-test.sh [DURATION]      # default 20s per level
+#   scripts/load-test.sh [DURATION] [SERVER_TOML] [OUT_DIR]
+#   (defaults: 20s per level, the built-in defaults, results/load)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 duration="${1:-20s}"
+config=()
+[ -n "${2:-}" ] && config=(--config "$2")
+out="${3:-results/load}"
 cargo build --workspace --release --example feed >/dev/null
 bin=target/release
-out=results/load
 mkdir -p "$out"
 
 addr_file=$(mktemp)
-"$bin/gpmpc-server" --listen 127.0.0.1:0 --print-addr >"$addr_file" 2>"$out/server.log" &
+"$bin/gpmpc-server" "${config[@]}" --listen 127.0.0.1:0 --print-addr >"$addr_file" 2>"$out/server.log" &
 server=$!
 trap 'kill $server 2>/dev/null || true; rm -f "$addr_file"' EXIT
 for _ in $(seq 50); do [ -s "$addr_file" ] && break; sleep 0.1; done

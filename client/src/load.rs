@@ -3,8 +3,9 @@
 //! [`run`] starts [`LoadConfig::concurrency`] tokio tasks, each on a clone of the client (all
 //! clones share one channel), that send `Plan` requests back to back with uniformly random
 //! observations in `[-1, 1]` of the session's observation dimension, until
-//! [`LoadConfig::duration`] has passed. With several sessions, caller `i` drives session
-//! `i mod n`, and the report breaks the figures down per session. A caller refused with
+//! [`LoadConfig::duration`] has passed. With several sessions, each caller takes them in
+//! turn (caller `i` starts at session `i mod n`), so every session is driven at every
+//! concurrency, and the report breaks the figures down per session. A caller refused with
 //! RESOURCE_EXHAUSTED (the server's overload answer) waits [`LoadConfig::backoff`] before
 //! its next call, as a well-behaved controller would, instead of spinning on refusals.
 //! A call still in flight when the window closes is abandoned (cancelled) and not counted,
@@ -166,24 +167,25 @@ pub async fn run(client: &GpmpcClient, config: &LoadConfig) -> Result<LoadReport
     let start = Instant::now();
     let deadline = start + config.duration;
     let mut tasks = JoinSet::new();
+    let targets: Vec<(String, usize)> = config.session_ids.iter().cloned().zip(dims).collect();
     for i in 0..config.concurrency {
         let client = client.clone();
-        let which = i % config.session_ids.len();
-        let session_id = config.session_ids[which].clone();
         let (timeout, backoff) = (config.timeout, config.backoff);
         let seed = mix_seed(config.seed, i as u64);
-        let dim = dims[which];
-        tasks.spawn(async move { (which, caller(client, session_id, dim, deadline, timeout, backoff, seed).await) });
+        let targets = targets.clone();
+        tasks.spawn(caller(client, targets, i, deadline, timeout, backoff, seed));
     }
 
     let mut all = Samples::default();
     let mut by_session: Vec<Samples> = config.session_ids.iter().map(|_| Samples::default()).collect();
     while let Some(joined) = tasks.join_next().await {
-        let (which, samples) = joined.map_err(|e| {
+        let per_session = joined.map_err(|e| {
             ClientError::Rpc(tonic::Status::internal(format!("load task failed: {e}")))
         })?;
-        all.absorb(&samples);
-        by_session[which].absorb(&samples);
+        for (which, samples) in per_session.iter().enumerate() {
+            all.absorb(samples);
+            by_session[which].absorb(samples);
+        }
     }
     let elapsed = start.elapsed();
     let mut report = LoadReport::from_samples_with_overload(all.latencies_us, all.errors_by_code, all.overload_us, elapsed);
@@ -197,19 +199,26 @@ pub async fn run(client: &GpmpcClient, config: &LoadConfig) -> Result<LoadReport
     Ok(report)
 }
 
+/// One caller: plans back to back, taking the sessions in turn from `first`; what it
+/// measured, per session.
 async fn caller(
     mut client: GpmpcClient,
-    session_id: String,
-    dim: usize,
+    targets: Vec<(String, usize)>,
+    first: usize,
     deadline: Instant,
     timeout: Option<Duration>,
     backoff: Duration,
     seed: u64,
-) -> Samples {
+) -> Vec<Samples> {
     let mut rng = StdRng::seed_from_u64(seed);
-    let mut samples = Samples::default();
+    let mut per_session: Vec<Samples> = targets.iter().map(|_| Samples::default()).collect();
+    let mut turn = first;
     while Instant::now() < deadline {
-        let observation: Vec<f32> = (0..dim).map(|_| rng.random_range(-1.0f32..=1.0)).collect();
+        let which = turn % targets.len();
+        turn += 1;
+        let (session_id, dim) = &targets[which];
+        let samples = &mut per_session[which];
+        let observation: Vec<f32> = (0..*dim).map(|_| rng.random_range(-1.0f32..=1.0)).collect();
         let req = PlanRequest {
             session_id: session_id.clone(),
             observation,
@@ -239,7 +248,7 @@ async fn caller(
             }
         }
     }
-    samples
+    per_session
 }
 
 /// SplitMix64 of `seed + index`: independent-looking streams for neighbouring callers.

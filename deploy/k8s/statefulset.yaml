@@ -48,6 +48,14 @@ spec:
           env:
             - name: RUST_LOG
               value: info
+            # Bearer tokens (comma-separated) from a Secret, when one exists:
+            #   kubectl create secret generic gpmpc-tokens --from-literal=tokens=<token>
+            - name: GPMPC_TOKENS
+              valueFrom:
+                secretKeyRef:
+                  name: gpmpc-tokens
+                  key: tokens
+                  optional: true
           ports:
             - name: grpc
               containerPort: 50051
