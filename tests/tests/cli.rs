@@ -227,9 +227,12 @@ async fn library_load_counts_missed_deadlines_by_code() {
 
     let r = load::run(&c, &load_config(&id, 2, Duration::from_millis(500), Some(Duration::from_millis(3)))).await.unwrap();
     let missed = r.errors_by_code.get("DEADLINE_EXCEEDED").copied().unwrap_or(0);
+    // Plans abandoned at their deadline keep their place in the bounded queue until the pool
+    // drops them, so callers retrying at once may also meet the overload answer.
+    let refused = r.errors_by_code.get("RESOURCE_EXHAUSTED").copied().unwrap_or(0);
     assert!(missed >= 2, "{r:?}");
-    assert_eq!(r.errors_by_code.len(), 1, "only deadlines were missed: {r:?}");
-    assert_eq!(r.calls, r.ok + missed, "{r:?}");
+    assert_eq!(r.errors_by_code.len(), if refused > 0 { 2 } else { 1 }, "only deadlines and the overload answer: {r:?}");
+    assert_eq!(r.calls, r.ok + missed + refused, "{r:?}");
     assert!(r.duration_s < 2.0, "the run ends on time: {r:?}");
 }
 

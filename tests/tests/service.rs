@@ -17,8 +17,9 @@ use gpmpc_client::proto::{self, AgentConfig, TrainingConfig};
 use gpmpc_client::{ConnectOptions, GpmpcClient};
 use tonic::Code;
 
-/// The flood tests measure latencies on two shared cores: one at a time.
-static FLOODS: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
+/// Two of these tests time answers to the millisecond on two cores: the tests of this file
+/// run one at a time, so that no other test's server competes with them for the cores.
+static ONE_AT_A_TIME: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
 
 const TOKEN: &str = "test-token-0123456789abcdef";
 const ENV_TOKEN: &str = "env-token-fedcba9876543210";
@@ -95,6 +96,7 @@ fn code_of<T: std::fmt::Debug>(r: Result<T, tonic::Status>) -> Code {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn tls_and_bearer_tokens() {
+    let _alone = ONE_AT_A_TIME.lock().await;
     let dir = TempDir::new("tls");
     let pki = make_pki(&dir);
     let config = format!(
@@ -193,6 +195,7 @@ async fn tls_and_bearer_tokens() {
 
 #[test]
 fn a_bad_token_or_missing_certificate_stops_the_server_with_the_key() {
+    let _alone = ONE_AT_A_TIME.blocking_lock();
     let dir = TempDir::new("badauth");
     let cfg = dir.join("server.toml");
     std::fs::write(&cfg, "[auth]\ntokens = [\"short\"]\n").unwrap();
@@ -263,7 +266,7 @@ fn pct(sorted: &[u64], p: f64) -> u64 {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_saturated_pool_refuses_within_10_ms() {
-    let _alone = FLOODS.lock().await;
+    let _alone = ONE_AT_A_TIME.lock().await;
     let config = "plan_threads = 2\n[limits]\nmax_queued_plans = 2\nmax_plans_per_session = 64\n";
     let server = Server::start(config, TempDir::new("overload"), &[]);
     let mut c = server.client().await;
@@ -281,7 +284,7 @@ async fn a_saturated_pool_refuses_within_10_ms() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn one_sessions_flood_does_not_starve_another() {
-    let _alone = FLOODS.lock().await;
+    let _alone = ONE_AT_A_TIME.lock().await;
     let config = "[limits]\nmax_queued_plans = 8\nmax_plans_per_session = 3\n";
     let server = Server::start(config, TempDir::new("fair"), &[]);
     let mut c = server.client().await;
@@ -320,6 +323,7 @@ async fn one_sessions_flood_does_not_starve_another() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn deleting_a_session_answers_its_lockstep_waiters_at_once() {
+    let _alone = ONE_AT_A_TIME.lock().await;
     let server = Server::start("", TempDir::new("delete"), &[]);
     let mut c = server.client().await;
     let id = c.create_session(pendulum_spec("doomed", small_config(proto::Mode::Lockstep, 10))).await.unwrap().session_id;
@@ -361,6 +365,7 @@ fn sample(body: &str, series: &str) -> Option<f64> {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn metrics_endpoint_reports_real_figures() {
+    let _alone = ONE_AT_A_TIME.lock().await;
     let server = Server::start("metrics_listen = \"127.0.0.1:0\"\n", TempDir::new("metrics"), &[]);
     let maddr = server.metrics.clone().unwrap();
     let mut c = server.client().await;
@@ -431,6 +436,7 @@ async fn metrics_endpoint_reports_real_figures() {
 /// Arbitrary transitions streamed to the real server: exactly the valid ones are stored.
 #[test]
 fn streamed_arbitrary_transitions_reach_the_replay_only_when_valid() {
+    let _alone = ONE_AT_A_TIME.blocking_lock();
     use proptest::prelude::*;
     use proptest::test_runner::{Config, TestRunner};
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();

@@ -4,9 +4,11 @@
 //! - a global bound on plans admitted to the pool (queued or running), so the pool's queue
 //!   never grows without bound: past it a plan is refused at once with RESOURCE_EXHAUSTED.
 //!
-//! Both are `try` acquisitions (never a wait), which is what makes the refusal fast. The
-//! permits travel with the job onto the pool and are released when it finishes, so a plan
-//! whose caller gave up (deadline, cancel) still counts until the pool has dropped it.
+//! Both are `try` acquisitions (never a wait), which is what makes the refusal fast. The pool
+//! permit travels with the job and is released when the pool is done with it, so a plan whose
+//! caller gave up (deadline, cancel) still counts until the pool has dropped it (a job nobody
+//! waits for any more is skipped when its turn comes). The session permit belongs to the call:
+//! a session's calls in flight, released when the call is answered or abandoned.
 //!
 //! It also owns each session's "deleted" signal, so a lockstep plan waiting on a session
 //! that is deleted is answered at once instead of at its deadline.

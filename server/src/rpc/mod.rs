@@ -173,9 +173,10 @@ impl PlannerService {
         let (episode_start, explore) = (r.episode_start, r.explore);
         let admitted = Instant::now();
         self.pool.spawn(move || {
-            // The permits leave with the job: a plan whose caller gave up still holds its
-            // place until the pool has dropped it, so the bound is the pool's true queue.
-            let permits = (session_permit, pool_permit);
+            // The pool's place leaves with the job: a plan whose caller gave up still holds it
+            // until the pool has dropped the job, so the bound is the pool's true queue. The
+            // session's place stays with the call (released when it is answered or abandoned).
+            let permits = pool_permit;
             metrics().plan_queue_wait.observe(admitted.elapsed().as_secs_f64());
             if tx.is_closed() {
                 return; // the caller went away (deadline or cancel) while this waited
@@ -187,6 +188,7 @@ impl PlannerService {
             drop((running, permits));
             let _ = tx.send(result);
         });
+        let _session_place = session_permit;
         let outcome = match deadline {
             Some(d) => match tokio::time::timeout_at(d.into(), rx).await {
                 Ok(r) => r,
