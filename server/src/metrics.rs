@@ -37,6 +37,8 @@ pub struct Metrics {
     pub plan_duration: Histogram,
     /// Time a plan waited for a pool thread after admission.
     pub plan_queue_wait: Histogram,
+    /// Server-side time of plans refused with RESOURCE_EXHAUSTED, from receipt to answer.
+    pub plan_refusal: Histogram,
     pub rpc_requests: Family<RpcLabels, Counter>,
     pub unauthenticated: Counter,
     pub transitions_accepted: Counter,
@@ -71,6 +73,7 @@ impl Metrics {
         let m = Metrics {
             plan_duration: seconds_buckets(),
             plan_queue_wait: seconds_buckets(),
+            plan_refusal: Histogram::new(exponential_buckets(1e-6, 2.0, 20)),
             rpc_requests: Family::default(),
             unauthenticated: Counter::default(),
             transitions_accepted: Counter::default(),
@@ -91,6 +94,7 @@ impl Metrics {
         let mut r = Registry::with_prefix("gpmpc");
         r.register("plan_duration_seconds", "Server-side time of successful plans, queueing included", m.plan_duration.clone());
         r.register("plan_queue_wait_seconds", "Time an admitted plan waited for a planning thread", m.plan_queue_wait.clone());
+        r.register("plan_refusal_seconds", "Server-side time of plans refused for overload (RESOURCE_EXHAUSTED)", m.plan_refusal.clone());
         r.register("rpc_requests", "RPCs answered, by method and gRPC code", m.rpc_requests.clone());
         r.register("unauthenticated_requests", "Requests refused for a missing or wrong bearer token", m.unauthenticated.clone());
         r.register("transitions_accepted", "Transitions validated and stored in a replay", m.transitions_accepted.clone());

@@ -267,7 +267,7 @@ fn pct(sorted: &[u64], p: f64) -> u64 {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_saturated_pool_refuses_within_10_ms() {
     let _alone = ONE_AT_A_TIME.lock().await;
-    let config = "plan_threads = 2\n[limits]\nmax_queued_plans = 2\nmax_plans_per_session = 64\n";
+    let config = "plan_threads = 2\nmetrics_listen = \"127.0.0.1:0\"\n[limits]\nmax_queued_plans = 2\nmax_plans_per_session = 64\n";
     let server = Server::start(config, TempDir::new("overload"), &[]);
     let mut c = server.client().await;
     let id = c.create_session(pendulum_spec("flood", full_planner())).await.unwrap().session_id;
@@ -279,6 +279,22 @@ async fn a_saturated_pool_refuses_within_10_ms() {
     assert!(t.ok > 10 && refused > 100, "ok {} refused {refused}", t.ok);
     let (p50, p99, max) = (pct(&t.refusal_us, 0.5), pct(&t.refusal_us, 0.99), *t.refusal_us.last().unwrap());
     eprintln!("overload: {} planned, {refused} refused; refusal latency p50 {p50} us, p99 {p99} us, max {max} us", t.ok);
+    // The server's own account: every refusal counted, and the time it spent deciding.
+    let (_, body) = http_get(server.metrics.as_ref().unwrap(), "/metrics").await;
+    assert_eq!(sample(&body, "gpmpc_rpc_requests_total{method=\"Plan\",code=\"RESOURCE_EXHAUSTED\"}"), Some(refused as f64));
+    assert_eq!(sample(&body, "gpmpc_plan_refusal_seconds_count"), Some(refused as f64));
+    let buckets: Vec<(f64, f64)> = body
+        .lines()
+        .filter_map(|l| l.strip_prefix("gpmpc_plan_refusal_seconds_bucket{le=\""))
+        .filter_map(|l| l.split_once("\"} "))
+        .filter_map(|(le, n)| Some((le.parse().ok()?, n.trim().parse().ok()?)))
+        .collect();
+    let server_p99 = buckets.iter().find(|(_, n)| *n >= 0.99 * refused as f64).map(|(le, _)| *le);
+    eprintln!(
+        "overload: server-side refusal time mean {:.1} us, p99 <= {:?} s (histogram bucket)",
+        1e6 * sample(&body, "gpmpc_plan_refusal_seconds_sum").unwrap() / refused as f64,
+        server_p99
+    );
     assert!(p99 < 10_000, "RESOURCE_EXHAUSTED p99 {p99} us (p50 {p50}, max {max})");
 }
 

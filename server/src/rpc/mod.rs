@@ -90,8 +90,10 @@ impl Planner for PlannerService {
     async fn plan(&self, request: Request<pb::PlanRequest>) -> Result<Response<pb::PlanResponse>, Status> {
         let received = Instant::now();
         let r = counted("Plan", self.plan_inner(request, received).await);
-        if r.is_ok() {
-            metrics().plan_duration.observe(received.elapsed().as_secs_f64());
+        match &r {
+            Ok(_) => metrics().plan_duration.observe(received.elapsed().as_secs_f64()),
+            Err(s) if s.code() == tonic::Code::ResourceExhausted => metrics().plan_refusal.observe(received.elapsed().as_secs_f64()),
+            Err(_) => {}
         }
         r
     }
