@@ -8,11 +8,15 @@
 //! - [`store`]: the data directory (transition logs, checkpoints), for restarts.
 //!
 //! [`rpc`] is the thin tonic layer over them and [`server`] assembles the process.
+//! [`metrics`] holds the Prometheus figures (no networking); [`metrics_http`] serves them.
 
 pub mod config;
 pub mod gp;
+pub mod metrics;
+pub mod metrics_http;
 pub mod plan;
 pub mod rpc;
+pub mod sched;
 pub mod server;
 pub mod session;
 pub mod simd;

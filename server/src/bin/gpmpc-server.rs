@@ -25,7 +25,11 @@ struct Args {
     /// Data directory: sessions are kept there and restored at start (overrides the file).
     #[arg(long)]
     data_dir: Option<PathBuf>,
-    /// Print the address actually bound (useful with port 0) as the first stdout line.
+    /// Address of the Prometheus /metrics endpoint (overrides the file's `metrics_listen`).
+    #[arg(long)]
+    metrics_listen: Option<SocketAddr>,
+    /// Print the address actually bound (useful with port 0) as the first stdout line, and
+    /// the metrics endpoint's as a second line `metrics <addr>` when it is served.
     #[arg(long)]
     print_addr: bool,
 }
@@ -49,6 +53,9 @@ fn main() -> anyhow::Result<()> {
     if let Some(d) = args.data_dir {
         config.data_dir = Some(d);
     }
+    if let Some(m) = args.metrics_listen {
+        config.metrics_listen = Some(m);
+    }
     if let Some(n) = args.plan_threads {
         anyhow::ensure!(n >= 1, "--plan-threads must be at least 1");
         config.plan_threads = n;
@@ -58,6 +65,9 @@ fn main() -> anyhow::Result<()> {
         let running = server::start(config).await?;
         if args.print_addr {
             println!("{}", running.addr);
+            if let Some(m) = running.metrics_addr {
+                println!("metrics {m}");
+            }
         }
         running.serve_until(shutdown_signal()).await?;
         tracing::info!("gpmpc server stopped");

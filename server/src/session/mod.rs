@@ -129,7 +129,10 @@ impl Session {
         let (model, rng, checkpointing, spec_seed) = (parts.model, parts.rng, parts.checkpointing, spec.seed);
         let handle = std::thread::Builder::new()
             .name(format!("trainer-{id}"))
-            .spawn(move || crate::train::run_trainer_with(thread_shared, model, rng, checkpointing, spec_seed))?;
+            .spawn(move || {
+                crate::sched::enter_trainer_thread();
+                crate::train::run_trainer_with(thread_shared, model, rng, checkpointing, spec_seed)
+            })?;
         Ok(Arc::new(Self {
             id,
             planner: Mutex::new(PlannerState { warm_start: None, rng: Pcg64::seed_from_u64(spec.seed ^ 0x706c_616e) }),

@@ -310,6 +310,7 @@ pub fn run_trainer_with(shared: Arc<TrainingShared>, mut model: WorldModel, mut 
                             st.active = true;
                             st.num_inducing = report.num_inducing.iter().map(|&m| m as u32).collect();
                             st.last_refit_s = report.total_s;
+                            crate::metrics::observe_gp_refit(std::time::Duration::from_secs_f64(report.total_s));
                             st.refit_transitions = stored;
                             st.last_error.clear();
                             tracing::info!(version, transitions = stored, seconds = report.total_s, inducing = ?st.num_inducing, "GP refit published");
