@@ -88,6 +88,9 @@ enum Command {
         /// Also print the figures as JSON to this file.
         #[arg(long)]
         json: Option<PathBuf>,
+        /// Only the GP-correction figures (corrected plans and refits).
+        #[arg(long)]
+        gp_only: bool,
     },
 }
 
@@ -103,12 +106,21 @@ struct RunArgs {
     /// Server URL; without it an embedded server is started in this process.
     #[arg(long)]
     server: Option<String>,
+    /// Bearer token for a secured server.
+    #[arg(long, env = "GPMPC_TOKEN", hide_env_values = true, value_name = "TOKEN")]
+    token: Option<String>,
+    /// PEM file of the CA that signed the server's certificate (with an https:// URL).
+    #[arg(long, env = "GPMPC_CA_CERT", value_name = "PATH")]
+    ca_cert: Option<PathBuf>,
     /// Env/agent configuration (default: configs/<ENV>.toml, built in).
     #[arg(long)]
     config: Option<PathBuf>,
     /// Override the config's mode.
     #[arg(long, value_parser = ["lockstep", "realtime"])]
     mode: Option<String>,
+    /// Override the config's GP kernel: none (TD-MPC), rbf, matern12, matern32, matern52, sm.
+    #[arg(long)]
+    kernel: Option<String>,
     #[arg(long, value_enum, default_value_t = ResetProtocol::SameSeed)]
     reset: ResetProtocol,
     /// CSV with the reference's columns (default: results/<env>/run_seed<S>.csv).
@@ -191,7 +203,7 @@ fn main() -> anyhow::Result<()> {
     match cli.command {
         Command::Run(args) => runtime.block_on(run(args)),
         Command::Plot { env, runs, out, methods, reference_dir } => plot_runs(&env, &runs, &out, &methods, &reference_dir),
-        Command::Bench { iters, json } => runtime.block_on(bench::run(iters, json)),
+        Command::Bench { iters, json, gp_only } => runtime.block_on(bench::run(iters, json, gp_only)),
         Command::Rollout { env, seed, actions, out } => rollout::run(&env, seed, &actions, &out),
         Command::BenchEnvs { steps, envs, json } => bench_envs::run(steps, &envs, json.as_deref()),
     }
@@ -204,6 +216,10 @@ mod rollout;
 async fn run(args: RunArgs) -> anyhow::Result<()> {
     let mut env = gpmpc_envs::make(&args.env).map_err(anyhow::Error::msg)?;
     let mut file = load_run_file(&args)?;
+    if let Some(k) = &args.kernel {
+        file.agent.gp.kernel = k.clone();
+        file.agent.validate().map_err(|e| anyhow::anyhow!("--kernel: {e}"))?;
+    }
     if let Some(m) = &args.mode {
         file.agent.mode = if m == "lockstep" { Mode::Lockstep } else { Mode::Realtime };
     } else if args.realtime {
@@ -219,8 +235,10 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
 
     let embedded = match &args.server {
         Some(_) => None,
+        // The embedded server is private to this process: no tokens, whatever the environment says.
         None => {
             let mut config = ServerConfig { listen: ([127, 0, 0, 1], 0).into(), ..Default::default() };
+            config.auth.tokens_env = "GPMPC_SIM_BRIDGE_EMBEDDED_NO_TOKENS".into();
             // This process is the only client and waits for training on purpose: the initial
             // update block (2,000 updates for Swimmer/HalfCheetah) can outlast the server's
             // default 600 s lockstep wait on a busy machine.
@@ -233,7 +251,12 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
         (None, Some(s)) => format!("http://{}", s.addr),
         _ => unreachable!(),
     };
-    let mut client = GpmpcClient::connect(url.clone()).await.with_context(|| format!("connecting to {url}"))?;
+    let options = gpmpc_client::ConnectOptions {
+        token: args.token.clone(),
+        ca_cert_pem: args.ca_cert.as_ref().map(gpmpc_client::read_ca).transpose()?,
+        ..Default::default()
+    };
+    let mut client = GpmpcClient::connect_with(url.clone(), options).await.with_context(|| format!("connecting to {url}"))?;
     let protocol = match args.reset {
         ResetProtocol::SameSeed => "same-seed",
         ResetProtocol::Fresh => "fresh",
@@ -270,6 +293,7 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
     let mut held_action = vec![0.0f32; env.action_dim()];
     let mut rows = Vec::new();
     let mut best = f64::NEG_INFINITY;
+    let mut refits_due = 0u64;
     for episode in 0..episodes {
         let seed = match (args.reset, episode) {
             (ResetProtocol::SameSeed, _) | (ResetProtocol::Fresh, 0) => Some(args.seed),
@@ -347,6 +371,12 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
         if ack.rejected > 0 {
             bail!("the server rejected {} transitions: {}", ack.rejected, ack.first_rejection);
         }
+        // As the reference logs it: the inducing points of the refit that follows this episode
+        // (the ones the next episode plans with), and the time once that refit is done.
+        if sent >= file.agent.training.seed_steps as u64 {
+            refits_due += 1;
+        }
+        let num_inducing_points = inducing_after_episode(&mut client, &session, &file.agent, sent, refits_due).await?;
         best = best.max(episode_reward);
         let row = EpisodeRow {
             episode: episode + 1,
@@ -356,7 +386,7 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
             env_step: env_steps_before,
             total_time: started.elapsed().as_secs_f64(),
             episode_reward,
-            num_inducing_points: 0,
+            num_inducing_points,
         };
         csv.write_row(&row)?;
         rows.push(row);
@@ -399,13 +429,46 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
     println!("CSV: {}", csv_path.display());
     if let Some(plot_path) = &args.plot {
         let label = format!("gpmpc seed {}", args.seed);
-        draw(&args.env, &[(label, rows)], plot_path, &["NA".to_string()], &args.reference_dir)?;
+        draw(&args.env, &[(label, rows)], plot_path, &[reference_method(&file.agent.gp.kernel).to_string()], &args.reference_dir)?;
         println!("plot: {}", plot_path.display());
     }
     if let Some(s) = embedded {
         s.shutdown().await?;
     }
     Ok(())
+}
+
+/// The reference's name for a kernel (`--kernel` of its train.py, the CSVs' file names).
+fn reference_method(kernel: &str) -> &'static str {
+    match kernel.to_ascii_lowercase().as_str() {
+        "rbf" => "RBF",
+        "matern" | "matern32" => "Matern",
+        "sm" => "SM",
+        _ => "NA",
+    }
+}
+
+/// In lockstep with the per-episode cadence: waits for the refit due at the end of the episode
+/// that just brought the session to `sent` transitions (`refits_due` since seeding), and
+/// returns its largest per-output inducing-point count (0 if it failed, while seeding, or
+/// without a GP).
+async fn inducing_after_episode(client: &mut GpmpcClient, session: &str, agent: &AgentConfig, sent: u64, refits_due: u64) -> anyhow::Result<u64> {
+    let largest = |gp: &proto::GpStatus| gp.num_inducing_points.iter().copied().max().unwrap_or(0) as u64;
+    let Some(mut gp) = client.status(session).await?.gp else { return Ok(0) };
+    if agent.mode != Mode::Lockstep || agent.gp.refit_every != 0 {
+        return Ok(largest(&gp));
+    }
+    let waited = Instant::now();
+    while gp.refits_done < refits_due {
+        // As long as a lockstep plan would wait for it: an hour covers the largest config on a
+        // loaded machine; longer means the trainer is stuck.
+        if waited.elapsed().as_secs() > 3600 {
+            bail!("the refit after {sent} transitions did not finish within an hour");
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(5)).await;
+        gp = client.status(session).await?.gp.unwrap_or_default();
+    }
+    Ok(if gp.refit_transitions >= sent { largest(&gp) } else { 0 })
 }
 
 fn draw(env: &str, ours: &[(String, Vec<EpisodeRow>)], out: &Path, methods: &[String], reference_dir: &Path) -> anyhow::Result<()> {

@@ -1,5 +1,8 @@
 //! One controller's world: its spec, replay and trainer, the current model snapshot, and the
-//! planner's warm start. The registry owns every session by id.
+//! planner's warm start. The registry owns every session by id, and (with a data directory)
+//! keeps each one on disk and restores them all at start ([`durable`]).
+
+pub mod durable;
 
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -14,11 +17,14 @@ use rand_pcg::Pcg64;
 use crate::config::AgentConfig;
 use crate::plan::{self, PlanError, PlanRequest};
 use crate::train::replay::{ReplayBuffer, StoredTransition};
-use crate::train::{run_trainer, Progress, TrainingShared};
-use crate::world::{Losses, Snapshot, WorldModel};
+use crate::store::LogError;
+use crate::train::gp::GpStatus;
+use crate::train::{Fault, Progress, TrainingShared};
+use crate::world::{Losses, Snapshot};
+use durable::{Durable, Launch};
 
-/// What a controller declares when it creates a session.
-#[derive(Debug, Clone, PartialEq)]
+/// What a controller declares when it creates a session (persisted as its `spec.json`).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct SessionSpec {
     pub name: String,
     pub obs_dim: usize,
@@ -50,6 +56,14 @@ pub struct StatusReport {
     pub plan_p99_us: u64,
     pub plans_served: u64,
     pub trainer_state: String,
+    /// `None` for a session without a GP correction.
+    pub gp: Option<GpStatus>,
+    /// Version and updates of the latest checkpoint (0 without a data directory).
+    pub checkpoint_version: u64,
+    pub checkpoint_updates: u64,
+    /// What the last start restored, and any storage problem since (empty without a data
+    /// directory).
+    pub durability: String,
 }
 
 /// Latencies of the most recent plans, for status percentiles.
@@ -91,28 +105,34 @@ pub struct Session {
     planner: Mutex<PlannerState>,
     latencies: Mutex<LatencyWindow>,
     plans_served: AtomicU64,
+    durable: Option<Durable>,
 }
 
 impl Session {
-    /// Builds the agent and starts its trainer thread.
+    /// Builds the agent and starts its trainer thread (in memory only).
     pub fn start(id: String, spec: SessionSpec) -> anyhow::Result<Arc<Self>> {
-        let mut init_rng = Pcg64::seed_from_u64(spec.seed);
-        let model = WorldModel::new(spec.obs_dim, spec.act_dim, &spec.config, &mut init_rng)?;
+        Self::launch(id, spec, Launch::default())
+    }
+
+    fn new_replay(spec: &SessionSpec) -> ReplayBuffer {
         let t = &spec.config.training;
-        let replay = ReplayBuffer::new(
-            t.replay_capacity as usize,
-            spec.config.planner.horizon as usize,
-            spec.obs_dim,
-            spec.act_dim,
-            t.per_alpha,
-            t.per_beta,
-        );
-        let training = TrainingShared::new(spec.config.clone(), replay, model.snapshot(0, 0)?);
+        ReplayBuffer::new(t.replay_capacity as usize, spec.config.planner.horizon as usize, spec.obs_dim, spec.act_dim, t.per_alpha, t.per_beta)
+    }
+
+    /// Starts the session from what `launch` gives (a restored replay, model and position, a
+    /// log to append to), or fresh where it gives nothing.
+    fn launch(id: String, spec: SessionSpec, launch: Launch) -> anyhow::Result<Arc<Self>> {
+        let parts = durable::prepare(&id, &spec, launch)?;
+        let training = TrainingShared::new(spec.config.clone(), parts.replay, parts.model.snapshot(parts.version, parts.updates)?);
+        durable::restore_position(&training, &parts.position);
         let thread_shared = training.clone();
-        let seed = spec.seed;
+        let (model, rng, checkpointing, spec_seed) = (parts.model, parts.rng, parts.checkpointing, spec.seed);
         let handle = std::thread::Builder::new()
             .name(format!("trainer-{id}"))
-            .spawn(move || run_trainer(thread_shared, model, seed))?;
+            .spawn(move || {
+                crate::sched::enter_trainer_thread();
+                crate::train::run_trainer_with(thread_shared, model, rng, checkpointing, spec_seed)
+            })?;
         Ok(Arc::new(Self {
             id,
             planner: Mutex::new(PlannerState { warm_start: None, rng: Pcg64::seed_from_u64(spec.seed ^ 0x706c_616e) }),
@@ -121,6 +141,7 @@ impl Session {
             trainer: Mutex::new(Some(handle)),
             latencies: Mutex::new(LatencyWindow { samples: Vec::new(), next: 0 }),
             plans_served: AtomicU64::new(0),
+            durable: parts.durable,
         }))
     }
 
@@ -157,17 +178,48 @@ impl Session {
             .collect()
     }
 
-    /// Appends validated transitions; returns the number now stored.
-    pub fn store(&self, transitions: impl IntoIterator<Item = StoredTransition>) -> u64 {
-        let stored = {
+    /// Appends validated transitions to the log (with a data directory) and the replay;
+    /// returns the number now stored. A transition the log refuses enters neither.
+    pub fn store(&self, transitions: impl IntoIterator<Item = StoredTransition>) -> Result<u64, LogError> {
+        let seed_steps = self.spec.config.training.seed_steps as u64;
+        // The log's lock is taken first and held across the replay push, so that the log's
+        // order is the replay's (sequences are sampled across neighbouring transitions).
+        let mut log = self.durable.as_ref().map(|d| d.log.lock());
+        let mut record = Vec::new();
+        let mut failed = None;
+        let (stored, ended) = {
             let mut replay = self.training.replay.lock();
+            let mut ended = 0;
             for t in transitions {
+                if let Some(log) = log.as_mut() {
+                    crate::store::encode_transition(&t, &mut record);
+                    if let Err(e) = log.append(&record) {
+                        failed = Some(e);
+                        break;
+                    }
+                }
+                let ends = t.terminated || t.truncated;
                 replay.push(t);
+                if ends && replay.stored() >= seed_steps {
+                    ended += 1;
+                }
             }
-            replay.stored()
+            (replay.stored(), ended)
         };
-        self.training.notify_stored(stored);
-        stored
+        drop(log);
+        self.training.notify_stored(stored, ended);
+        match failed {
+            Some(e) => Err(e),
+            None => Ok(stored),
+        }
+    }
+
+    /// Makes every transition stored so far durable, as the fsync policy says (blocking).
+    pub fn sync(&self) -> Result<(), LogError> {
+        match &self.durable {
+            Some(d) => d.sync(),
+            None => Ok(()),
+        }
     }
 
     /// Plans one action (blocking; run it on the compute pool).
@@ -214,6 +266,7 @@ impl Session {
     pub fn status(&self) -> StatusReport {
         let p = *self.training.progress.borrow();
         let [plan_p50_us, plan_p99_us] = self.latencies.lock().percentiles([0.5, 0.99]);
+        let ck = self.training.checkpoint.lock().clone();
         StatusReport {
             model_version: self.training.snapshot.load().version,
             transitions_stored: p.stored,
@@ -223,8 +276,29 @@ impl Session {
             plan_p50_us,
             plan_p99_us,
             plans_served: self.plans_served.load(Ordering::Relaxed),
-            trainer_state: self.training.state.lock().to_string(),
+            trainer_state: match &*self.training.refused.lock() {
+                None => self.training.state.lock().to_string(),
+                Some(why) => format!("{} (publication refused: {why})", self.training.state.lock()),
+            },
+            gp: self.training.gp_status.lock().clone(),
+            checkpoint_version: ck.version,
+            checkpoint_updates: ck.updates,
+            durability: match (&self.durable, &ck.error) {
+                (Some(d), Some(e)) => format!("{}; {e}", d.recovery),
+                (Some(d), None) => d.recovery.clone(),
+                (None, _) => String::new(),
+            },
         }
+    }
+
+    /// Arms a one-shot trainer fault (fault-injection tests; not reachable over the API).
+    pub fn inject_fault(&self, fault: Fault) {
+        self.training.inject(fault);
+    }
+
+    /// Whether the trainer owes nothing for what is stored (the lockstep condition).
+    pub fn caught_up(&self) -> bool {
+        self.training.progress.borrow().caught_up(&self.spec.config)
     }
 
     /// Stops the trainer and waits for it to finish its current update.
@@ -250,6 +324,7 @@ pub enum RegistryError {
 pub struct Registry {
     max_sessions: usize,
     inner: RwLock<RegistryInner>,
+    durability: Option<durable::Durability>,
 }
 
 #[derive(Default)]
@@ -260,7 +335,12 @@ struct RegistryInner {
 
 impl Registry {
     pub fn new(max_sessions: usize) -> Self {
-        Self { max_sessions, inner: RwLock::new(RegistryInner::default()) }
+        Self::with_durability(max_sessions, None)
+    }
+
+    /// A registry that keeps its sessions on disk (restore them with [`Self::restore_all`]).
+    pub fn with_durability(max_sessions: usize, durability: Option<durable::Durability>) -> Self {
+        Self { max_sessions, inner: RwLock::new(RegistryInner::default()), durability }
     }
 
     /// Returns the session and whether it was created now (false: an identical one existed).
@@ -275,7 +355,7 @@ impl Registry {
         }
         let id = uuid::Uuid::new_v4().to_string();
         let name = spec.name.clone();
-        let session = Session::start(id.clone(), spec)?;
+        let session = self.start_new(id.clone(), spec)?;
         inner.by_name.insert(name, id.clone());
         inner.by_id.insert(id, session.clone());
         Ok((session, true))
@@ -297,6 +377,7 @@ impl Registry {
         inner.by_name.remove(&s.spec.name);
         drop(inner);
         s.shutdown();
+        self.forget(&s.id);
         Some(s)
     }
 
@@ -305,5 +386,109 @@ impl Registry {
         for s in sessions {
             s.shutdown();
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::Mode;
+
+    /// A small lockstep agent on a toy 2-d system; `kernel` "none" for the MLP alone.
+    fn session(kernel: &str) -> Arc<Session> {
+        let mut config = AgentConfig::default();
+        config.mode = Mode::Lockstep;
+        config.model.hidden_dim = 16;
+        config.training.batch_size = 8;
+        config.training.seed_steps = 20;
+        config.planner.num_samples = 32;
+        config.planner.num_policy_trajectories = 4;
+        config.planner.num_elites = 8;
+        config.gp.kernel = kernel.into();
+        config.gp.num_inducing_points = 16;
+        config.gp.mll_subsample = 16;
+        let spec = SessionSpec { name: "t".into(), obs_dim: 2, act_dim: 1, action_low: vec![-2.0], action_high: vec![2.0], seed: 3, config };
+        Session::start("t".into(), spec).unwrap()
+    }
+
+    /// One 20-step episode of s' = 0.9 s + 0.1 a, r = −|s|², truncated at its end; then waits
+    /// until the trainer owes nothing.
+    fn episode(s: &Session, e: u64) {
+        let ts = (0..20u64).map(|t| {
+            let x = [(t as f32 * 0.3 + e as f32).sin(), (t as f32 * 0.2).cos()];
+            let a = (t as f32 * 0.7).sin();
+            StoredTransition {
+                episode: e,
+                step: t,
+                obs: x.to_vec(),
+                action: vec![a * 0.5],
+                reward: -(x[0] * x[0] + x[1] * x[1]),
+                next_obs: vec![0.9 * x[0] + 0.1 * a, 0.9 * x[1]],
+                terminated: false,
+                truncated: t == 19,
+            }
+        });
+        s.store(ts).expect("in memory, nothing can refuse");
+        let t0 = Instant::now();
+        while !s.caught_up() {
+            assert!(t0.elapsed() < Duration::from_secs(60), "trainer did not catch up");
+            std::thread::sleep(Duration::from_millis(2));
+        }
+    }
+
+    fn assert_plans_ok(s: &Session) {
+        for _ in 0..5 {
+            let p = s.plan(&[0.3, -0.2], false, true, None).unwrap();
+            assert!(p.action.iter().all(|a| a.is_finite() && (-2.0..=2.0).contains(a)), "{:?}", p.action);
+            assert!(p.value.is_finite());
+        }
+    }
+
+    #[test]
+    fn a_non_finite_model_is_never_published() {
+        // MLP alone: the first publication after seeding is poisoned and refused.
+        let s = session("none");
+        s.inject_fault(Fault::NonFiniteWeights);
+        episode(&s, 0);
+        assert_eq!(s.current_snapshot().version, 0, "the poisoned model was published");
+        assert!(s.status().trainer_state.contains("non-finite"), "{}", s.status().trainer_state);
+        assert_plans_ok(&s);
+        episode(&s, 1);
+        assert!(s.current_snapshot().version >= 1 && s.current_snapshot().is_finite());
+        s.shutdown();
+
+        // With a GP: a refit published with poisoned weights is refused, the last good pair kept.
+        let s = session("rbf");
+        episode(&s, 0);
+        let good = s.current_snapshot();
+        assert!(good.correction.is_some());
+        s.inject_fault(Fault::NonFiniteWeights);
+        episode(&s, 1);
+        let gp = s.status().gp.unwrap();
+        assert_eq!(s.current_snapshot().version, good.version);
+        assert_eq!((gp.refits_done, gp.refits_failed), (2, 1), "{gp:?}");
+        assert!(gp.active && gp.last_error.contains("non-finite"), "{gp:?}");
+        assert_plans_ok(&s);
+        s.shutdown();
+    }
+
+    #[test]
+    fn a_failed_cholesky_keeps_the_last_good_snapshot_until_a_refit_succeeds() {
+        let s = session("matern32");
+        episode(&s, 0);
+        let good = s.current_snapshot();
+        assert!(good.correction.is_some() && s.status().gp.unwrap().active);
+        s.inject_fault(Fault::FailingCholesky);
+        episode(&s, 1);
+        let gp = s.status().gp.unwrap();
+        assert_eq!(s.current_snapshot().version, good.version, "a failed refit was published");
+        assert!(Arc::ptr_eq(&s.current_snapshot(), &good));
+        assert!(gp.last_error.contains("not positive definite"), "{gp:?}");
+        assert_plans_ok(&s);
+        episode(&s, 2);
+        let gp = s.status().gp.unwrap();
+        assert!(s.current_snapshot().version > good.version && gp.last_error.is_empty(), "{gp:?}");
+        assert_eq!((gp.refits_done, gp.refits_failed), (3, 1));
+        s.shutdown();
     }
 }
