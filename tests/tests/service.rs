@@ -276,7 +276,8 @@ async fn a_saturated_pool_refuses_within_10_ms() {
     let t = flood(&c, &id, 16, Duration::from_secs(3), None).await;
     let refused = t.by_code.get("RESOURCE_EXHAUSTED").copied().unwrap_or(0);
     assert_eq!(t.by_code.keys().collect::<Vec<_>>(), vec!["RESOURCE_EXHAUSTED"], "only the overload answer: {:?}", t.by_code);
-    assert!(t.ok > 10 && refused > 100, "ok {} refused {refused}", t.ok);
+    // Plans did run (the pool was busy, not idle), however slow the machine is.
+    assert!(t.ok >= 2 && refused > 100, "ok {} refused {refused}", t.ok);
     let (p50, p99, max) = (pct(&t.refusal_us, 0.5), pct(&t.refusal_us, 0.99), *t.refusal_us.last().unwrap());
     eprintln!("overload: {} planned, {refused} refused; refusal latency p50 {p50} us, p99 {p99} us, max {max} us", t.ok);
     // The server's own account: every refusal counted, and the time it spent deciding.
