@@ -267,7 +267,9 @@ fn pct(sorted: &[u64], p: f64) -> u64 {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_saturated_pool_refuses_within_10_ms() {
     let _alone = ONE_AT_A_TIME.lock().await;
-    let config = "plan_threads = 2\nmetrics_listen = \"127.0.0.1:0\"\n[limits]\nmax_queued_plans = 2\nmax_plans_per_session = 64\n";
+    // One saturated planning thread leaves the other core to the RPC threads and the callers,
+    // so this measures the refusal path rather than the scheduler's share of two busy cores.
+    let config = "plan_threads = 1\nmetrics_listen = \"127.0.0.1:0\"\n[limits]\nmax_queued_plans = 2\nmax_plans_per_session = 64\n";
     let server = Server::start(config, TempDir::new("overload"), &[]);
     let mut c = server.client().await;
     let id = c.create_session(pendulum_spec("flood", full_planner())).await.unwrap().session_id;

@@ -127,10 +127,15 @@ impl Session {
         durable::restore_position(&training, &parts.position);
         let thread_shared = training.clone();
         let (model, rng, checkpointing, spec_seed) = (parts.model, parts.rng, parts.checkpointing, spec.seed);
+        let lockstep = spec.config.mode == crate::config::Mode::Lockstep;
         let handle = std::thread::Builder::new()
             .name(format!("trainer-{id}"))
             .spawn(move || {
-                crate::sched::enter_trainer_thread();
+                // A lockstep plan waits for its trainer, so lowering the trainer's priority would
+                // only slow the plans down: only real-time sessions' training yields to planning.
+                if !lockstep {
+                    crate::sched::enter_trainer_thread();
+                }
                 crate::train::run_trainer_with(thread_shared, model, rng, checkpointing, spec_seed)
             })?;
         Ok(Arc::new(Self {
