@@ -20,7 +20,8 @@ fn parse_action(line: &str, lineno: usize, dim: usize) -> anyhow::Result<Vec<f32
         Vec::new()
     } else {
         body.split(',')
-            .map(|x| x.trim().parse::<f32>().with_context(|| format!("actions line {lineno}: {x:?} is not a number")))
+            .map(str::trim)
+            .map(|x| x.parse::<f32>().with_context(|| format!("actions line {lineno}: {x:?} is not a number")))
             .collect::<anyhow::Result<_>>()?
     };
     if action.len() != dim {
