@@ -5,6 +5,7 @@
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
+use crate::bench_envs::process_cpu_seconds;
 use gpmpc_client::{proto, GpmpcClient, SessionSpec};
 use faer::Mat;
 use gpmpc_server::config::AgentConfig;
@@ -97,17 +98,6 @@ fn timed_refit(kind: KernelKind, n: usize, d: usize, b: usize, m: usize, fps: us
     };
     let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(1);
     Ok(refit(&mut model, x.as_ref(), y.as_ref(), &cfg, &mut rng)?)
-}
-
-/// User + system CPU seconds of this whole process (all threads), from /proc/self/stat: on a
-/// machine shared with other work it counts the plan's own work, not its waits for a core.
-fn process_cpu_s() -> f64 {
-    let Ok(stat) = std::fs::read_to_string("/proc/self/stat") else { return f64::NAN };
-    // Fields after the parenthesised command name; utime and stime are fields 14 and 15.
-    let rest = &stat[stat.rfind(')').map_or(0, |i| i + 2)..];
-    let f: Vec<&str> = rest.split_whitespace().collect();
-    let field = |i: usize| f.get(i).and_then(|v| v.parse::<f64>().ok()).unwrap_or(f64::NAN);
-    (field(11) + field(12)) / 100.0 // USER_HZ is 100 on Linux
 }
 
 fn percentile(sorted: &[Duration], q: f64) -> f64 {
@@ -228,11 +218,11 @@ pub async fn run(iters: usize, json: Option<PathBuf>, gp_only: bool) -> anyhow::
         let time_plan = |snap: &Snapshot| {
             let mut rng = rand_pcg::Pcg64::seed_from_u64(3);
             let req = PlanRequest { observation: &obs, warm_start: None, std_floor: 0.05, explore: true, deadline: None };
-            let cpu0 = process_cpu_s();
+            let cpu0 = process_cpu_seconds();
             let t = pool.install(|| time_n(iters, || {
                 plan::plan(snap, &cfg.planner, &req, &mut rng).expect("no deadline");
             }));
-            let cpu_ms = (process_cpu_s() - cpu0) * 1e3 / (iters + iters.min(10)) as f64;
+            let cpu_ms = (process_cpu_seconds() - cpu0) * 1e3 / (iters + iters.min(10)) as f64;
             (t, cpu_ms)
         };
         let (plain_t, plain_cpu) = time_plan(&base);
@@ -268,9 +258,9 @@ pub async fn run(iters: usize, json: Option<PathBuf>, gp_only: bool) -> anyhow::
     // Full refits: one MLL step + inducing points + caches, on the 2-thread pool.
     let mut refits = Vec::new();
     for (label, n, d, b, m, fps) in [("Pendulum n=3,200 m=256", 3200usize, 4usize, 4usize, 256usize, 0usize), ("Swimmer n=15,000 m=1,024 (4,096 FPS)", 15_000, 10, 9, 1024, 4096)] {
-        let cpu0 = process_cpu_s();
+        let cpu0 = process_cpu_seconds();
         let (_, rep) = pool.install(|| timed_refit(KernelKind::Rbf, n, d, b, m, fps))?;
-        let cpu_s = process_cpu_s() - cpu0;
+        let cpu_s = process_cpu_seconds() - cpu0;
         let r = RefitFigures {
             label: label.into(),
             n,

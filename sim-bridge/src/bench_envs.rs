@@ -27,7 +27,9 @@ struct Row {
     speedup_cpu: f64,
 }
 
-fn process_cpu_seconds() -> f64 {
+/// CPU seconds of this whole process (all threads): on a machine shared with other work it
+/// counts the measured code's own work, not its waits for a core.
+pub(crate) fn process_cpu_seconds() -> f64 {
     let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
     // SAFETY: clock_gettime writes the timespec it is given; the clock id is a constant.
     unsafe { libc::clock_gettime(libc::CLOCK_PROCESS_CPUTIME_ID, &mut ts) };

@@ -531,3 +531,22 @@ fn plot_runs(env: &str, runs: &[PathBuf], out: &Path, methods: &[String], refere
     Ok(())
 }
 
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The built-in configs are compiled into the binary, so a typo in one would only show when
+    /// someone runs that env; every one must parse, validate, and accept a GP kernel.
+    #[test]
+    fn every_env_has_a_builtin_config_that_validates_with_and_without_a_gp() {
+        for &env in gpmpc_envs::KNOWN_IDS {
+            let text = builtin_config(env).unwrap_or_else(|| panic!("{env}: no built-in config"));
+            let mut file: RunFile = toml::from_str(text).unwrap_or_else(|e| panic!("{env}: {e}"));
+            file.agent.validate().unwrap_or_else(|e| panic!("{env}: {e}"));
+            assert_eq!(file.agent.gp.kernel, "none", "{env}: the shipped configs run the TD-MPC baseline");
+            file.agent.gp.kernel = "rbf".into();
+            file.agent.validate().unwrap_or_else(|e| panic!("{env} with rbf: {e}"));
+        }
+    }
+}

@@ -7,26 +7,11 @@ mod common;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
-use common::{pendulum_spec, small_config, ServerProcess, TempDir};
+use common::{pendulum_spec, small_config, transition, ServerProcess, TempDir};
 use gpmpc_client::proto::{self, SessionStatus};
 use gpmpc_client::GpmpcClient;
 
 /// A Pendulum-shaped transition: 58 bytes as a log record (8 of header, 50 of payload).
-fn transition(session: &str, episode: u64, step: u64) -> proto::Transition {
-    let x = (episode * 1000 + step) as f32 * 0.1;
-    proto::Transition {
-        session_id: session.into(),
-        episode,
-        step,
-        observation: vec![x.cos(), x.sin(), 0.1],
-        action: vec![0.5],
-        reward: -1.0 - (x % 3.0) as f64,
-        next_observation: vec![(x + 0.1).cos(), (x + 0.1).sin(), 0.1],
-        terminated: false,
-        truncated: false,
-    }
-}
-
 const RECORD_BYTES: u64 = 58;
 
 struct Dirs {

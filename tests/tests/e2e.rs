@@ -6,25 +6,10 @@ mod common;
 
 use std::time::{Duration, Instant};
 
-use common::{pendulum_spec, small_config, ServerProcess};
+use common::{pendulum_spec, small_config, transition, ServerProcess};
 use gpmpc_client::proto::{self, AgentConfig, TrainingConfig};
 use gpmpc_client::{GpmpcClient, SessionSpec};
 use tonic::Code;
-
-fn transition(session: &str, episode: u64, step: u64) -> proto::Transition {
-    let x = step as f32 * 0.1;
-    proto::Transition {
-        session_id: session.into(),
-        episode,
-        step,
-        observation: vec![x.cos(), x.sin(), 0.1],
-        action: vec![0.5],
-        reward: -1.0 - x as f64,
-        next_observation: vec![(x + 0.1).cos(), (x + 0.1).sin(), 0.1],
-        terminated: false,
-        truncated: false,
-    }
-}
 
 fn assert_code<T: std::fmt::Debug>(r: Result<T, tonic::Status>, code: Code, field: &str) {
     match r {

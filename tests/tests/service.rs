@@ -441,7 +441,7 @@ async fn metrics_endpoint_reports_real_figures() {
     assert_eq!(sample(&body, "gpmpc_sessions"), Some(1.0));
     assert_eq!(sample(&body, "gpmpc_plan_queue_capacity"), Some(8.0));
     assert_eq!(sample(&body, "gpmpc_plans_admitted"), Some(0.0), "{body}");
-    assert_eq!(sample(&body, "gpmpc_gp_refit_duration_seconds_count"), Some(0.0), "exposed; the GP refit is not wired yet");
+    assert_eq!(sample(&body, "gpmpc_gp_refit_duration_seconds_count"), Some(0.0), "exposed before any GP session has refitted");
 
     // A deleted session's series vanish; other paths are 404.
     c.delete_session(&id).await.unwrap();

@@ -243,6 +243,22 @@ impl Adam {
         self.t
     }
 
+    /// First and second moments and the step count (what a checkpoint keeps).
+    pub fn moments(&self) -> (&[f64], &[f64], u64) {
+        (&self.m, &self.v, self.t)
+    }
+
+    /// Continues from saved moments; they must have one entry per parameter.
+    pub fn set_moments(&mut self, m: &[f64], v: &[f64], t: u64) -> Result<(), String> {
+        if m.len() != self.m.len() || v.len() != self.v.len() {
+            return Err(format!("Adam moments have {}/{} entries, the parameters {}", m.len(), v.len(), self.m.len()));
+        }
+        self.m.copy_from_slice(m);
+        self.v.copy_from_slice(v);
+        self.t = t;
+        Ok(())
+    }
+
     /// θ ← θ − lr · m̂ / (√v̂ + ε) for the gradient `grad` of the loss.
     pub fn step(&mut self, params: &mut [f64], grad: &[f64]) {
         assert_eq!(params.len(), self.m.len());

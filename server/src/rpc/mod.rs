@@ -294,6 +294,7 @@ impl PlannerService {
                 last_mll: g.last_mll,
                 refit_transitions: g.refit_transitions,
                 last_error: g.last_error,
+                hyper_steps_failed: g.hyper_steps_failed,
             }),
             checkpoint_model_version: s.checkpoint_version,
             checkpoint_updates: s.checkpoint_updates,

@@ -14,8 +14,9 @@ use crate::store::checkpoint::FORMAT;
 use crate::store::{
     decode_transition, Checkpoint, CheckpointDir, CheckpointMeta, DurabilityConfig, FsyncPolicy, LogError, LogWriter, SessionDir, Store,
 };
+use crate::train::gp::{GpCheckpoint, GpFitter, GpStatus};
 use crate::train::replay::ReplayBuffer;
-use crate::train::{trainer_rng, CheckpointStatus, Checkpointing, TrainerPosition, TrainingShared};
+use crate::train::{trainer_rng, CheckpointStatus, Checkpointing, RestoredGp, TrainerPosition, TrainingShared};
 use crate::world::{Losses, ModelState, WorldModel};
 
 /// The data directory and how to use it.
@@ -65,12 +66,27 @@ pub(super) struct Launch {
     replay: Option<ReplayBuffer>,
     checkpoint: Option<CheckpointMeta>,
     disk: Option<OnDisk>,
+    /// Episodes the log closed after seeding (the refit cadence counts them).
+    episodes_ended: u64,
+    /// The checkpoint's record of the correction it was served with.
+    gp: Option<GpCheckpoint>,
 }
 
 pub(super) struct Position {
     updates: u64,
     losses: Losses,
     checkpoint: Option<CheckpointStatus>,
+    episodes_ended: u64,
+}
+
+/// The checkpoint section of the GP correction: a JSON string, not a JSON value, because a
+/// `serde_json::Value` cannot hold the 128-bit state of the fitter's PCG stream.
+const GP_SECTION: &str = "gp";
+
+fn gp_section(meta: &CheckpointMeta) -> Result<Option<GpCheckpoint>, String> {
+    let Some(v) = meta.extra.get(GP_SECTION) else { return Ok(None) };
+    let text = v.as_str().ok_or("not a string")?;
+    serde_json::from_str(text).map(Some).map_err(|e| e.to_string())
 }
 
 pub(super) struct Parts {
@@ -82,6 +98,8 @@ pub(super) struct Parts {
     pub(super) rng: Pcg64,
     pub(super) checkpointing: Option<Checkpointing>,
     pub(super) durable: Option<Durable>,
+    /// The checkpoint's record of the correction it was served with.
+    pub(super) gp: Option<GpCheckpoint>,
 }
 
 /// The untrained model of a session: what its seed makes.
@@ -111,7 +129,44 @@ pub(super) fn prepare(_id: &str, spec: &SessionSpec, launch: Launch) -> anyhow::
     };
     let checkpointing = launch.disk.as_ref().map(|d| checkpointer(d.dir.checkpoints(d.config.keep_checkpoints), d.config.checkpoint_every_updates));
     let durable = launch.disk.map(|d| Durable { log: Mutex::new(d.log), fsync: d.config.fsync, recovery: d.recovery });
-    Ok(Parts { model, replay, version, updates, position: Position { updates, losses, checkpoint }, rng, checkpointing, durable })
+    let position = Position { updates, losses, checkpoint, episodes_ended: launch.episodes_ended };
+    Ok(Parts { model, replay, version, updates, position, rng, checkpointing, durable, gp: launch.gp })
+}
+
+/// Rebuilds the correction a checkpoint was served with: the saved fitter refits on the rows
+/// the replay held then, against the restored weights (the ones it was fitted to), which
+/// reproduces it bit for bit. Publishes it in place of the MLP-only snapshot, before anyone
+/// can plan; returns the fitter for the trainer and a line for the recovery notes.
+pub(super) fn restore_gp(spec: &SessionSpec, training: &TrainingShared, saved: Option<GpCheckpoint>) -> (Option<RestoredGp>, Option<String>) {
+    let (Some(kind), Some(saved)) = (spec.config.gp.kernel_kind(), saved) else {
+        return (None, None);
+    };
+    let mut fitter = GpFitter::new(kind, spec.obs_dim, spec.act_dim, &spec.config.gp, spec.seed);
+    if let Err(e) = fitter.restore(&saved.fitter_before_refit) {
+        return (None, Some(format!("GP state not restored ({e}); the GP starts again")));
+    }
+    let snapshot = training.snapshot.load_full();
+    match fitter.refit_as_of(&training.replay, Some(saved.refit_stored), &snapshot, false) {
+        Ok((correction, report, _)) => {
+            let mut corrected = (*snapshot).clone();
+            corrected.correction = Some(Arc::new(correction));
+            training.snapshot.store(Arc::new(corrected));
+            *training.gp_status.lock() = Some(GpStatus { last_mll: fitter.last_mll.unwrap_or(f64::NAN), ..saved.status.clone() });
+            training.progress.send_modify(|p| p.refits_done = saved.refits_done);
+            let note = format!("GP correction rebuilt from {} transitions in {:.2} s", saved.refit_stored, report.total_s);
+            (Some(RestoredGp { fitter, published: Some(saved) }), Some(note))
+        }
+        Err(e) => {
+            // Keep the saved hyperparameters (the failed refit advanced the fitter's stream);
+            // the trainer refits as soon as one is owed, and plans use the MLP alone until then.
+            let _ = fitter.restore(&saved.fitter_before_refit);
+            let note = format!("GP correction not rebuilt ({e}); planning with the MLP alone until the next refit");
+            if let Some(st) = training.gp_status.lock().as_mut() {
+                st.last_error = note.clone();
+            }
+            (Some(RestoredGp { fitter, published: None }), Some(note))
+        }
+    }
 }
 
 /// Sets the trainer's shared counters to where the restored session stood.
@@ -125,6 +180,7 @@ pub(super) fn restore_position(training: &TrainingShared, p: &Position) {
     training.progress.send_modify(|pr| {
         pr.stored = stored;
         pr.updates_done = p.updates;
+        pr.episodes_ended = p.episodes_ended;
     });
 }
 
@@ -134,6 +190,10 @@ fn checkpointer(dir: CheckpointDir, every: u64) -> Checkpointing {
         save: Box::new(move |model: &WorldModel, pos: &TrainerPosition| {
             let state = model.export_state();
             let l = pos.losses;
+            let mut extra = std::collections::BTreeMap::new();
+            if let Some(gp) = pos.gp {
+                extra.insert(GP_SECTION.to_string(), serde_json::Value::String(serde_json::to_string(gp)?));
+            }
             let meta = CheckpointMeta {
                 format: FORMAT,
                 model_version: pos.version,
@@ -142,7 +202,7 @@ fn checkpointer(dir: CheckpointDir, every: u64) -> Checkpointing {
                 losses: [l.reward, l.value, l.dynamics, l.policy],
                 adam_steps: state.adam_steps.into_iter().collect(),
                 trainer_rng: Some(pos.rng.clone()),
-                extra: Default::default(),
+                extra,
             };
             dir.save(&Checkpoint { meta, tensors: state.tensors })?;
             Ok(())
@@ -161,8 +221,16 @@ fn restore_one(dir: SessionDir, config: &DurabilityConfig) -> anyhow::Result<Arc
     );
     let mut replay = Session::new_replay(&spec);
     let (ds, da) = (spec.obs_dim, spec.act_dim);
+    let seed_steps = spec.config.training.seed_steps as u64;
+    let mut episodes_ended = 0;
     let opened = dir.open_log(|record| {
-        replay.push(decode_transition(record, ds, da)?);
+        let t = decode_transition(record, ds, da)?;
+        let ends = t.terminated || t.truncated;
+        replay.push(t);
+        // The rule of `Session::store`, which counted them as they arrived.
+        if ends && replay.stored() >= seed_steps {
+            episodes_ended += 1;
+        }
         Ok(())
     })?;
     let mut notes = vec![format!("restored {} transitions", opened.records)];
@@ -177,8 +245,13 @@ fn restore_one(dir: SessionDir, config: &DurabilityConfig) -> anyhow::Result<Arc
         tracing::warn!(session = %dir.id, "{p}");
     }
     notes.extend(problems);
+    let mut gp = None;
     let checkpoint = match checkpoint {
         Some((ck, path)) => {
+            match gp_section(&ck.meta) {
+                Ok(section) => gp = section,
+                Err(e) => notes.push(format!("checkpoint's {GP_SECTION} section unreadable ({e}); the GP starts again")),
+            }
             notes.push(format!(
                 "checkpoint {} (model version {}, {} updates)",
                 path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
@@ -195,7 +268,14 @@ fn restore_one(dir: SessionDir, config: &DurabilityConfig) -> anyhow::Result<Arc
     let recovery = notes.join("; ");
     tracing::info!(session = %dir.id, name = %spec.name, "{recovery}");
     let id = dir.id.clone();
-    let launch = Launch { model: Some(model), replay: Some(replay), checkpoint, disk: Some(OnDisk { dir, log: opened.writer, config: config.clone(), recovery }) };
+    let launch = Launch {
+        model: Some(model),
+        replay: Some(replay),
+        checkpoint,
+        disk: Some(OnDisk { dir, log: opened.writer, config: config.clone(), recovery }),
+        episodes_ended,
+        gp,
+    };
     Session::launch(id, spec, launch)
 }
 
@@ -228,6 +308,7 @@ impl Registry {
         let Some(d) = &self.durability else {
             return Ok(0);
         };
+        let _creating = self.creating.lock();
         let mut restored = 0;
         for dir in d.store.sessions()? {
             let id = dir.id.clone();
@@ -335,6 +416,82 @@ mod tests {
         assert!(!dir.join("sessions").join(&s.id).exists());
         reg.shutdown_all();
         assert_eq!(registry(&dir).restore_all().unwrap(), 0);
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    /// A lockstep RBF session on 20-step episodes (truncated at their ends), refitting at each.
+    fn gp_spec() -> SessionSpec {
+        let mut s = spec();
+        s.name = "restore-gp".into();
+        s.config.mode = crate::config::Mode::Lockstep;
+        s.config.gp.kernel = "rbf".into();
+        s.config.gp.num_inducing_points = 16;
+        s.config.gp.mll_subsample = 16;
+        // Uniform replay: checkpoints do not keep PER priorities (a restored buffer starts them
+        // all at the maximum), so only uniform sampling continues exactly as before a stop.
+        s.config.training.per_alpha = 0.0;
+        s
+    }
+
+    fn episode_transition(i: u64) -> StoredTransition {
+        StoredTransition { truncated: i % 20 == 19, ..transition(i) }
+    }
+
+    /// Stores episodes `from..to` (20 transitions each), waiting after each until the trainer
+    /// owes nothing, so two sessions fed this way train identically.
+    fn feed_episodes(s: &Session, episodes: std::ops::Range<u64>) {
+        for e in episodes {
+            s.store((e * 20..e * 20 + 20).map(episode_transition)).unwrap();
+            s.sync().unwrap();
+            let deadline = Instant::now() + Duration::from_secs(120);
+            while !s.caught_up() {
+                assert!(Instant::now() < deadline, "{:?}", s.status());
+                std::thread::sleep(Duration::from_millis(10));
+            }
+        }
+    }
+
+    /// The correction and weights of a snapshot, bit for bit (Debug prints each f32 and f64 in
+    /// its shortest round-trip form, so equal text is equal bits).
+    fn model_bits(s: &Snapshot) -> (String, Vec<(Vec<f32>, Vec<f32>)>) {
+        (format!("{:?}", s.correction.as_deref().expect("a published correction")), weights(s))
+    }
+
+    #[test]
+    fn a_restored_gp_session_serves_the_same_correction_and_trains_on_as_if_never_stopped() {
+        let dir = std::env::temp_dir().join(format!("gpmpc-restore-gp-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let reg = registry(&dir);
+        let (s, _) = reg.create(gp_spec()).unwrap();
+        feed_episodes(&s, 0..2);
+        let (before, status) = (s.current_snapshot(), s.status());
+        let gp = status.gp.clone().unwrap();
+        assert!(gp.active && gp.refits_done == 2 && gp.refits_failed == 0, "{gp:?}");
+        reg.shutdown_all();
+        let ck = s.status();
+        assert_eq!((ck.checkpoint_version, ck.checkpoint_updates), (before.version, 40), "the checkpoint is of the corrected model: {}", ck.durability);
+
+        let reg = registry(&dir);
+        assert_eq!(reg.restore_all().unwrap(), 1);
+        let r = reg.get(&s.id).unwrap();
+        let after = r.current_snapshot();
+        assert_eq!((after.version, after.updates), (before.version, before.updates));
+        assert_eq!(model_bits(&after), model_bits(&before), "the restored session plans with the served correction");
+        let st = r.status();
+        assert_eq!(st.gp, status.gp, "GP status carried over");
+        assert!(st.durability.contains("GP correction rebuilt from 40 transitions"), "{}", st.durability);
+        assert!(r.caught_up(), "nothing is owed: the refit count and episode ends came back");
+
+        // One more episode on the restored session and on one that never stopped: same model.
+        let uninterrupted = Session::start("u".into(), gp_spec()).unwrap();
+        feed_episodes(&uninterrupted, 0..3);
+        feed_episodes(&r, 2..3);
+        let (a, b) = (r.current_snapshot(), uninterrupted.current_snapshot());
+        assert_eq!(r.status().gp.unwrap().refits_done, 3);
+        assert_eq!((a.version, a.updates), (b.version, b.updates));
+        assert_eq!(model_bits(&a), model_bits(&b), "a restore changes nothing that follows");
+        uninterrupted.shutdown();
+        reg.shutdown_all();
         let _ = std::fs::remove_dir_all(&dir);
     }
 }

@@ -122,9 +122,14 @@ impl Session {
     /// Starts the session from what `launch` gives (a restored replay, model and position, a
     /// log to append to), or fresh where it gives nothing.
     fn launch(id: String, spec: SessionSpec, launch: Launch) -> anyhow::Result<Arc<Self>> {
-        let parts = durable::prepare(&id, &spec, launch)?;
+        let mut parts = durable::prepare(&id, &spec, launch)?;
         let training = TrainingShared::new(spec.config.clone(), parts.replay, parts.model.snapshot(parts.version, parts.updates)?);
         durable::restore_position(&training, &parts.position);
+        let (restored_gp, gp_note) = durable::restore_gp(&spec, &training, parts.gp.take());
+        if let (Some(d), Some(note)) = (parts.durable.as_mut(), gp_note) {
+            tracing::info!(session = %id, "{note}");
+            d.recovery = format!("{}; {note}", d.recovery);
+        }
         let thread_shared = training.clone();
         let (model, rng, checkpointing, spec_seed) = (parts.model, parts.rng, parts.checkpointing, spec.seed);
         let lockstep = spec.config.mode == crate::config::Mode::Lockstep;
@@ -136,7 +141,7 @@ impl Session {
                 if !lockstep {
                     crate::sched::enter_trainer_thread();
                 }
-                crate::train::run_trainer_with(thread_shared, model, rng, checkpointing, spec_seed)
+                crate::train::run_trainer_with(thread_shared, model, rng, checkpointing, spec_seed, restored_gp)
             })?;
         Ok(Arc::new(Self {
             id,
@@ -329,6 +334,9 @@ pub enum RegistryError {
 pub struct Registry {
     max_sessions: usize,
     inner: RwLock<RegistryInner>,
+    /// Serialises creations, so that `inner` need not stay locked while a session starts
+    /// (allocating its model, writing its files): lookups of other sessions never wait on that.
+    creating: parking_lot::Mutex<()>,
     durability: Option<durable::Durability>,
 }
 
@@ -345,22 +353,28 @@ impl Registry {
 
     /// A registry that keeps its sessions on disk (restore them with [`Self::restore_all`]).
     pub fn with_durability(max_sessions: usize, durability: Option<durable::Durability>) -> Self {
-        Self { max_sessions, inner: RwLock::new(RegistryInner::default()), durability }
+        Self { max_sessions, inner: RwLock::new(RegistryInner::default()), creating: parking_lot::Mutex::new(()), durability }
     }
 
     /// Returns the session and whether it was created now (false: an identical one existed).
     pub fn create(&self, spec: SessionSpec) -> Result<(Arc<Session>, bool), RegistryError> {
-        let mut inner = self.inner.write();
-        if let Some(id) = inner.by_name.get(&spec.name) {
-            let existing = inner.by_id[id].clone();
-            return if existing.spec == spec { Ok((existing, false)) } else { Err(RegistryError::AlreadyExists(spec.name)) };
-        }
-        if inner.by_id.len() >= self.max_sessions {
-            return Err(RegistryError::Full(self.max_sessions));
+        let _creating = self.creating.lock();
+        {
+            // Only creations add entries and they are serialised, so what this finds still
+            // holds when the new session is inserted (a removal in between only frees room).
+            let inner = self.inner.read();
+            if let Some(id) = inner.by_name.get(&spec.name) {
+                let existing = inner.by_id[id].clone();
+                return if existing.spec == spec { Ok((existing, false)) } else { Err(RegistryError::AlreadyExists(spec.name)) };
+            }
+            if inner.by_id.len() >= self.max_sessions {
+                return Err(RegistryError::Full(self.max_sessions));
+            }
         }
         let id = uuid::Uuid::new_v4().to_string();
         let name = spec.name.clone();
         let session = self.start_new(id.clone(), spec)?;
+        let mut inner = self.inner.write();
         inner.by_name.insert(name, id.clone());
         inner.by_id.insert(id, session.clone());
         Ok((session, true))

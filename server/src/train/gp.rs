@@ -13,6 +13,8 @@ use rand::seq::index::sample;
 use rand::SeedableRng;
 use rand_pcg::Pcg64;
 
+use serde::{Deserialize, Serialize};
+
 use super::replay::ReplayBuffer;
 use crate::config::GpConfig;
 use crate::gp::{psd_safe_cholesky, refit, CacheOptions, GpError, InducingMode, Kernel, KernelKind, MultiOutputGp, RefitConfig, RefitReport};
@@ -21,7 +23,7 @@ use crate::world::infer::MlpScratch;
 use crate::world::{Snapshot, WorldModel};
 
 /// What the session reports about its correction.
-#[derive(Debug, Clone, Default, PartialEq)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct GpStatus {
     pub kernel: String,
     pub active: bool,
@@ -29,10 +31,38 @@ pub struct GpStatus {
     pub refits_failed: u64,
     pub num_inducing: Vec<u32>,
     pub last_refit_s: f64,
-    /// Mean per-point MLL over the outputs of the latest hyperparameter step.
+    /// Mean per-point MLL over the outputs of the latest hyperparameter step (NaN before the
+    /// first; not saved, as JSON has no NaN: a restore takes it from the fitter).
+    #[serde(skip)]
     pub last_mll: f64,
     pub refit_transitions: u64,
     pub last_error: String,
+    pub hyper_steps_failed: u64,
+}
+
+/// The fitter's trainable state, as a checkpoint keeps it: per output the GP's parameters
+/// (kernel, then mean, then log-noise) and its Adam moments, and the fitter's random stream.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FitterState {
+    pub params: Vec<Vec<f64>>,
+    pub adam_m: Vec<Vec<f64>>,
+    pub adam_v: Vec<Vec<f64>>,
+    pub adam_t: Vec<u64>,
+    pub rng: Pcg64,
+    pub failed_steps: u64,
+    pub last_mll: Option<f64>,
+}
+
+/// What a checkpoint of a session with a live correction keeps, so that a restore rebuilds
+/// the very correction that was served: the fitter as it was when the refit began (the
+/// refit is a function of it, of the snapshot's weights and of the rows it read), how many
+/// transitions had been stored then, and the refit count and status at publication.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct GpCheckpoint {
+    pub fitter_before_refit: FitterState,
+    pub refit_stored: u64,
+    pub refits_done: u64,
+    pub status: GpStatus,
 }
 
 pub struct GpFitter {
@@ -44,6 +74,7 @@ pub struct GpFitter {
     obs_dim: usize,
     /// Mean MLL of the latest step whose outputs all succeeded.
     pub last_mll: Option<f64>,
+    /// Per-output hyperparameter steps that failed, reported in [`GpStatus::hyper_steps_failed`].
     pub failed_steps: u64,
 }
 
@@ -75,6 +106,50 @@ impl GpFitter {
             last_mll: None,
             failed_steps: 0,
         }
+    }
+
+    pub fn state(&self) -> FitterState {
+        let (mut adam_m, mut adam_v, mut adam_t) = (Vec::new(), Vec::new(), Vec::new());
+        for adam in &self.model.adams {
+            let (m, v, t) = adam.moments();
+            adam_m.push(m.to_vec());
+            adam_v.push(v.to_vec());
+            adam_t.push(t);
+        }
+        FitterState {
+            params: self.model.gps.iter().map(|g| g.params()).collect(),
+            adam_m,
+            adam_v,
+            adam_t,
+            rng: self.rng.clone(),
+            failed_steps: self.failed_steps,
+            last_mll: self.last_mll,
+        }
+    }
+
+    /// Continues from `state` (of a fitter of the same kernel and shapes; anything else is an
+    /// error and changes nothing).
+    pub fn restore(&mut self, state: &FitterState) -> Result<(), String> {
+        let outputs = self.model.outputs();
+        if [state.params.len(), state.adam_m.len(), state.adam_v.len(), state.adam_t.len()] != [outputs; 4] {
+            return Err(format!("saved GP state has {} outputs, this session {outputs}", state.params.len()));
+        }
+        let mut model = self.model.clone();
+        for (b, (gp, adam)) in model.gps.iter_mut().zip(model.adams.iter_mut()).enumerate() {
+            if state.params[b].len() != gp.num_params() {
+                return Err(format!("saved GP output {b} has {} parameters, this kernel {}", state.params[b].len(), gp.num_params()));
+            }
+            if !state.params[b].iter().all(|p| p.is_finite()) {
+                return Err(format!("saved GP output {b} has non-finite parameters"));
+            }
+            gp.set_params(&state.params[b]);
+            adam.set_moments(&state.adam_m[b], &state.adam_v[b], state.adam_t[b]).map_err(|e| format!("saved GP output {b}: {e}"))?;
+        }
+        self.model = model;
+        self.rng = state.rng.clone();
+        self.failed_steps = state.failed_steps;
+        self.last_mll = state.last_mll;
+        Ok(())
     }
 
     /// Residual targets `y − [f(x), R(x)]` in f64, with the predictions given.
@@ -113,6 +188,18 @@ impl GpFitter {
     /// `inject_failing_cholesky` (fault injection) makes the factorisation of an indefinite
     /// matrix stand in for K_ZZ's, so the refit fails with the error a real one would.
     pub fn refit(&mut self, replay: &parking_lot::Mutex<ReplayBuffer>, snapshot: &Snapshot, inject_failing_cholesky: bool) -> Result<(Correction, RefitReport, u64), GpError> {
+        self.refit_as_of(replay, None, snapshot, inject_failing_cholesky)
+    }
+
+    /// [`Self::refit`] on the rows the replay held when it had stored `as_of` transitions
+    /// (all held rows for `None`): what a restore uses to rebuild a saved refit.
+    pub fn refit_as_of(
+        &mut self,
+        replay: &parking_lot::Mutex<ReplayBuffer>,
+        as_of: Option<u64>,
+        snapshot: &Snapshot,
+        inject_failing_cholesky: bool,
+    ) -> Result<(Correction, RefitReport, u64), GpError> {
         let started = Instant::now();
         if inject_failing_cholesky {
             let indefinite = Mat::<f64>::from_fn(4, 4, |i, j| if i == j { -1.0 } else { 0.0 });
@@ -120,8 +207,11 @@ impl GpFitter {
         }
         let ((x32, y32), stored) = {
             let replay = replay.lock();
-            let all: Vec<usize> = (0..replay.len()).collect();
-            (replay.gp_rows(&all), replay.stored())
+            let stored = as_of.unwrap_or_else(|| replay.stored());
+            let slots = replay
+                .slots_as_of(stored)
+                .ok_or_else(|| GpError::Invalid(format!("the rows held at {stored} stored transitions have since been overwritten")))?;
+            (replay.gp_rows(&slots), stored)
         };
         if x32.nrows() == 0 {
             return Err(GpError::Invalid("no transitions to condition on".into()));

@@ -21,7 +21,7 @@ use tokio::sync::watch;
 
 use crate::config::AgentConfig;
 use crate::world::{Losses, Snapshot, WorldModel};
-use gp::{GpFitter, GpStatus};
+use gp::{GpCheckpoint, GpFitter, GpStatus};
 use replay::ReplayBuffer;
 
 /// Publish at least this often in updates, so real-time plans see progress during long
@@ -36,6 +36,16 @@ pub struct TrainerPosition<'a> {
     pub stored: u64,
     pub losses: Losses,
     pub rng: &'a rand_pcg::Pcg64,
+    /// The published correction's provenance, once one is live (the model's weights are then
+    /// those it was fitted to).
+    pub gp: Option<&'a GpCheckpoint>,
+}
+
+/// A GP fitter a restore handed over: its saved state, and the checkpoint whose correction it
+/// rebuilt and published (`None` if that failed: the trainer then refits when one is owed).
+pub struct RestoredGp {
+    pub fitter: GpFitter,
+    pub published: Option<GpCheckpoint>,
 }
 
 /// Periodic checkpoints of the trainer's state. The session supplies where they go; the
@@ -201,12 +211,12 @@ pub fn trainer_rng(seed: u64) -> rand_pcg::Pcg64 {
 /// The trainer loop: one gradient update at a time while updates are due, and a GP refit
 /// whenever one is due and the updates owed at its trigger are done.
 pub fn run_trainer(shared: Arc<TrainingShared>, model: WorldModel, seed: u64) {
-    run_trainer_with(shared, model, trainer_rng(seed), None, seed)
+    run_trainer_with(shared, model, trainer_rng(seed), None, seed, None)
 }
 
 impl Checkpointing {
-    fn save(&mut self, shared: &TrainingShared, model: &WorldModel, version: u64, done: u64, rng: &rand_pcg::Pcg64) {
-        let pos = TrainerPosition { version, updates_done: done, stored: shared.progress.borrow().stored, losses: *shared.losses.lock(), rng };
+    fn save(&mut self, shared: &TrainingShared, model: &WorldModel, version: u64, done: u64, rng: &rand_pcg::Pcg64, gp: Option<&GpCheckpoint>) {
+        let pos = TrainerPosition { version, updates_done: done, stored: shared.progress.borrow().stored, losses: *shared.losses.lock(), rng, gp };
         let started = std::time::Instant::now();
         let result = (self.save)(model, &pos);
         let mut st = shared.checkpoint.lock();
@@ -226,14 +236,25 @@ impl Checkpointing {
 
 /// [`run_trainer`] from a given RNG state, checkpointing when `checkpointing` is given.
 /// The starting version and update count are the shared snapshot's and `updates_done`;
-/// `seed` (the session's) seeds the GP's own random stream.
-pub fn run_trainer_with(shared: Arc<TrainingShared>, mut model: WorldModel, mut rng: rand_pcg::Pcg64, mut checkpointing: Option<Checkpointing>, seed: u64) {
+/// `seed` (the session's) seeds the GP's own random stream unless `restored` brings a fitter.
+pub fn run_trainer_with(
+    shared: Arc<TrainingShared>,
+    mut model: WorldModel,
+    mut rng: rand_pcg::Pcg64,
+    mut checkpointing: Option<Checkpointing>,
+    seed: u64,
+    restored: Option<RestoredGp>,
+) {
     crate::simd::flush_denormals();
     let mut version = shared.snapshot.load().version;
     let batch_size = shared.config.training.batch_size as usize;
     let cfg = shared.config.clone();
     // The refit's parallel work runs on the session's own threads, so it never queues in front
     // of plans on the planning pool; the OS shares the cores.
+    let (restored_fitter, mut gp_checkpoint) = match restored {
+        Some(r) => (Some(r.fitter), r.published),
+        None => (None, None),
+    };
     let mut gp = match cfg.gp.kernel_kind() {
         None => None,
         Some(kind) => {
@@ -243,7 +264,7 @@ pub fn run_trainer_with(shared: Arc<TrainingShared>, mut model: WorldModel, mut 
                 .start_handler(|_| crate::simd::flush_denormals())
                 .build();
             match pool {
-                Ok(pool) => Some((GpFitter::new(kind, model.obs_dim(), model.act_dim(), &cfg.gp, seed), pool)),
+                Ok(pool) => Some((restored_fitter.unwrap_or_else(|| GpFitter::new(kind, model.obs_dim(), model.act_dim(), &cfg.gp, seed)), pool)),
                 Err(e) => {
                     *shared.state.lock() = TrainerState::Failed(format!("could not start the refit threads: {e}"));
                     return;
@@ -251,7 +272,7 @@ pub fn run_trainer_with(shared: Arc<TrainingShared>, mut model: WorldModel, mut 
             }
         }
     };
-    let mut gp_published = false;
+    let mut gp_published = gp_checkpoint.is_some();
     // Stored transitions when the pending refit fell due: it runs once the updates owed for
     // them are done, even if a real-time stream keeps more updates owed meanwhile.
     let mut refit_trigger: Option<u64> = None;
@@ -277,7 +298,7 @@ pub fn run_trainer_with(shared: Arc<TrainingShared>, mut model: WorldModel, mut 
                             _ => return,
                         }
                     }
-                    ck.save(&shared, &model, version, done, &rng);
+                    ck.save(&shared, &model, version, done, &rng, gp_checkpoint.as_ref());
                 }
             }
             return;
@@ -294,6 +315,7 @@ pub fn run_trainer_with(shared: Arc<TrainingShared>, mut model: WorldModel, mut 
                 refit_trigger = None;
                 let snap = model.snapshot(version + 1, done);
                 let failing = shared.take_fault(Fault::FailingCholesky);
+                let fitter_before_refit = fitter.state();
                 let outcome = snap
                     .map_err(|e| e.to_string())
                     .and_then(|snap| pool.install(|| fitter.refit(&shared.replay, &snap, failing)).map(|r| (snap, r)).map_err(|e| e.to_string()));
@@ -301,6 +323,7 @@ pub fn run_trainer_with(shared: Arc<TrainingShared>, mut model: WorldModel, mut 
                 let st = status.get_or_insert_with(GpStatus::default);
                 st.refits_done += 1;
                 st.last_mll = fitter.last_mll.unwrap_or(f64::NAN);
+                st.hyper_steps_failed = fitter.failed_steps;
                 match outcome {
                     Ok((mut snap, (correction, report, stored))) => {
                         snap.correction = Some(Arc::new(correction));
@@ -316,10 +339,12 @@ pub fn run_trainer_with(shared: Arc<TrainingShared>, mut model: WorldModel, mut 
                             tracing::info!(version, transitions = stored, seconds = report.total_s, inducing = ?st.num_inducing, "GP refit published");
                             shared.snapshot.store(Arc::new(snap));
                             gp_published = true;
+                            let provenance = GpCheckpoint { fitter_before_refit, refit_stored: stored, refits_done: refits_due, status: st.clone() };
+                            let provenance = &*gp_checkpoint.insert(provenance);
                             if let Some(ck) = checkpointing.as_mut() {
                                 let last = { let st = shared.checkpoint.lock(); st.updates.max(st.attempted) };
                                 if done >= last + ck.every_updates {
-                                    ck.save(&shared, &model, version, done, &rng);
+                                    ck.save(&shared, &model, version, done, &rng, Some(provenance));
                                 }
                             }
                         } else {
@@ -391,7 +416,7 @@ pub fn run_trainer_with(shared: Arc<TrainingShared>, mut model: WorldModel, mut 
                     if let Some(ck) = checkpointing.as_mut() {
                         let last = { let st = shared.checkpoint.lock(); st.updates.max(st.attempted) };
                         if done >= last + ck.every_updates {
-                            ck.save(&shared, &model, version, done, &rng);
+                            ck.save(&shared, &model, version, done, &rng, None);
                         }
                     }
                 }

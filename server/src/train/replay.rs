@@ -126,6 +126,18 @@ impl ReplayBuffer {
         self.stored == 0
     }
 
+    /// The slots, in ascending order as a refit reads them, of the rows this buffer held when
+    /// it had stored `stored_then` transitions; `None` if some of them have been overwritten.
+    pub fn slots_as_of(&self, stored_then: u64) -> Option<Vec<usize>> {
+        if stored_then > self.stored {
+            return None;
+        }
+        if self.stored <= self.capacity as u64 {
+            return Some((0..stored_then as usize).collect());
+        }
+        (stored_then == self.stored).then(|| (0..self.capacity).collect())
+    }
+
     /// Whether some sequence can be sampled.
     pub fn can_sample(&self) -> bool {
         self.tree.total() > 0.0
@@ -296,5 +308,21 @@ mod tests {
         let hits = slots.iter().filter(|&&s| s == starts[0]).count();
         assert!(hits > 390, "{hits}");
         assert!(b.weights.iter().all(|w| *w > 0.0 && *w <= 1.0));
+    }
+
+    #[test]
+    fn slots_as_of_give_the_rows_held_then_until_they_are_overwritten() {
+        let mut r = ReplayBuffer::new(8, 1, 1, 1, 1.0, 0.4);
+        for s in 0..6 {
+            r.push(t(0, s, s as f32));
+        }
+        assert_eq!(r.slots_as_of(4), Some(vec![0, 1, 2, 3]));
+        assert_eq!(r.slots_as_of(6), Some((0..6).collect()));
+        assert_eq!(r.slots_as_of(7), None, "not stored yet");
+        for s in 6..10 {
+            r.push(t(0, s, s as f32));
+        }
+        assert_eq!(r.slots_as_of(10), Some((0..8).collect()), "a full ring: every slot, as a refit reads them");
+        assert_eq!(r.slots_as_of(6), None, "slots 0 and 1 now hold transitions 8 and 9");
     }
 }

@@ -152,11 +152,6 @@ impl Correction {
         }
         self.add_output(ds, x, reward.col_as_slice_mut(0), scratch);
     }
-
-    /// Kernel evaluations one [`Correction::apply`] performs per input row.
-    pub fn kernel_evals_per_row(&self) -> usize {
-        self.num_inducing.iter().sum()
-    }
 }
 
 #[cfg(test)]

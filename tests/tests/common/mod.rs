@@ -232,3 +232,18 @@ pub fn make_pki(dir: &TempDir) -> Pki {
     pki
 }
 
+/// A valid Pendulum-shaped transition (3-d observation, 1-d action) that varies with its position.
+pub fn transition(session: &str, episode: u64, step: u64) -> proto::Transition {
+    let x = (episode * 1000 + step) as f32 * 0.1;
+    proto::Transition {
+        session_id: session.into(),
+        episode,
+        step,
+        observation: vec![x.cos(), x.sin(), 0.1],
+        action: vec![0.5],
+        reward: -1.0 - (x % 3.0) as f64,
+        next_observation: vec![(x + 0.1).cos(), (x + 0.1).sin(), 0.1],
+        terminated: false,
+        truncated: false,
+    }
+}
