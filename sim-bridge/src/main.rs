@@ -490,24 +490,35 @@ fn draw(env: &str, ours: &[(String, Vec<EpisodeRow>)], out: &Path, methods: &[St
     report::plot(out, &format!("{env}: episode reward"), ours, &reference)
 }
 
-/// Best-so-far reward and wall time at the last episode of each run, and their means.
+/// Episodes at the end of a run whose mean reward the summary prints: the best-so-far alone
+/// rewards luck in single episodes, this says where the learning settled.
+const LAST_EPISODES: usize = 10;
+
+/// Per run and as a mean over runs: the best-so-far reward at the last episode, the mean
+/// reward of the last [`LAST_EPISODES`] episodes, and the wall time.
 fn summarize(label: &str, runs: &[&[EpisodeRow]]) {
-    let finals: Vec<(f64, f64)> = runs
+    let finals: Vec<(f64, f64, f64)> = runs
         .iter()
-        .filter_map(|rows| Some((*report::best_so_far(rows).last()?, rows.last()?.total_time)))
+        .filter_map(|rows| {
+            let tail = &rows[rows.len().saturating_sub(LAST_EPISODES)..];
+            let tail_mean = tail.iter().map(|r| r.episode_reward).sum::<f64>() / tail.len() as f64;
+            Some((*report::best_so_far(rows).last()?, tail_mean, rows.last()?.total_time))
+        })
         .collect();
     if finals.is_empty() {
         return;
     }
     let n = finals.len() as f64;
-    let best: Vec<String> = finals.iter().map(|(b, _)| format!("{b:.1}")).collect();
-    let times: Vec<String> = finals.iter().map(|(_, t)| format!("{t:.0}")).collect();
+    let list = |f: fn(&(f64, f64, f64)) -> f64, digits: usize| finals.iter().map(|x| format!("{:.*}", digits, f(x))).collect::<Vec<_>>().join(", ");
+    let mean = |f: fn(&(f64, f64, f64)) -> f64| finals.iter().map(f).sum::<f64>() / n;
     println!(
-        "{label}: best-so-far at the last episode {} (mean {:.1}); wall time {} s (mean {:.0} s); {} runs",
-        best.join(", "),
-        finals.iter().map(|f| f.0).sum::<f64>() / n,
-        times.join(", "),
-        finals.iter().map(|f| f.1).sum::<f64>() / n,
+        "{label}: best-so-far at the last episode {} (mean {:.1}); mean of the last {LAST_EPISODES} episodes {} (mean {:.1}); wall time {} s (mean {:.0} s); {} runs",
+        list(|x| x.0, 1),
+        mean(|x| x.0),
+        list(|x| x.1, 1),
+        mean(|x| x.1),
+        list(|x| x.2, 0),
+        mean(|x| x.2),
         finals.len()
     );
 }

@@ -194,3 +194,53 @@ async fn without_a_data_dir_nothing_is_kept() {
     let s = c.status(&id).await.unwrap();
     assert_eq!((s.checkpoint_model_version, s.durability.as_str()), (0, ""));
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_gp_session_killed_after_a_refit_comes_back_with_its_correction() {
+    let d = dirs("gp-crash", "[durability]\ncheckpoint_every_updates = 1\n");
+    let mut server = start(&d);
+    let mut c = server.client().await;
+    let mut cfg = small_config(proto::Mode::Lockstep, 20);
+    cfg.gp = Some(proto::GpConfig { kernel: Some("rbf".into()), num_inducing_points: Some(24), mll_subsample: Some(32), ..Default::default() });
+    let id = c.create_session(pendulum_spec("gp-crash", cfg)).await.unwrap().session_id;
+    // Each episode is acknowledged before the plan that waits for it: only acknowledged
+    // transitions are promised to survive a crash.
+    let episode = |e: u64| {
+        let id = &id;
+        (0..20u64).map(move |step| proto::Transition { truncated: step == 19, ..transition(id, e, step) }).collect::<Vec<_>>()
+    };
+    for e in 0..2u64 {
+        assert_eq!(c.stream_transitions(episode(e)).await.unwrap().accepted, 20);
+        let req = proto::PlanRequest { session_id: id.clone(), observation: vec![1.0, 0.0, 0.0], explore: true, episode_start: true, wait_for_transitions: Some(20 * (e + 1)), ..Default::default() };
+        c.plan_with(req, None).await.unwrap();
+    }
+    let before = c.status(&id).await.unwrap();
+    let gp_before = before.gp.clone().unwrap();
+    assert!(gp_before.active && gp_before.refits_done == 2 && gp_before.refit_transitions == 40, "{gp_before:?}");
+    assert_eq!(before.checkpoint_model_version, before.model_version, "checkpointed right after the refit");
+
+    server.child.kill().expect("SIGKILL");
+    server.child.wait().expect("wait");
+    drop(server);
+    let server = start(&d);
+    let mut c = server.client().await;
+    let after = c.status(&id).await.expect("the session survives the crash");
+    let gp_after = after.gp.clone().unwrap();
+    assert!(after.durability.contains("GP correction rebuilt from 40 transitions"), "{}", after.durability);
+    assert_eq!(after.model_version, before.model_version, "the corrected snapshot is served again under its version");
+    assert!(gp_after.active && gp_after.last_error.is_empty(), "{gp_after:?}");
+    assert_eq!(
+        (gp_after.refits_done, gp_after.refits_failed, &gp_after.num_inducing_points, gp_after.refit_transitions),
+        (gp_before.refits_done, gp_before.refits_failed, &gp_before.num_inducing_points, gp_before.refit_transitions)
+    );
+    let p = c.plan(&id, &[1.0, 0.0, 0.0], true, false).await.expect("plans at once");
+    assert_eq!(p.model_version, before.model_version);
+
+    // Training and refitting go on from there.
+    assert_eq!(c.stream_transitions(episode(2)).await.unwrap().accepted, 20);
+    let req = proto::PlanRequest { session_id: id.clone(), observation: vec![1.0, 0.0, 0.0], explore: true, episode_start: true, wait_for_transitions: Some(60), ..Default::default() };
+    let p = c.plan_with(req, None).await.unwrap();
+    let s = c.status(&id).await.unwrap();
+    assert_eq!((s.gp.unwrap().refits_done, s.transitions_stored), (3, 60));
+    assert!(p.model_version > before.model_version);
+}

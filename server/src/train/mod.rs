@@ -249,12 +249,12 @@ pub fn run_trainer_with(
     let mut version = shared.snapshot.load().version;
     let batch_size = shared.config.training.batch_size as usize;
     let cfg = shared.config.clone();
-    // The refit's parallel work runs on the session's own threads, so it never queues in front
-    // of plans on the planning pool; the OS shares the cores.
     let (restored_fitter, mut gp_checkpoint) = match restored {
         Some(r) => (Some(r.fitter), r.published),
         None => (None, None),
     };
+    // The refit's parallel work runs on the session's own threads, so it never queues in front
+    // of plans on the planning pool; the OS shares the cores.
     let mut gp = match cfg.gp.kernel_kind() {
         None => None,
         Some(kind) => {
