@@ -143,7 +143,11 @@ pub(super) fn restore_gp(spec: &SessionSpec, training: &TrainingShared, saved: O
     };
     let mut fitter = GpFitter::new(kind, spec.obs_dim, spec.act_dim, &spec.config.gp, spec.seed);
     if let Err(e) = fitter.restore(&saved.fitter_before_refit) {
-        return (None, Some(format!("GP state not restored ({e}); the GP starts again")));
+        let note = format!("GP state not restored ({e}); the GP starts again");
+        if let Some(st) = training.gp_status.lock().as_mut() {
+            st.last_error = note.clone();
+        }
+        return (None, Some(note));
     }
     let snapshot = training.snapshot.load_full();
     match fitter.refit_as_of(&training.replay, Some(saved.refit_stored), &snapshot, false) {

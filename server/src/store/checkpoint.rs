@@ -3,11 +3,11 @@
 //! `__metadata__`, a JSON [`CheckpointMeta`] (trainer position, optimiser steps, RNG state)
 //! and a CRC-32 over that JSON and every tensor.
 //!
-//! Extending it: a new part of the model (the GP correction's hyperparameters, inducing
-//! points and conditioning cache) adds its tensors under its own name prefix (`gp.`) and its
-//! scalars as one entry of [`CheckpointMeta::extra`] (`"gp"`); both are covered by the CRC
-//! and are carried through save and load untouched by the code here. Bump [`FORMAT`] only for
-//! a change old readers must refuse.
+//! Extending it: a new part of the model adds its tensors under its own name prefix and its
+//! scalars as one entry of [`CheckpointMeta::extra`]; both are covered by the CRC and are
+//! carried through save and load untouched by the code here. The GP correction is the entry
+//! `"gp"` (its fitter's state, `crate::session::durable` reads and writes it; the caches are
+//! rebuilt from it, not stored). Bump [`FORMAT`] only for a change old readers must refuse.
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
