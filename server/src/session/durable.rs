@@ -9,7 +9,7 @@ use parking_lot::Mutex;
 use rand::SeedableRng;
 use rand_pcg::Pcg64;
 
-use super::{Registry, Session, SessionSpec};
+use super::{push_counting_episode_end, Registry, Session, SessionSpec};
 use crate::store::checkpoint::FORMAT;
 use crate::store::{
     decode_transition, Checkpoint, CheckpointDir, CheckpointMeta, DurabilityConfig, FsyncPolicy, LogError, LogWriter, SessionDir, Store,
@@ -141,13 +141,15 @@ pub(super) fn restore_gp(spec: &SessionSpec, training: &TrainingShared, saved: O
     let (Some(kind), Some(saved)) = (spec.config.gp.kernel_kind(), saved) else {
         return (None, None);
     };
-    let mut fitter = GpFitter::new(kind, spec.obs_dim, spec.act_dim, &spec.config.gp, spec.seed);
-    if let Err(e) = fitter.restore(&saved.fitter_before_refit) {
-        let note = format!("GP state not restored ({e}); the GP starts again");
+    let failed = |note: String| {
         if let Some(st) = training.gp_status.lock().as_mut() {
             st.last_error = note.clone();
         }
-        return (None, Some(note));
+        Some(note)
+    };
+    let mut fitter = GpFitter::new(kind, spec.obs_dim, spec.act_dim, &spec.config.gp, spec.seed);
+    if let Err(e) = fitter.restore(&saved.fitter_before_refit) {
+        return (None, failed(format!("GP state not restored ({e}); the GP starts again")));
     }
     let snapshot = training.snapshot.load_full();
     match fitter.refit_as_of(&training.replay, Some(saved.refit_stored), &snapshot, false) {
@@ -164,11 +166,8 @@ pub(super) fn restore_gp(spec: &SessionSpec, training: &TrainingShared, saved: O
             // Keep the saved hyperparameters (the failed refit advanced the fitter's stream);
             // the trainer refits as soon as one is owed, and plans use the MLP alone until then.
             let _ = fitter.restore(&saved.fitter_before_refit);
-            let note = format!("GP correction not rebuilt ({e}); planning with the MLP alone until the next refit");
-            if let Some(st) = training.gp_status.lock().as_mut() {
-                st.last_error = note.clone();
-            }
-            (Some(RestoredGp { fitter, published: None }), Some(note))
+            let note = failed(format!("GP correction not rebuilt ({e}); planning with the MLP alone until the next refit"));
+            (Some(RestoredGp { fitter, published: None }), note)
         }
     }
 }
@@ -228,13 +227,7 @@ fn restore_one(dir: SessionDir, config: &DurabilityConfig) -> anyhow::Result<Arc
     let seed_steps = spec.config.training.seed_steps as u64;
     let mut episodes_ended = 0;
     let opened = dir.open_log(|record| {
-        let t = decode_transition(record, ds, da)?;
-        let ends = t.terminated || t.truncated;
-        replay.push(t);
-        // The rule of `Session::store`, which counted them as they arrived.
-        if ends && replay.stored() >= seed_steps {
-            episodes_ended += 1;
-        }
+        episodes_ended += u64::from(push_counting_episode_end(&mut replay, decode_transition(record, ds, da)?, seed_steps));
         Ok(())
     })?;
     let mut notes = vec![format!("restored {} transitions", opened.records)];

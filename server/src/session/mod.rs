@@ -208,11 +208,7 @@ impl Session {
                         break;
                     }
                 }
-                let ends = t.terminated || t.truncated;
-                replay.push(t);
-                if ends && replay.stored() >= seed_steps {
-                    ended += 1;
-                }
+                ended += u64::from(push_counting_episode_end(&mut replay, t, seed_steps));
             }
             (replay.stored(), ended)
         };
@@ -328,6 +324,14 @@ pub enum RegistryError {
     Full(usize),
     #[error("could not start the session: {0}")]
     Start(#[from] anyhow::Error),
+}
+
+/// Pushes `t` into `replay`; whether it closed an episode after seeding, which is what the
+/// refit cadence counts (as transitions arrive, and again when a restore replays the log).
+fn push_counting_episode_end(replay: &mut ReplayBuffer, t: StoredTransition, seed_steps: u64) -> bool {
+    let ends = t.terminated || t.truncated;
+    replay.push(t);
+    ends && replay.stored() >= seed_steps
 }
 
 /// Every live session, by id and by name.
