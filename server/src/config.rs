@@ -157,7 +157,7 @@ impl TrainingConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct GpConfig {
-    /// "none", "rbf", "matern12", "matern32", "matern52", "sm" or "sm<Q>".
+    /// "none", "rbf", "matern12", "matern32", "matern52", "sm" or "sm<Q>" (Q in 1..=16).
     pub kernel: String,
     pub num_inducing_points: u32,
     pub error_tolerance: f64,
@@ -218,7 +218,7 @@ impl GpConfig {
         check(
             self.kernel.eq_ignore_ascii_case("none") || KernelKind::parse(&self.kernel).is_some(),
             "gp.kernel",
-            format!("must be none, rbf, matern12, matern32, matern52, sm or sm<Q>, got {:?}", self.kernel),
+            format!("must be none, rbf, matern12, matern32, matern52, sm or sm<Q> with Q in 1..={}, got {:?}", crate::gp::MAX_SM_COMPONENTS, self.kernel),
         )?;
         check((1..=4096).contains(&self.num_inducing_points), "gp.num_inducing_points", format!("must be in 1..=4096, got {}", self.num_inducing_points))?;
         check(
@@ -351,7 +351,7 @@ impl AgentConfig {
             cfg.mode = match pb::Mode::try_from(c.mode) {
                 Ok(pb::Mode::Unspecified) | Ok(pb::Mode::Realtime) => Mode::Realtime,
                 Ok(pb::Mode::Lockstep) => Mode::Lockstep,
-                Err(_) => return Err(ConfigError::new("config.mode", format!("unknown mode {}", c.mode))),
+                Err(_) => return Err(ConfigError::new("mode", format!("unknown mode {}", c.mode))),
             };
         }
         cfg.validate()?;

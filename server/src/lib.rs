@@ -5,13 +5,17 @@
 //! - [`plan`]: MPPI over a snapshot,
 //! - [`train`]: the replay buffer and the background trainer,
 //! - [`session`]: one controller's agent, and the registry of all of them,
-//! - [`store`]: the data directory (transition logs, checkpoints), for restarts.
+//! - [`store`]: the data directory (transition logs, checkpoints), for restarts,
+//! - [`cost`]: what a session will cost (memory, work) from its spec, and the budget.
 //!
-//! [`rpc`] is the thin tonic layer over them and [`server`] assembles the process.
+//! [`rpc`] is the thin tonic layer over them, [`listener`] accepts connections within their
+//! caps, and [`server`] assembles the process.
 //! [`metrics`] holds the Prometheus figures (no networking); [`metrics_http`] serves them.
 
 pub mod config;
+pub mod cost;
 pub mod gp;
+pub mod listener;
 pub mod metrics;
 pub mod metrics_http;
 pub mod plan;
@@ -23,3 +27,12 @@ pub mod simd;
 pub mod store;
 pub mod train;
 pub mod world;
+
+/// The message of a caught panic's payload.
+pub fn panic_message(payload: &(dyn std::any::Any + Send)) -> String {
+    payload
+        .downcast_ref::<&str>()
+        .map(|s| s.to_string())
+        .or_else(|| payload.downcast_ref::<String>().cloned())
+        .unwrap_or_else(|| "a panic without a message".into())
+}

@@ -43,6 +43,16 @@ pub struct Metrics {
     pub unauthenticated: Counter,
     pub transitions_accepted: Counter,
     pub transitions_rejected: Counter,
+    /// Stored sessions that a start could not restore (skipped; the server still serves).
+    pub sessions_restore_failed: Counter,
+    /// Panics caught in a planning, training or refit thread (the process keeps serving).
+    pub panics_caught: Counter,
+    /// Plans stopped because their caller had gone (cancelled, or past its deadline).
+    pub plans_abandoned: Counter,
+    /// Connections open now, and those refused by the connection caps or closed for sending
+    /// nothing within the handshake timeout.
+    pub connections_open: Gauge,
+    pub connections_refused: Counter,
     /// Filled by the GP refit of the learning core (see [`observe_gp_refit`]).
     pub gp_refit_duration: Histogram,
     /// Plans admitted and not yet answered (queued for the pool or running on it).
@@ -78,6 +88,11 @@ impl Metrics {
             unauthenticated: Counter::default(),
             transitions_accepted: Counter::default(),
             transitions_rejected: Counter::default(),
+            sessions_restore_failed: Counter::default(),
+            panics_caught: Counter::default(),
+            plans_abandoned: Counter::default(),
+            connections_open: Gauge::default(),
+            connections_refused: Counter::default(),
             gp_refit_duration: seconds_buckets(),
             plans_admitted: Gauge::default(),
             plans_running: Gauge::default(),
@@ -99,6 +114,11 @@ impl Metrics {
         r.register("unauthenticated_requests", "Requests refused for a missing or wrong bearer token", m.unauthenticated.clone());
         r.register("transitions_accepted", "Transitions validated and stored in a replay", m.transitions_accepted.clone());
         r.register("transitions_rejected", "Transitions refused by validation (never stored)", m.transitions_rejected.clone());
+        r.register("sessions_restore_failed", "Stored sessions a start skipped (see the log)", m.sessions_restore_failed.clone());
+        r.register("panics_caught", "Panics caught in planning, training or refit threads", m.panics_caught.clone());
+        r.register("plans_abandoned", "Plans stopped early because their caller had gone", m.plans_abandoned.clone());
+        r.register("connections_open", "Client connections open", m.connections_open.clone());
+        r.register("connections_refused", "Connections refused by the caps or closed idle before their first byte", m.connections_refused.clone());
         r.register("gp_refit_duration_seconds", "Wall time of one GP refit", m.gp_refit_duration.clone());
         r.register("plans_admitted", "Plans admitted and not yet answered (queued or running)", m.plans_admitted.clone());
         r.register("plans_running", "Plans running on the planning pool", m.plans_running.clone());

@@ -10,10 +10,10 @@ use std::time::Duration;
 use gpmpc_proto::v1::planner_server::PlannerServer;
 use serde::Deserialize;
 use tokio::net::TcpListener;
-use tokio_stream::wrappers::TcpListenerStream;
 
 use tonic::service::interceptor::InterceptedService;
 
+use crate::cost::Budget;
 use crate::rpc::auth::BearerAuth;
 use crate::rpc::PlannerService;
 use crate::session::durable::Durability;
@@ -41,6 +41,51 @@ pub struct Limits {
     pub max_plans_per_session: usize,
     /// HTTP/2 streams (concurrent calls) per client connection.
     pub max_concurrent_streams: u32,
+    /// Memory one session may need, estimated from its spec before it is created (replay at
+    /// capacity, networks, GP caches and refit, planner workspace; see `cost`).
+    pub max_session_bytes: u64,
+    /// Memory all sessions together may need; past it CreateSession is RESOURCE_EXHAUSTED.
+    pub max_total_bytes: u64,
+    /// Floating-point operations one plan may take (with the GP correction).
+    pub max_plan_flops: f64,
+    /// Floating-point operations one gradient update may take (with its GP steps).
+    pub max_update_flops: f64,
+    /// Floating-point operations one GP refit may take with the replay full.
+    pub max_refit_flops: f64,
+    /// Floating-point operations initialising a session's networks may take.
+    pub max_init_flops: f64,
+    /// A StreamTransitions call with no message for this long is ended (what came before
+    /// is stored and made durable).
+    #[serde(with = "secs")]
+    pub stream_idle_timeout: Duration,
+    /// A connection that sends nothing (no HTTP/2 preface, no TLS hello) for this long is
+    /// closed.
+    #[serde(with = "secs")]
+    pub handshake_timeout: Duration,
+    /// HTTP/2 pings to an idle connection at this interval; a peer that does not answer
+    /// within `http2_keepalive_timeout` is dropped.
+    #[serde(with = "secs")]
+    pub http2_keepalive_interval: Duration,
+    #[serde(with = "secs")]
+    pub http2_keepalive_timeout: Duration,
+    /// Connections open at once, over all clients; more are closed at accept.
+    pub max_connections: usize,
+    /// Connections open at once from one IP address.
+    pub max_connections_per_ip: usize,
+}
+
+impl Limits {
+    /// The cost budget of sessions these limits set.
+    pub fn budget(&self) -> Budget {
+        Budget {
+            max_session_bytes: self.max_session_bytes,
+            max_total_bytes: self.max_total_bytes,
+            max_plan_flops: self.max_plan_flops,
+            max_update_flops: self.max_update_flops,
+            max_refit_flops: self.max_refit_flops,
+            max_init_flops: self.max_init_flops,
+        }
+    }
 }
 
 mod secs {
@@ -67,6 +112,18 @@ impl Default for Limits {
             max_queued_plans: 8,
             max_plans_per_session: 4,
             max_concurrent_streams: 128,
+            max_session_bytes: 4 << 30,
+            max_total_bytes: 8 << 30,
+            max_plan_flops: 2e11,
+            max_update_flops: 1e11,
+            max_refit_flops: 4e12,
+            max_init_flops: 2e10,
+            stream_idle_timeout: Duration::from_secs(60),
+            handshake_timeout: Duration::from_secs(10),
+            http2_keepalive_interval: Duration::from_secs(30),
+            http2_keepalive_timeout: Duration::from_secs(10),
+            max_connections: 1024,
+            max_connections_per_ip: 64,
         }
     }
 }
@@ -194,6 +251,13 @@ impl ServerConfig {
         anyhow::ensure!((1..=1 << 20).contains(&l.max_queued_plans), "limits.max_queued_plans: must be in 1..=1048576");
         anyhow::ensure!((1..=1 << 20).contains(&l.max_plans_per_session), "limits.max_plans_per_session: must be in 1..=1048576");
         anyhow::ensure!(l.max_concurrent_streams >= 1, "limits.max_concurrent_streams: must be at least 1");
+        anyhow::ensure!(l.max_session_bytes >= 1 << 20, "limits.max_session_bytes: must be at least 1048576");
+        anyhow::ensure!(l.max_total_bytes >= l.max_session_bytes, "limits.max_total_bytes: must be at least limits.max_session_bytes");
+        for (v, key) in [(l.max_plan_flops, "max_plan_flops"), (l.max_update_flops, "max_update_flops"), (l.max_refit_flops, "max_refit_flops"), (l.max_init_flops, "max_init_flops")] {
+            anyhow::ensure!(v.is_finite() && v >= 1e6, "limits.{key}: must be a finite number of at least 1e6");
+        }
+        anyhow::ensure!(l.max_connections >= 1, "limits.max_connections: must be at least 1");
+        anyhow::ensure!(l.max_connections_per_ip >= 1, "limits.max_connections_per_ip: must be at least 1");
         anyhow::ensure!(self.durability.checkpoint_every_updates >= 1, "durability.checkpoint_every_updates: must be at least 1");
         anyhow::ensure!(self.durability.keep_checkpoints >= 1, "durability.keep_checkpoints: must be at least 1");
         anyhow::ensure!(!self.auth.tokens_env.is_empty(), "auth.tokens_env: must name an environment variable");
@@ -204,6 +268,10 @@ impl ServerConfig {
     }
 }
 
+/// How long a shutdown lets calls in flight finish (a plan, a stream's last messages) before
+/// it closes their connections; with the trainers' grace it keeps a stop under two seconds.
+pub const CALLS_GRACE: Duration = Duration::from_millis(900);
+
 /// A running server: its address and the means to stop it.
 pub struct RunningServer {
     pub addr: SocketAddr,
@@ -212,11 +280,13 @@ pub struct RunningServer {
     pub registry: Arc<Registry>,
     shutdown: Option<tokio::sync::oneshot::Sender<()>>,
     task: tokio::task::JoinHandle<Result<(), tonic::transport::Error>>,
+    accept_task: tokio::task::JoinHandle<()>,
     metrics_task: Option<tokio::task::JoinHandle<()>>,
 }
 
 impl RunningServer {
-    /// Stops accepting, lets in-flight calls finish, and stops every trainer.
+    /// Stops accepting, lets in-flight calls finish for up to [`CALLS_GRACE`] (then closes
+    /// their connections), and stops every trainer.
     pub async fn shutdown(mut self) -> anyhow::Result<()> {
         if let Some(tx) = self.shutdown.take() {
             let _ = tx.send(());
@@ -224,7 +294,14 @@ impl RunningServer {
         if let Some(t) = self.metrics_task.take() {
             t.abort();
         }
-        self.task.await??;
+        self.accept_task.abort();
+        match tokio::time::timeout(CALLS_GRACE, &mut self.task).await {
+            Ok(served) => served??,
+            Err(_) => {
+                tracing::warn!("calls still in flight after the shutdown grace; closing their connections");
+                self.task.abort();
+            }
+        }
         let registry = self.registry.clone();
         tokio::task::spawn_blocking(move || registry.shutdown_all()).await?;
         Ok(())
@@ -256,7 +333,9 @@ pub async fn start(config: ServerConfig) -> anyhow::Result<RunningServer> {
         Some(dir) => Some(Durability { store: Store::open(dir)?, config: config.durability.clone() }),
         None => None,
     };
-    let registry = Arc::new(Registry::with_durability(config.limits.max_sessions, durability));
+    // A session's planner workspace is counted for the plans of it that may run at once.
+    let concurrent_plans = config.limits.max_plans_per_session.min(config.plan_threads);
+    let registry = Arc::new(Registry::with_durability(config.limits.max_sessions, durability).with_budget(config.limits.budget(), concurrent_plans));
     // Before listening: the first call already sees every restored session.
     let restoring = registry.clone();
     let restored = tokio::task::spawn_blocking(move || restoring.restore_all()).await??;
@@ -272,6 +351,12 @@ pub async fn start(config: ServerConfig) -> anyhow::Result<RunningServer> {
             .start_handler(move |_| {
                 crate::simd::flush_denormals();
                 crate::sched::set_current_thread_nice(plan_nice);
+            })
+            // Plans catch their own panics; this is the backstop that keeps rayon from
+            // aborting the process for one that escapes.
+            .panic_handler(|p| {
+                crate::metrics::metrics().panics_caught.inc();
+                tracing::error!(panic = %crate::panic_message(&*p), "a planning job panicked");
             })
             .build()?,
     );
@@ -296,13 +381,21 @@ pub async fn start(config: ServerConfig) -> anyhow::Result<RunningServer> {
     };
 
     let mut builder = tonic::transport::Server::builder()
-        .tcp_nodelay(true)
-        .max_concurrent_streams(config.limits.max_concurrent_streams);
+        .max_concurrent_streams(config.limits.max_concurrent_streams)
+        .http2_keepalive_interval(Some(config.limits.http2_keepalive_interval))
+        .http2_keepalive_timeout(Some(config.limits.http2_keepalive_timeout));
     if let Some(tls) = tls {
         builder = builder.tls_config(tls)?;
     }
     let (tx, rx) = tokio::sync::oneshot::channel::<()>();
-    let incoming = TcpListenerStream::new(listener);
+    let (incoming, accept_task) = crate::listener::accept(
+        listener,
+        crate::listener::ConnectionLimits {
+            max_connections: config.limits.max_connections,
+            max_per_ip: config.limits.max_connections_per_ip,
+            handshake_timeout: config.limits.handshake_timeout,
+        },
+    );
     let router = builder
         // Health stays open: load balancers and kubelet probes carry no token.
         .add_service(health_service)
@@ -326,7 +419,7 @@ pub async fn start(config: ServerConfig) -> anyhow::Result<RunningServer> {
     if !addr.ip().is_loopback() && !auth.enabled() {
         tracing::warn!(%addr, "listening beyond loopback without authentication");
     }
-    Ok(RunningServer { addr, metrics_addr, registry, shutdown: Some(tx), task, metrics_task })
+    Ok(RunningServer { addr, metrics_addr, registry, shutdown: Some(tx), task, accept_task, metrics_task })
 }
 
 #[cfg(test)]
@@ -337,6 +430,28 @@ mod tests {
     fn the_shipped_config_file_states_the_defaults() {
         let cfg = ServerConfig::from_toml(include_str!("../../deploy/server.toml")).unwrap();
         assert_eq!(cfg, ServerConfig::default());
+    }
+
+    /// Every shipped agent configuration, as TD-MPC and with each GP kernel, fits the default
+    /// limits with room for a second such session beside it.
+    #[test]
+    fn the_default_limits_admit_every_shipped_configuration() {
+        let envs = [("Pendulum-v1", 3, 1), ("InvertedPendulum-v5", 4, 1), ("Reacher-v5", 10, 2), ("Pusher-v5", 23, 7), ("Swimmer-v5", 8, 2), ("HalfCheetah-v5", 17, 6)];
+        let limits = Limits::default();
+        let budget = limits.budget();
+        let concurrent = limits.max_plans_per_session.min(ServerConfig::default().plan_threads);
+        for (env, ds, da) in envs {
+            let path = format!("{}/../configs/{env}.toml", env!("CARGO_MANIFEST_DIR"));
+            let file: toml::Value = toml::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+            let agent = toml::to_string(file.get("agent").expect("an [agent] table")).unwrap();
+            for kernel in ["none", "rbf", "matern32", "sm"] {
+                let mut cfg = crate::config::AgentConfig::from_toml(&agent).unwrap();
+                cfg.gp.kernel = kernel.into();
+                let cost = crate::cost::SessionCost::of(ds, da, &cfg, concurrent);
+                budget.admit(&cost).unwrap_or_else(|e| panic!("{env} {kernel}: {e}"));
+                budget.admit_beside(&cost, cost.bytes()).unwrap_or_else(|e| panic!("{env} {kernel}, two sessions: {e}"));
+            }
+        }
     }
 
     #[test]

@@ -150,7 +150,7 @@ pub async fn run(iters: usize, json: Option<PathBuf>, gp_only: bool) -> anyhow::
         let bare1 = pool1.install(|| time_n(iters, || plan::matmul_floor(&snapshot, &cfg.planner)));
         let inproc = pool.install(|| {
             time_n(iters, || {
-                session.plan(&obs, false, true, None).expect("no deadline");
+                session.plan(&obs, false, true, None, None).expect("no deadline");
             })
         });
         session.shutdown();
@@ -217,7 +217,7 @@ pub async fn run(iters: usize, json: Option<PathBuf>, gp_only: bool) -> anyhow::
         // Wall times, and CPU milliseconds per plan over the same calls.
         let time_plan = |snap: &Snapshot| {
             let mut rng = rand_pcg::Pcg64::seed_from_u64(3);
-            let req = PlanRequest { observation: &obs, warm_start: None, std_floor: 0.05, explore: true, deadline: None };
+            let req = PlanRequest { observation: &obs, warm_start: None, std_floor: 0.05, explore: true, deadline: None, abandoned: None };
             let cpu0 = process_cpu_seconds();
             let t = pool.install(|| time_n(iters, || {
                 plan::plan(snap, &cfg.planner, &req, &mut rng).expect("no deadline");

@@ -61,7 +61,7 @@ fn main() -> anyhow::Result<()> {
         config.plan_threads = n;
     }
     let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
-    runtime.block_on(async move {
+    let served = runtime.block_on(async move {
         let running = server::start(config).await?;
         if args.print_addr {
             println!("{}", running.addr);
@@ -72,7 +72,11 @@ fn main() -> anyhow::Result<()> {
         running.serve_until(shutdown_signal()).await?;
         tracing::info!("gpmpc server stopped");
         Ok(())
-    })
+    });
+    // A session still being created runs on a blocking thread the runtime would wait for;
+    // its work is abandoned (nothing of it was acknowledged).
+    runtime.shutdown_timeout(std::time::Duration::from_millis(100));
+    served
 }
 
 async fn shutdown_signal() {

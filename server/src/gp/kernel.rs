@@ -44,6 +44,7 @@ impl KernelKind {
     }
 
     /// Parses "rbf", "matern12" / "matern-1/2", "matern32" / "matern", "matern52", "sm" / "sm4".
+    /// `None` for an unknown name or a spectral mixture of more than [`MAX_SM_COMPONENTS`].
     pub fn parse(s: &str) -> Option<Self> {
         let s = s.to_ascii_lowercase().replace(['-', '_', '/', '.'], "");
         Some(match s.as_str() {
@@ -54,7 +55,7 @@ impl KernelKind {
             "sm" => KernelKind::SpectralMixture { q: 4 },
             other => {
                 let q = other.strip_prefix("sm")?.parse().ok()?;
-                if q == 0 {
+                if !(1..=MAX_SM_COMPONENTS).contains(&q) {
                     return None;
                 }
                 KernelKind::SpectralMixture { q }
@@ -62,6 +63,10 @@ impl KernelKind {
         })
     }
 }
+
+/// Most components of a spectral-mixture kernel (`sm<Q>`): each adds 2d + 1 parameters per
+/// output and a term to every kernel entry, so Q is bounded like every other size.
+pub const MAX_SM_COMPONENTS: usize = 16;
 
 /// A kernel and its log-hyperparameters.
 #[derive(Debug, Clone, PartialEq)]
@@ -767,6 +772,9 @@ mod tests {
         assert_eq!(KernelKind::parse("Matern-3/2"), Some(KernelKind::Matern32));
         assert_eq!(KernelKind::parse("sm6"), Some(KernelKind::SpectralMixture { q: 6 }));
         assert_eq!(KernelKind::parse("poly"), None);
+        assert_eq!(KernelKind::parse("sm16"), Some(KernelKind::SpectralMixture { q: 16 }));
+        assert_eq!(KernelKind::parse("sm17"), None);
+        assert_eq!(KernelKind::parse("sm1000000000000"), None);
     }
 
     #[test]

@@ -31,6 +31,10 @@ pub enum GpError {
     /// One output of a multi-output model failed.
     #[error("output {index}: {source}")]
     Output { index: usize, source: Box<GpError> },
+    /// Stopped by [`RefitConfig::cancel`](super::RefitConfig) (the session is being deleted or
+    /// the server is stopping).
+    #[error("cancelled")]
+    Cancelled,
 }
 
 /// Jitter schedule for [`psd_safe_cholesky`]: try `i` (0-based) adds

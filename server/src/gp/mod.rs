@@ -23,6 +23,6 @@ mod vec;
 pub use cache::{CacheOptions, VariationalCache};
 pub use exact::{Adam, ExactGp, ExactPosterior, MultiOutputGp, NOISE_FLOOR};
 pub use inducing::{farthest_point_sampling, pivoted_cholesky, pivoted_cholesky_kernel, pivoted_cholesky_shared, PivotedCholesky};
-pub use kernel::{Kernel, KernelKind};
+pub use kernel::{Kernel, KernelKind, MAX_SM_COMPONENTS};
 pub use linalg::{psd_safe_cholesky, Cholesky, GpError, JitterLadder};
 pub use refit::{gather_rows, refit, InducingMode, MultiOutputCache, RefitConfig, RefitReport};

@@ -6,6 +6,8 @@
 //! it does not know about the trainer. Everything it returns is either complete and finite or
 //! an error: a failed refit leaves nothing half-built to publish.
 
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 use std::time::Instant;
 
 use faer::{Mat, MatRef};
@@ -48,11 +50,23 @@ pub struct RefitConfig {
     pub cache: CacheOptions,
     /// Run the outputs' work on the rayon pool.
     pub parallel_outputs: bool,
+    /// Raised to stop the refit: checked before every hyperparameter step, inducing-point
+    /// selection and output's conditioning, so a refit stops within one of them.
+    pub cancel: Option<Arc<AtomicBool>>,
+}
+
+impl RefitConfig {
+    fn check_cancel(&self) -> Result<(), GpError> {
+        match &self.cancel {
+            Some(c) if c.load(Ordering::Relaxed) => Err(GpError::Cancelled),
+            _ => Ok(()),
+        }
+    }
 }
 
 impl Default for RefitConfig {
     fn default() -> Self {
-        Self { subsample: 256, adam_steps: 0, m_max: 256, tol: 1e-6, fps_candidates: 0, inducing: InducingMode::Shared, cache: CacheOptions::default(), parallel_outputs: false }
+        Self { subsample: 256, adam_steps: 0, m_max: 256, tol: 1e-6, fps_candidates: 0, inducing: InducingMode::Shared, cache: CacheOptions::default(), parallel_outputs: false, cancel: None }
     }
 }
 
@@ -130,6 +144,7 @@ pub fn refit<R: Rng + ?Sized>(model: &mut MultiOutputGp, x: MatRef<'_, f64>, y: 
     // 1. Hyperparameters: Adam on the exact MLL of fresh uniform subsamples.
     let t = Instant::now();
     for _ in 0..cfg.adam_steps {
+        cfg.check_cancel()?;
         let idx = sample(rng, n, cfg.subsample.min(n)).into_vec();
         let xs = gather_rows(x, &idx);
         let ys = gather_rows(y, &idx);
@@ -143,6 +158,7 @@ pub fn refit<R: Rng + ?Sized>(model: &mut MultiOutputGp, x: MatRef<'_, f64>, y: 
     report.hyper_s = t.elapsed().as_secs_f64();
 
     // 2.–3. Candidates and inducing points.
+    cfg.check_cancel()?;
     let use_fps = cfg.fps_candidates > 0 && n > cfg.fps_candidates;
     let kernels: Vec<_> = model.gps.iter().map(|g| &g.kernel).collect();
     let zs: Vec<Mat<f64>> = match cfg.inducing {
@@ -176,6 +192,7 @@ pub fn refit<R: Rng + ?Sized>(model: &mut MultiOutputGp, x: MatRef<'_, f64>, y: 
             let seeds: Vec<u64> = (0..b).map(|_| rng.random()).collect();
             let t = Instant::now();
             let per: Vec<Result<(Mat<f64>, PivotedCholesky, f64, f64), GpError>> = map_outputs(b, cfg.parallel_outputs, |o| {
+                cfg.check_cancel()?;
                 let t0 = Instant::now();
                 let cand = if use_fps {
                     let mut r = <rand_pcg::Pcg64Mcg as rand::SeedableRng>::seed_from_u64(seeds[o]);
@@ -213,6 +230,7 @@ pub fn refit<R: Rng + ?Sized>(model: &mut MultiOutputGp, x: MatRef<'_, f64>, y: 
     let t = Instant::now();
     let gps = &model.gps;
     let caches: Vec<Result<VariationalCache, GpError>> = map_outputs(b, cfg.parallel_outputs, |o| {
+        cfg.check_cancel()?;
         let yb: Vec<f64> = (0..n).map(|i| y[(i, o)]).collect();
         let g = &gps[o];
         VariationalCache::build(&g.kernel, g.mean, g.noise(), zs[o].as_ref(), x, &yb, &cfg.cache).map_err(tag(o))

@@ -10,6 +10,7 @@
 //! step of the returns' rollouts (report eq. 3.2.3); the policy-prior trajectories use the
 //! MLP alone, as the reference does.
 
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
 use faer::{Mat, MatRef};
@@ -25,6 +26,10 @@ use crate::world::Snapshot;
 pub enum PlanError {
     #[error("the plan could not finish before its deadline")]
     DeadlineExceeded,
+    #[error("the plan's caller has gone")]
+    Abandoned,
+    #[error("the planner panicked: {0}")]
+    Panicked(String),
 }
 
 /// What the planner needs besides the model.
@@ -37,6 +42,22 @@ pub struct PlanRequest<'a> {
     /// Sample the output from the elites and add exploration noise (training behaviour).
     pub explore: bool,
     pub deadline: Option<Instant>,
+    /// Raised when nobody waits for the answer any more.
+    pub abandoned: Option<&'a AtomicBool>,
+}
+
+impl PlanRequest<'_> {
+    /// Whether to stop now: checked at every step of every loop of a plan, so that work
+    /// nobody waits for frees its thread within one rollout step.
+    fn check(&self) -> Result<(), PlanError> {
+        if self.abandoned.is_some_and(|a| a.load(Ordering::Relaxed)) {
+            return Err(PlanError::Abandoned);
+        }
+        if self.deadline.is_some_and(|d| Instant::now() >= d) {
+            return Err(PlanError::DeadlineExceeded);
+        }
+        Ok(())
+    }
 }
 
 #[derive(Debug, Clone)]
@@ -75,7 +96,7 @@ fn estimate_returns_block(
     actions: &[Mat<f32>],
     rows: std::ops::Range<usize>,
     rng: &mut impl Rng,
-    deadline: Option<Instant>,
+    req: &PlanRequest<'_>,
 ) -> Result<Vec<f32>, PlanError> {
     let n = rows.len();
     let mut scratch = MlpScratch::default();
@@ -84,9 +105,7 @@ fn estimate_returns_block(
     let mut z = Mat::from_fn(n, model.obs_dim, |_, j| observation[j]);
     let mut discount = 1.0f32;
     for a in actions {
-        if deadline.is_some_and(|d| Instant::now() >= d) {
-            return Err(PlanError::DeadlineExceeded);
-        }
+        req.check()?;
         let x = state_action(z.as_ref(), a.as_ref().subrows(rows.start, n));
         let mut r = model.reward.forward(x.as_ref(), &mut scratch);
         z = model.dynamics.forward(x.as_ref(), &mut scratch);
@@ -115,7 +134,7 @@ fn estimate_returns(
     observation: &[f32],
     actions: &[Mat<f32>],
     rng: &mut impl Rng,
-    deadline: Option<Instant>,
+    req: &PlanRequest<'_>,
 ) -> Result<Vec<f32>, PlanError> {
     use rayon::prelude::*;
     let pop = actions[0].nrows();
@@ -126,7 +145,7 @@ fn estimate_returns(
         .into_par_iter()
         .map(|(rows, seed)| {
             let mut block_rng = rand_pcg::Pcg64::seed_from_u64(seed);
-            estimate_returns_block(model, cfg, observation, actions, rows, &mut block_rng, deadline)
+            estimate_returns_block(model, cfg, observation, actions, rows, &mut block_rng, req)
         })
         .collect();
     let mut returns = Vec::with_capacity(pop);
@@ -148,6 +167,7 @@ pub fn plan(model: &Snapshot, cfg: &PlannerConfig, req: &PlanRequest<'_>, rng: &
     if n_pi > 0 {
         let mut z = Mat::from_fn(n_pi, ds, |_, j| req.observation[j]);
         for t in 0..h {
+            req.check()?;
             let a = policy_actions(model, z.as_ref(), cfg.min_std, &mut scratch, rng);
             if t + 1 < h {
                 z = model.dynamics.forward(state_action(z.as_ref(), a.as_ref()).as_ref(), &mut scratch);
@@ -171,6 +191,7 @@ pub fn plan(model: &Snapshot, cfg: &PlannerConfig, req: &PlanRequest<'_>, rng: &
     let mut elite_returns: Vec<f32> = Vec::new();
 
     for _ in 0..cfg.iterations {
+        req.check()?;
         for (t, a) in actions.iter_mut().enumerate() {
             for j in 0..da {
                 let (m, s) = (mean[t * da + j], std[t * da + j]);
@@ -183,7 +204,7 @@ pub fn plan(model: &Snapshot, cfg: &PlannerConfig, req: &PlanRequest<'_>, rng: &
                 }
             }
         }
-        let returns = estimate_returns(model, cfg, req.observation, &actions, rng, req.deadline)?;
+        let returns = estimate_returns(model, cfg, req.observation, &actions, rng, req)?;
 
         // Elites: the k best returns; a non-finite return never becomes one.
         let key = |i: usize| if returns[i].is_finite() { returns[i] } else { f32::NEG_INFINITY };
@@ -326,7 +347,7 @@ mod tests {
         let cfg = AgentConfig::default().planner;
         let mut rng = rand_pcg::Pcg64::seed_from_u64(11);
         let obs = [0.3f32];
-        let req = PlanRequest { observation: &obs, warm_start: None, std_floor: 0.05, explore: false, deadline: None };
+        let req = PlanRequest { observation: &obs, warm_start: None, std_floor: 0.05, explore: false, deadline: None, abandoned: None };
         let out = plan(&model, &cfg, &req, &mut rng).unwrap();
         assert!(out.action[0] > 0.9, "{:?}", out.action);
         assert!(out.mean.iter().all(|m| *m > 0.8), "{:?}", out.mean);
@@ -346,7 +367,10 @@ mod tests {
         let cfg = AgentConfig::default().planner;
         let mut rng = rand_pcg::Pcg64::seed_from_u64(1);
         let obs = [0.0f32];
-        let req = PlanRequest { observation: &obs, warm_start: None, std_floor: 0.05, explore: true, deadline: Some(Instant::now()) };
+        let req = PlanRequest { observation: &obs, warm_start: None, std_floor: 0.05, explore: true, deadline: Some(Instant::now()), abandoned: None };
         assert_eq!(plan(&model, &cfg, &req, &mut rng).unwrap_err(), PlanError::DeadlineExceeded);
+        let gone = AtomicBool::new(true);
+        let req = PlanRequest { deadline: None, abandoned: Some(&gone), ..req };
+        assert_eq!(plan(&model, &cfg, &req, &mut rng).unwrap_err(), PlanError::Abandoned);
     }
 }

@@ -61,8 +61,12 @@ fn strip_bearer(header: &[u8]) -> Option<&[u8]> {
 }
 
 impl tonic::service::Interceptor for BearerAuth {
-    fn call(&mut self, req: Request<()>) -> Result<Request<()>, Status> {
+    fn call(&mut self, mut req: Request<()>) -> Result<Request<()>, Status> {
         self.check(&req)?;
+        // Interceptors run on the call's headers, in the same poll in which tonic starts its
+        // own `grpc-timeout` timer: the deadline measured from this instant ends before
+        // tonic's, so the caller gets DEADLINE_EXCEEDED from us, not tonic's CANCELLED.
+        req.extensions_mut().insert(super::Received(std::time::Instant::now()));
         Ok(req)
     }
 }

@@ -7,6 +7,7 @@ pub mod admission;
 pub mod auth;
 pub mod validate;
 
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
@@ -60,10 +61,23 @@ impl Drop for GaugeGuard {
     }
 }
 
-/// The caller's deadline, from the `grpc-timeout` header.
-fn deadline_of<T>(req: &Request<T>, received: Instant) -> Option<Instant> {
-    let header = req.metadata().get("grpc-timeout")?.to_str().ok()?;
+/// When a call's headers arrived: stamped by the interceptor in front of the service (see
+/// `auth`), in the poll in which tonic starts its own `grpc-timeout` timer.
+#[derive(Debug, Clone, Copy)]
+pub struct Received(pub Instant);
+
+fn received_at<T>(req: &Request<T>) -> Instant {
+    req.extensions().get::<Received>().map_or_else(Instant::now, |r| r.0)
+}
+
+/// The caller's deadline, from a `grpc-timeout` header: 1 to 8 digits and a unit, as the gRPC
+/// spec writes it; anything else means no deadline, as tonic reads it.
+fn deadline_of(header: Option<&str>, received: Instant) -> Option<Instant> {
+    let header = header?;
     let (digits, unit) = header.split_at(header.len().checked_sub(1)?);
+    if digits.is_empty() || digits.len() > 8 || !digits.bytes().all(|b| b.is_ascii_digit()) {
+        return None;
+    }
     let n: u64 = digits.parse().ok()?;
     let d = match unit {
         "H" => Duration::from_secs(n * 3600),
@@ -74,7 +88,18 @@ fn deadline_of<T>(req: &Request<T>, received: Instant) -> Option<Instant> {
         "n" => Duration::from_nanos(n),
         _ => return None,
     };
-    Some(received + d.saturating_sub(DEADLINE_MARGIN))
+    // 10⁸ hours fit a Duration; an Instant that far ahead may not, and is no deadline then.
+    received.checked_add(d.saturating_sub(DEADLINE_MARGIN))
+}
+
+/// Raised when the call it belongs to is dropped (the caller cancelled, or its deadline
+/// passed and the answer left), so the plan working for it stops at its next step.
+struct AbandonOnDrop(Arc<AtomicBool>);
+
+impl Drop for AbandonOnDrop {
+    fn drop(&mut self) {
+        self.0.store(true, Ordering::Relaxed);
+    }
 }
 
 fn deadline_exceeded(what: &str) -> Status {
@@ -138,12 +163,17 @@ impl PlannerService {
                 Err(Status::already_exists(format!("name: a session named {name:?} exists with a different spec")))
             }
             Err(RegistryError::Full(n)) => Err(Status::resource_exhausted(format!("sessions: the server holds its maximum of {n}"))),
+            Err(RegistryError::BeingCreated(name)) => Err(Status::unavailable(format!("name: a session named {name:?} is being created; retry"))),
+            Err(RegistryError::OverBudget(e)) if e.total => Err(Status::resource_exhausted(e.to_string())),
+            Err(RegistryError::OverBudget(e)) => Err(Status::invalid_argument(e.to_string())),
+            Err(RegistryError::ShuttingDown) => Err(Status::unavailable("the server is shutting down")),
             Err(e @ RegistryError::Start(_)) => Err(Status::internal(e.to_string())),
         }
     }
 
     async fn plan_inner(&self, request: Request<pb::PlanRequest>, received: Instant) -> Result<Response<pb::PlanResponse>, Status> {
-        let deadline = deadline_of(&request, received);
+        let received = received_at(&request).min(received);
+        let deadline = deadline_of(request.metadata().get("grpc-timeout").and_then(|v| v.to_str().ok()), received);
         let r = request.into_inner();
         validate::session_id(&r.session_id)?;
         let (session, session_permit) = self.admission.enter_session(&self.registry, &r.session_id)?;
@@ -174,6 +204,8 @@ impl PlannerService {
         let obs = r.observation;
         let (episode_start, explore) = (r.episode_start, r.explore);
         let admitted = Instant::now();
+        let abandoned = Arc::new(AtomicBool::new(false));
+        let _abandon_on_drop = AbandonOnDrop(abandoned.clone());
         self.pool.spawn(move || {
             // The pool's place leaves with the job: a plan whose caller gave up still holds it
             // until the pool has dropped the job, so the bound is the pool's true queue. The
@@ -185,7 +217,18 @@ impl PlannerService {
             }
             metrics().plans_running.inc();
             let running = GaugeGuard(&metrics().plans_running);
-            let result = job_session.plan(&obs, episode_start, explore, deadline);
+            // A panic is caught here, at the pool's edge: the caller gets INTERNAL and every
+            // other session keeps its planner.
+            let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| job_session.plan(&obs, episode_start, explore, deadline, Some(&abandoned))))
+                .unwrap_or_else(|p| {
+                    metrics().panics_caught.inc();
+                    let why = crate::panic_message(&p);
+                    tracing::error!(session = %job_session.id, panic = %why, "a plan panicked");
+                    Err(PlanError::Panicked(why))
+                });
+            if matches!(result, Err(PlanError::Abandoned)) {
+                metrics().plans_abandoned.inc();
+            }
             // Released before the answer leaves, so the caller's next plan finds its place free.
             drop((running, permits));
             let _ = tx.send(result);
@@ -206,7 +249,8 @@ impl PlannerService {
                 value_estimate: p.value,
                 random: p.random,
             })),
-            Ok(Err(PlanError::DeadlineExceeded)) => Err(deadline_exceeded("the plan")),
+            Ok(Err(PlanError::DeadlineExceeded | PlanError::Abandoned)) => Err(deadline_exceeded("the plan")),
+            Ok(Err(PlanError::Panicked(why))) => Err(Status::internal(format!("the planner failed: {why}"))),
             Err(_) => Err(Status::internal("the planner dropped the request")),
         }
     }
@@ -224,12 +268,35 @@ impl PlannerService {
                 first_rejection = why;
             }
         };
-        while let Some(item) = stream.next().await {
+        let idle = self.limits.stream_idle_timeout;
+        // Why the stream ended before its end: the answer is then that error, after what came
+        // before it was made durable (a frame that cannot be decoded ends a gRPC stream, so
+        // nothing after it can be read, and an OK answer would hide that).
+        let mut ended_early: Option<Status> = None;
+        loop {
+            let item = match tokio::time::timeout(idle, stream.next()).await {
+                Ok(Some(item)) => item,
+                Ok(None) => break,
+                Err(_) => {
+                    ended_early = Some(Status::deadline_exceeded(format!(
+                        "stream: no transition for {:?} (limits.stream_idle_timeout); the {accepted} transitions before were stored",
+                        idle
+                    )));
+                    break;
+                }
+            };
             let t = match item {
                 Ok(t) => t,
-                // A malformed or oversized frame ends the stream: what came before is kept.
                 Err(status) => {
-                    reject(format!("stream: {}", status.message()), &mut rejected);
+                    metrics().transitions_rejected.inc();
+                    ended_early = Some(Status::new(
+                        status.code(),
+                        format!(
+                            "stream: transition {} could not be read ({}); the {accepted} transitions before it were stored and nothing after it was read",
+                            accepted + rejected,
+                            status.message()
+                        ),
+                    ));
                     break;
                 }
             };
@@ -262,6 +329,9 @@ impl PlannerService {
                 tracing::error!(error = %why, "transitions could not be made durable");
                 return Err(Status::internal(format!("storage: the stream's {accepted} transitions are not known to be durable: {why}")));
             }
+        }
+        if let Some(status) = ended_early {
+            return Err(status);
         }
         Ok(Response::new(pb::StreamTransitionsResponse { accepted, rejected, first_rejection }))
     }

@@ -215,13 +215,15 @@ fn checkpointer(dir: CheckpointDir, every: u64) -> Checkpointing {
 
 /// Reads one session folder back: spec, replay (cutting a torn log tail), newest good
 /// checkpoint. Problems that lose nothing acknowledged are reported, not fatal.
-fn restore_one(dir: SessionDir, config: &DurabilityConfig) -> anyhow::Result<Arc<Session>> {
+/// Rebuilds one stored session, once `admit` has accepted its spec (returning its bytes).
+fn restore_one(dir: SessionDir, config: &DurabilityConfig, admit: impl FnOnce(&SessionSpec) -> anyhow::Result<f64>) -> anyhow::Result<(Arc<Session>, f64)> {
     let spec: SessionSpec = dir.read_spec()?;
     spec.config.validate().map_err(|e| anyhow::anyhow!("spec.json: config.{e}"))?;
     anyhow::ensure!(
         spec.action_low.len() == spec.act_dim && spec.action_high.len() == spec.act_dim,
         "spec.json: action bounds do not have action_dim entries"
     );
+    let bytes = admit(&spec).map_err(|e| anyhow::anyhow!("spec.json: {e}"))?;
     let mut replay = Session::new_replay(&spec);
     let (ds, da) = (spec.obs_dim, spec.act_dim);
     let seed_steps = spec.config.training.seed_steps as u64;
@@ -273,7 +275,7 @@ fn restore_one(dir: SessionDir, config: &DurabilityConfig) -> anyhow::Result<Arc
         episodes_ended,
         gp,
     };
-    Session::launch(id, spec, launch)
+    Ok((Session::launch(id, spec, launch)?, bytes))
 }
 
 impl Registry {
@@ -300,35 +302,55 @@ impl Registry {
     }
 
     /// Restores every session of the data directory; returns how many. A session that cannot
-    /// be read is logged and left on disk as it is; the others are restored.
+    /// be read, whose spec this server would refuse (invalid, or over the budget), or whose
+    /// start fails is skipped, logged, counted in `gpmpc_sessions_restore_failed_total` and
+    /// kept in [`Registry::restore_failures`]; its files are left as they are, and the others
+    /// are restored.
     pub fn restore_all(&self) -> anyhow::Result<usize> {
         let Some(d) = &self.durability else {
             return Ok(0);
         };
-        let _creating = self.creating.lock();
         let mut restored = 0;
         for dir in d.store.sessions()? {
             let id = dir.id.clone();
-            match restore_one(dir, &d.config) {
-                Ok(session) => {
+            let admitted = |spec: &SessionSpec| -> anyhow::Result<f64> {
+                let cost = self.cost_of(spec)?;
+                self.budget.admit_beside(&cost, self.committed_bytes())?;
+                Ok(cost.bytes())
+            };
+            // A panic while rebuilding one session (a bug, or files no check foresaw) skips
+            // that session instead of taking the server down with it.
+            let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| restore_one(dir, &d.config, admitted)))
+                .unwrap_or_else(|p| Err(anyhow::anyhow!("restoring panicked: {}", crate::panic_message(&p))));
+            match outcome {
+                Ok((session, bytes)) => {
                     let mut inner = self.inner.write();
                     if inner.by_name.contains_key(&session.spec.name) {
                         tracing::error!(session = %id, name = %session.spec.name, "two stored sessions have this name; this one is not restored");
                         drop(inner);
                         session.shutdown();
+                        self.restore_failed(&id, format!("another stored session is named {:?}", session.spec.name));
                         continue;
                     }
                     inner.by_name.insert(session.spec.name.clone(), id.clone());
-                    inner.by_id.insert(id, session);
+                    inner.by_id.insert(id, (session, bytes));
                     restored += 1;
                 }
-                Err(e) => tracing::error!(session = %id, error = %format!("{e:#}"), "session not restored; its files are left as they are"),
+                Err(e) => {
+                    tracing::error!(session = %id, error = %format!("{e:#}"), "session not restored; its files are left as they are");
+                    self.restore_failed(&id, format!("{e:#}"));
+                }
             }
         }
         if restored > self.max_sessions {
             tracing::warn!(restored, max_sessions = self.max_sessions, "more sessions restored than limits.max_sessions; no new ones can be created");
         }
         Ok(restored)
+    }
+
+    fn restore_failed(&self, id: &str, why: String) {
+        crate::metrics::metrics().sessions_restore_failed.inc();
+        self.restore_failures.lock().push((id.to_owned(), why));
     }
 }
 

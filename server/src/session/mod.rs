@@ -5,7 +5,7 @@
 pub mod durable;
 
 use std::collections::HashMap;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
@@ -15,6 +15,7 @@ use rand::{Rng, RngCore, SeedableRng};
 use rand_pcg::Pcg64;
 
 use crate::config::AgentConfig;
+use crate::cost::{Budget, OverBudget, SessionCost};
 use crate::plan::{self, PlanError, PlanRequest};
 use crate::train::replay::{ReplayBuffer, StoredTransition};
 use crate::store::LogError;
@@ -74,6 +75,9 @@ struct LatencyWindow {
 
 const LATENCY_WINDOW: usize = 1024;
 
+/// How long stopping a session waits for its trainer to reach a check of its stop flag.
+pub const TRAINER_STOP_GRACE: Duration = Duration::from_millis(800);
+
 impl LatencyWindow {
     fn record(&mut self, us: u64) {
         if self.samples.len() < LATENCY_WINDOW {
@@ -101,7 +105,8 @@ pub struct Session {
     pub id: String,
     pub spec: SessionSpec,
     training: Arc<TrainingShared>,
-    trainer: Mutex<Option<JoinHandle<()>>>,
+    /// The trainer thread and the signal it sends when it ends.
+    trainer: Mutex<Option<(JoinHandle<()>, std::sync::mpsc::Receiver<()>)>>,
     planner: Mutex<PlannerState>,
     latencies: Mutex<LatencyWindow>,
     plans_served: AtomicU64,
@@ -133,6 +138,7 @@ impl Session {
         let thread_shared = training.clone();
         let (model, rng, checkpointing, spec_seed) = (parts.model, parts.rng, parts.checkpointing, spec.seed);
         let lockstep = spec.config.mode == crate::config::Mode::Lockstep;
+        let (finished_tx, finished) = std::sync::mpsc::sync_channel::<()>(1);
         let handle = std::thread::Builder::new()
             .name(format!("trainer-{id}"))
             .spawn(move || {
@@ -141,14 +147,23 @@ impl Session {
                 if !lockstep {
                     crate::sched::enter_trainer_thread();
                 }
-                crate::train::run_trainer_with(thread_shared, model, rng, checkpointing, spec_seed, restored_gp)
+                let shared = thread_shared.clone();
+                let run = std::panic::AssertUnwindSafe(move || crate::train::run_trainer_with(thread_shared, model, rng, checkpointing, spec_seed, restored_gp));
+                // A panic stops this session's training (reported in its status), not the server.
+                if let Err(p) = std::panic::catch_unwind(run) {
+                    let why = crate::panic_message(&p);
+                    crate::metrics::metrics().panics_caught.inc();
+                    tracing::error!(panic = %why, "a trainer panicked; the session serves its last model");
+                    *shared.state.lock() = crate::train::TrainerState::Failed(format!("the trainer panicked: {why}"));
+                }
+                let _ = finished_tx.send(());
             })?;
         Ok(Arc::new(Self {
             id,
             planner: Mutex::new(PlannerState { warm_start: None, rng: Pcg64::seed_from_u64(spec.seed ^ 0x706c_616e) }),
             spec,
             training,
-            trainer: Mutex::new(Some(handle)),
+            trainer: Mutex::new(Some((handle, finished))),
             latencies: Mutex::new(LatencyWindow { samples: Vec::new(), next: 0 }),
             plans_served: AtomicU64::new(0),
             durable: parts.durable,
@@ -229,7 +244,8 @@ impl Session {
     }
 
     /// Plans one action (blocking; run it on the compute pool).
-    pub fn plan(&self, observation: &[f32], episode_start: bool, explore: bool, deadline: Option<Instant>) -> Result<PlanResult, PlanError> {
+    /// `abandoned`, once raised, stops the plan at its next step.
+    pub fn plan(&self, observation: &[f32], episode_start: bool, explore: bool, deadline: Option<Instant>, abandoned: Option<&AtomicBool>) -> Result<PlanResult, PlanError> {
         let started = Instant::now();
         let snapshot = self.training.snapshot.load_full();
         let stored = self.training.progress.borrow().stored;
@@ -252,6 +268,7 @@ impl Session {
                 std_floor: cfg.planner.std_floor(stored),
                 explore,
                 deadline,
+                abandoned,
             };
             let out = plan::plan(&snapshot, &cfg.planner, &req, &mut rng)?;
             self.planner.lock().warm_start = Some(out.mean);
@@ -307,11 +324,25 @@ impl Session {
         self.training.progress.borrow().caught_up(&self.spec.config)
     }
 
-    /// Stops the trainer and waits for it to finish its current update.
+    /// Stops the trainer and waits up to [`TRAINER_STOP_GRACE`] for it to finish its current
+    /// update or refit stage; a trainer still busy then is left to stop at its next check
+    /// (it holds nothing the registry needs), so neither deletion nor shutdown waits on it.
     pub fn shutdown(&self) {
+        self.shutdown_by(Instant::now() + TRAINER_STOP_GRACE);
+    }
+
+    /// [`Self::shutdown`], waiting for the trainer until `deadline` at most.
+    pub fn shutdown_by(&self, deadline: Instant) {
         self.training.stop();
-        if let Some(h) = self.trainer.lock().take() {
-            let _ = h.join();
+        if let Some((handle, finished)) = self.trainer.lock().take() {
+            match finished.recv_timeout(deadline.saturating_duration_since(Instant::now())) {
+                Ok(()) | Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => {
+                    let _ = handle.join();
+                }
+                Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {
+                    tracing::warn!(session = %self.id, "the trainer is still inside a step; it stops at its next check");
+                }
+            }
         }
     }
 }
@@ -320,8 +351,14 @@ impl Session {
 pub enum RegistryError {
     #[error("a session named {0:?} already exists with a different spec")]
     AlreadyExists(String),
+    #[error("a session named {0:?} is being created; retry")]
+    BeingCreated(String),
     #[error("the server holds its maximum of {0} sessions")]
     Full(usize),
+    #[error(transparent)]
+    OverBudget(#[from] OverBudget),
+    #[error("the server is shutting down")]
+    ShuttingDown,
     #[error("could not start the session: {0}")]
     Start(#[from] anyhow::Error),
 }
@@ -334,20 +371,32 @@ fn push_counting_episode_end(replay: &mut ReplayBuffer, t: StoredTransition, see
     ends && replay.stored() >= seed_steps
 }
 
-/// Every live session, by id and by name.
+/// Every live session, by id and by name, and what they cost together.
 pub struct Registry {
     max_sessions: usize,
+    budget: Budget,
+    /// Plans one session may run at once (what its planner workspace is counted for).
+    concurrent_plans: usize,
     inner: RwLock<RegistryInner>,
-    /// Serialises creations, so that `inner` need not stay locked while a session starts
-    /// (allocating its model, writing its files): lookups of other sessions never wait on that.
-    creating: parking_lot::Mutex<()>,
     durability: Option<durable::Durability>,
+    /// Set by [`Self::shutdown_all`]: creations still building are dropped, not inserted.
+    closed: AtomicBool,
+    /// Sessions of the data directory that the last start could not restore, with why.
+    restore_failures: Mutex<Vec<(String, String)>>,
 }
 
 #[derive(Default)]
 struct RegistryInner {
-    by_id: HashMap<String, Arc<Session>>,
+    by_id: HashMap<String, (Arc<Session>, f64)>,
     by_name: HashMap<String, String>,
+    /// Names being created (their networks initialised off the lock), with their bytes.
+    pending: HashMap<String, f64>,
+}
+
+impl RegistryInner {
+    fn committed_bytes(&self) -> f64 {
+        self.by_id.values().map(|(_, b)| b).sum::<f64>() + self.pending.values().sum::<f64>()
+    }
 }
 
 impl Registry {
@@ -357,46 +406,95 @@ impl Registry {
 
     /// A registry that keeps its sessions on disk (restore them with [`Self::restore_all`]).
     pub fn with_durability(max_sessions: usize, durability: Option<durable::Durability>) -> Self {
-        Self { max_sessions, inner: RwLock::new(RegistryInner::default()), creating: parking_lot::Mutex::new(()), durability }
+        Self {
+            max_sessions,
+            budget: Budget::unlimited(),
+            concurrent_plans: 1,
+            inner: RwLock::new(RegistryInner::default()),
+            durability,
+            closed: AtomicBool::new(false),
+            restore_failures: Mutex::new(Vec::new()),
+        }
+    }
+
+    /// Admits sessions only within `budget`, counting each one's planner workspace for
+    /// `concurrent_plans` plans at once.
+    pub fn with_budget(mut self, budget: Budget, concurrent_plans: usize) -> Self {
+        self.budget = budget;
+        self.concurrent_plans = concurrent_plans.max(1);
+        self
+    }
+
+    /// What a session of `spec` costs here, refused if it is over the per-session budget.
+    fn cost_of(&self, spec: &SessionSpec) -> Result<SessionCost, OverBudget> {
+        let cost = SessionCost::of(spec.obs_dim, spec.act_dim, &spec.config, self.concurrent_plans);
+        self.budget.admit(&cost)?;
+        Ok(cost)
     }
 
     /// Returns the session and whether it was created now (false: an identical one existed).
+    /// The networks are built outside every lock: lookups and other creations never wait for
+    /// them, and a name being created is reserved (with its bytes) until it is in.
     pub fn create(&self, spec: SessionSpec) -> Result<(Arc<Session>, bool), RegistryError> {
-        let _creating = self.creating.lock();
+        let cost = self.cost_of(&spec)?;
+        let name = spec.name.clone();
         {
-            // Only creations add entries and they are serialised, so what this finds still
-            // holds when the new session is inserted (a removal in between only frees room).
-            let inner = self.inner.read();
-            if let Some(id) = inner.by_name.get(&spec.name) {
-                let existing = inner.by_id[id].clone();
-                return if existing.spec == spec { Ok((existing, false)) } else { Err(RegistryError::AlreadyExists(spec.name)) };
+            let mut inner = self.inner.write();
+            if self.closed.load(Ordering::SeqCst) {
+                return Err(RegistryError::ShuttingDown);
             }
-            if inner.by_id.len() >= self.max_sessions {
+            if let Some(id) = inner.by_name.get(&name) {
+                let existing = inner.by_id[id].0.clone();
+                return if existing.spec == spec { Ok((existing, false)) } else { Err(RegistryError::AlreadyExists(name)) };
+            }
+            if inner.pending.contains_key(&name) {
+                return Err(RegistryError::BeingCreated(name));
+            }
+            if inner.by_id.len() + inner.pending.len() >= self.max_sessions {
                 return Err(RegistryError::Full(self.max_sessions));
             }
+            self.budget.admit_beside(&cost, inner.committed_bytes())?;
+            inner.pending.insert(name.clone(), cost.bytes());
         }
         let id = uuid::Uuid::new_v4().to_string();
-        let name = spec.name.clone();
-        let session = self.start_new(id.clone(), spec)?;
+        let started = self.start_new(id.clone(), spec);
         let mut inner = self.inner.write();
+        inner.pending.remove(&name);
+        let session = started?;
+        if self.closed.load(Ordering::SeqCst) {
+            drop(inner);
+            session.shutdown();
+            self.forget(&id);
+            return Err(RegistryError::ShuttingDown);
+        }
         inner.by_name.insert(name, id.clone());
-        inner.by_id.insert(id, session.clone());
+        inner.by_id.insert(id, (session.clone(), cost.bytes()));
         Ok((session, true))
     }
 
     pub fn get(&self, id: &str) -> Option<Arc<Session>> {
-        self.inner.read().by_id.get(id).cloned()
+        self.inner.read().by_id.get(id).map(|(s, _)| s.clone())
     }
 
     pub fn list(&self) -> Vec<Arc<Session>> {
-        let mut v: Vec<_> = self.inner.read().by_id.values().cloned().collect();
+        let mut v: Vec<_> = self.inner.read().by_id.values().map(|(s, _)| s.clone()).collect();
         v.sort_by(|a, b| a.spec.name.cmp(&b.spec.name));
         v
     }
 
+    /// Estimated bytes of every session held or being created.
+    pub fn committed_bytes(&self) -> f64 {
+        self.inner.read().committed_bytes()
+    }
+
+    /// Sessions of the data directory that the last start skipped, with why.
+    pub fn restore_failures(&self) -> Vec<(String, String)> {
+        self.restore_failures.lock().clone()
+    }
+
     pub fn remove(&self, id: &str) -> Option<Arc<Session>> {
         let mut inner = self.inner.write();
-        let s = inner.by_id.remove(id)?;
+        let (s, _) = inner.by_id.remove(id)?;
         inner.by_name.remove(&s.spec.name);
         drop(inner);
         s.shutdown();
@@ -404,10 +502,17 @@ impl Registry {
         Some(s)
     }
 
+    /// Stops every trainer (each at its next check, a refit included) and refuses creations
+    /// from now on.
     pub fn shutdown_all(&self) {
-        let sessions: Vec<_> = self.inner.write().by_id.drain().map(|(_, s)| s).collect();
+        self.closed.store(true, Ordering::SeqCst);
+        let sessions: Vec<_> = self.inner.write().by_id.drain().map(|(_, (s, _))| s).collect();
+        for s in &sessions {
+            s.training.stop();
+        }
+        let deadline = Instant::now() + TRAINER_STOP_GRACE;
         for s in sessions {
-            s.shutdown();
+            s.shutdown_by(deadline);
         }
     }
 }
@@ -461,7 +566,7 @@ mod tests {
 
     fn assert_plans_ok(s: &Session) {
         for _ in 0..5 {
-            let p = s.plan(&[0.3, -0.2], false, true, None).unwrap();
+            let p = s.plan(&[0.3, -0.2], false, true, None, None).unwrap();
             assert!(p.action.iter().all(|a| a.is_finite() && (-2.0..=2.0).contains(a)), "{:?}", p.action);
             assert!(p.value.is_finite());
         }

@@ -95,6 +95,7 @@ impl GpFitter {
             // The planner needs the mean only; the variance factors are 8m² bytes per output.
             cache: CacheOptions { keep_variance: false, ..CacheOptions::default() },
             parallel_outputs: true,
+            cancel: None,
         };
         Self {
             model: MultiOutputGp::new(Kernel::new(kind, obs_dim + act_dim), outputs, cfg.learning_rate),
@@ -181,6 +182,11 @@ impl GpFitter {
                 self.last_mll = Some(ok.iter().sum::<f64>() / ok.len() as f64);
             }
         }
+    }
+
+    /// Makes every refit stop at its next stage once `flag` is raised.
+    pub fn cancel_on(&mut self, flag: std::sync::Arc<std::sync::atomic::AtomicBool>) {
+        self.refit_cfg.cancel = Some(flag);
     }
 
     /// Refits on every held transition against `snapshot`'s dynamics and reward and returns

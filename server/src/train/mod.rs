@@ -138,7 +138,8 @@ pub struct TrainingShared {
     pub checkpoint: Mutex<CheckpointStatus>,
     wake: Condvar,
     wake_lock: Mutex<()>,
-    shutdown: AtomicBool,
+    /// Raised by [`Self::stop`]; shared with the GP refit, which stops at its next stage.
+    shutdown: Arc<AtomicBool>,
 }
 
 impl TrainingShared {
@@ -159,7 +160,7 @@ impl TrainingShared {
             checkpoint: Mutex::new(CheckpointStatus::default()),
             wake: Condvar::new(),
             wake_lock: Mutex::new(()),
-            shutdown: AtomicBool::new(false),
+            shutdown: Arc::new(AtomicBool::new(false)),
         })
     }
 
@@ -264,7 +265,11 @@ pub fn run_trainer_with(
                 .start_handler(|_| crate::simd::flush_denormals())
                 .build();
             match pool {
-                Ok(pool) => Some((restored_fitter.unwrap_or_else(|| GpFitter::new(kind, model.obs_dim(), model.act_dim(), &cfg.gp, seed)), pool)),
+                Ok(pool) => {
+                    let mut fitter = restored_fitter.unwrap_or_else(|| GpFitter::new(kind, model.obs_dim(), model.act_dim(), &cfg.gp, seed));
+                    fitter.cancel_on(shared.shutdown.clone());
+                    Some((fitter, pool))
+                }
                 Err(e) => {
                     *shared.state.lock() = TrainerState::Failed(format!("could not start the refit threads: {e}"));
                     return;
