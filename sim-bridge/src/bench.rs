@@ -95,6 +95,7 @@ fn timed_refit(kind: KernelKind, n: usize, d: usize, b: usize, m: usize, fps: us
         inducing: InducingMode::Shared,
         cache: gpmpc_server::gp::CacheOptions { keep_variance: false, ..Default::default() },
         parallel_outputs: true,
+        cancel: None,
     };
     let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(1);
     Ok(refit(&mut model, x.as_ref(), y.as_ref(), &cfg, &mut rng)?)
