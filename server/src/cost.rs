@@ -185,10 +185,10 @@ impl Budget {
     /// the limit.
     pub fn admit(&self, cost: &SessionCost) -> Result<(), OverBudget> {
         let work = [
+            (cost.init_flops, self.max_init_flops, "config.model.hidden_dim", "initialising the networks", "max_init_flops", "hidden_dim"),
             (cost.plan_flops, self.max_plan_flops, "config.planner", "one plan", "max_plan_flops", "num_samples, num_policy_trajectories, horizon, iterations, hidden_dim, gp.num_inducing_points"),
             (cost.update_flops, self.max_update_flops, "config.training.batch_size", "one update", "max_update_flops", "batch_size, horizon, hidden_dim, gp.mll_subsample, gp.hyper_steps_per_update"),
             (cost.refit_flops, self.max_refit_flops, "config.gp", "one GP refit with the replay full", "max_refit_flops", "gp.num_inducing_points, gp.fps_candidates, gp.kernel, training.replay_capacity"),
-            (cost.init_flops, self.max_init_flops, "config.model.hidden_dim", "initialising the networks", "max_init_flops", "hidden_dim"),
         ];
         for (need, limit, field, what, key, knobs) in work {
             if need > limit {

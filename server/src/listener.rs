@@ -136,11 +136,14 @@ pub fn accept(listener: TcpListener, limits: ConnectionLimits) -> (ReceiverStrea
             let _ = stream.set_nodelay(true);
             let tx = tx.clone();
             tokio::spawn(async move {
-                match tokio::time::timeout(limits.handshake_timeout, stream.readable()).await {
-                    Ok(Ok(())) => {
+                // `peek` waits for a first byte without taking it (readiness alone can be
+                // reported before any byte is there).
+                let mut first = [0u8; 1];
+                match tokio::time::timeout(limits.handshake_timeout, stream.peek(&mut first)).await {
+                    Ok(Ok(n)) if n > 0 => {
                         let _ = tx.send(Ok(Connection { stream, _place: place })).await;
                     }
-                    Ok(Err(_)) => {}
+                    Ok(_) => {} // closed or failed before a byte
                     Err(_) => {
                         metrics().connections_refused.inc();
                         tracing::debug!(%peer, "connection closed: nothing received within limits.handshake_timeout");
