@@ -373,3 +373,98 @@ async fn raw_plan(addr: &str, req: &proto::PlanRequest, timeout: &str) -> (Strin
     let get = |k: &str| trailers.get(k).or_else(|| headers.get(k)).map(|v| v.to_str().unwrap().to_string()).unwrap_or_default();
     (get("grpc-status"), get("grpc-message"))
 }
+
+/// Arbitrary configurations, as a careless client might send them: every one is either
+/// refused with a code and a named field, or accepted and then planned for within its
+/// deadline (+ 50 ms), and the server's peak memory stays under its configured total.
+#[test]
+fn arbitrary_accepted_configs_plan_by_their_deadline_within_the_memory_total() {
+    use proptest::prelude::*;
+    use proptest::test_runner::{Config, TestRunner};
+    const TOTAL: u64 = 1 << 30;
+    let dir = TempDir::new("hostile-prop");
+    let server = server_with(&format!("[limits]\nmax_session_bytes = {}\nmax_total_bytes = {TOTAL}\n", TOTAL / 2), &dir, &[]);
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
+    let client = rt.block_on(server.client());
+    let kernels = prop_oneof![Just("none"), Just("rbf"), Just("matern32"), Just("sm4")];
+    let strategy = (
+        // Mostly sizes a server admits, and now and then one it must refuse.
+        (1u32..=64, 1u32..=8, prop_oneof![4 => 8u32..=256, 1 => 256u32..=2048], prop_oneof![4 => 1u32..=2048, 1 => 2048u32..=65_536], 0u32..=256, 1u32..=16, 1u32..=8),
+        (1u32..=512, prop_oneof![4 => 16u32..=200_000, 1 => 200_000u32..=10_000_000], kernels, 1u32..=512, prop_oneof![Just(0u32), 512u32..=4096], 2u32..=512),
+    );
+    let mut runner = TestRunner::new(Config { cases: 48, failure_persistence: None, ..Config::default() });
+    let (accepted, refused) = (std::cell::Cell::new(0), std::cell::Cell::new(0));
+    runner
+        .run(&strategy, |((ds, da, hidden, samples, pi, horizon, iterations), (batch, capacity, kernel, m, fps, subsample))| {
+            let config = AgentConfig {
+                planner: Some(PlannerConfig {
+                    num_samples: Some(samples),
+                    num_policy_trajectories: Some(pi),
+                    num_elites: Some(samples.min(64)),
+                    horizon: Some(horizon),
+                    iterations: Some(iterations),
+                    ..Default::default()
+                }),
+                model: Some(ModelConfig { hidden_dim: Some(hidden) }),
+                training: Some(TrainingConfig {
+                    batch_size: Some(batch),
+                    seed_steps: Some(1),
+                    initial_updates: Some(1),
+                    updates_per_step: Some(0.0),
+                    replay_capacity: Some(capacity.max(horizon + 1)),
+                    ..Default::default()
+                }),
+                mode: proto::Mode::Realtime as i32,
+                gp: Some(GpConfig {
+                    kernel: Some(kernel.into()),
+                    num_inducing_points: Some(m),
+                    fps_candidates: Some(if fps == 0 { 0 } else { fps.max(m) }),
+                    mll_subsample: Some(subsample),
+                    ..Default::default()
+                }),
+            };
+            let mut c = client.clone();
+            rt.block_on(async {
+                let name = format!("p{}", accepted.get() + refused.get());
+                let created = match c.create_session(spec(&name, ds, da, config)).await {
+                    Ok(s) => s,
+                    Err(s) => {
+                        refused.set(refused.get() + 1);
+                        prop_assert!(matches!(s.code(), Code::InvalidArgument | Code::ResourceExhausted), "{s:?}");
+                        prop_assert!(s.message().starts_with("config."), "the refusal names no field: {s:?}");
+                        return Ok(());
+                    }
+                };
+                accepted.set(accepted.get() + 1);
+                let id = created.session_id;
+                let t = proto::Transition {
+                    session_id: id.clone(),
+                    episode: 0,
+                    step: 0,
+                    observation: vec![0.1; ds as usize],
+                    action: vec![0.0; da as usize],
+                    reward: 0.0,
+                    next_observation: vec![0.2; ds as usize],
+                    terminated: false,
+                    truncated: false,
+                };
+                c.stream_transitions([t]).await.unwrap();
+                let deadline = Duration::from_millis(300);
+                let started = Instant::now();
+                let r = c.plan_with(proto::PlanRequest { session_id: id.clone(), observation: vec![0.1; ds as usize], ..Default::default() }, Some(deadline)).await;
+                let took = started.elapsed();
+                prop_assert!(took < deadline + Duration::from_millis(50), "answered after {took:?}");
+                if let Err(s) = &r {
+                    prop_assert_eq!(s.code(), Code::DeadlineExceeded, "{:?}", s);
+                }
+                let (_, peak) = memory_of(server.child.id());
+                prop_assert!(peak < TOTAL, "peak RSS {peak} over the configured total {TOTAL}");
+                c.delete_session(&id).await.unwrap();
+                Ok(())
+            })
+        })
+        .unwrap();
+    let (accepted, refused) = (accepted.get(), refused.get());
+    eprintln!("{accepted} accepted, {refused} refused");
+    assert!(accepted >= 10 && refused >= 1, "the strategy should exercise both sides: {accepted} accepted, {refused} refused");
+}
