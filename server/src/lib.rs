@@ -1,12 +1,14 @@
 //! gpmpc-server: a GP-TD-MPC planning service.
 //!
+//! [`config`] holds every setting (the agent's and the server's), free of the wire format.
 //! The learning core knows nothing of networking:
 //! - [`world`]: the TD-MPC world model (hand-written training and faer inference snapshots),
 //! - [`plan`]: MPPI over a snapshot,
 //! - [`train`]: the replay buffer and the background trainer,
 //! - [`session`]: one controller's agent, and the registry of all of them,
 //! - [`store`]: the data directory (transition logs, checkpoints), for restarts,
-//! - [`cost`]: what a session will cost (memory, work) from its spec, and the budget.
+//! - [`cost`]: what a session will cost (memory, work) from its spec, and the budget,
+//! - [`transition`]: the validated transition and the action bounds (a leaf).
 //!
 //! [`rpc`] is the thin tonic layer over them, [`listener`] accepts connections within their
 //! caps, and [`server`] assembles the process.
@@ -26,6 +28,7 @@ pub mod session;
 pub mod simd;
 pub mod store;
 pub mod train;
+pub mod transition;
 pub mod world;
 
 /// The message of a caught panic's payload.

@@ -4,6 +4,7 @@
 //! in front of it.
 
 pub mod admission;
+pub mod convert;
 pub mod auth;
 pub mod validate;
 
@@ -19,7 +20,7 @@ use tonic::{Request, Response, Status, Streaming};
 use crate::config::Mode;
 use crate::metrics::metrics;
 use crate::plan::PlanError;
-use crate::server::Limits;
+use crate::config::Limits;
 use crate::session::{Registry, RegistryError, Session};
 use admission::Admission;
 

@@ -5,9 +5,9 @@ use gpmpc_proto::v1 as pb;
 use tonic::Status;
 
 use crate::config::AgentConfig;
-use crate::server::Limits;
+use crate::config::Limits;
 use crate::session::SessionSpec;
-use crate::train::replay::StoredTransition;
+use crate::transition::StoredTransition;
 
 pub fn invalid(field: &str, reason: impl std::fmt::Display) -> Status {
     Status::invalid_argument(format!("{field}: {reason}"))
@@ -96,16 +96,11 @@ pub fn transition(spec: &SessionSpec, t: &pb::Transition) -> Result<StoredTransi
     if !t.reward.is_finite() || t.reward.abs() > f32::MAX as f64 {
         return Err(format!("reward: must be a finite f32, got {}", t.reward));
     }
-    let action: Vec<f32> = t
-        .action
-        .iter()
-        .zip(spec.action_low.iter().zip(&spec.action_high))
-        .map(|(a, (lo, hi))| 2.0 * (a - lo) / (hi - lo) - 1.0)
-        .collect();
     // A finite action far outside the bounds can still overflow once normalised.
-    if let Some(i) = action.iter().position(|a| !a.is_finite()) {
-        return Err(format!("action[{i}]: {} is too far outside [{}, {}]", t.action[i], spec.action_low[i], spec.action_high[i]));
-    }
+    let action = spec
+        .bounds()
+        .normalize(&t.action)
+        .map_err(|i| format!("action[{i}]: {} is too far outside [{}, {}]", t.action[i], spec.action_low[i], spec.action_high[i]))?;
     Ok(StoredTransition {
         episode: t.episode,
         step: t.step,
@@ -363,15 +358,15 @@ mod props {
             let text = format!(
                 "plan_threads = {threads}\n[limits]\nmax_queued_plans = {queued}\nmax_plans_per_session = {per_session}\nmax_message_bytes = {message}\nmax_concurrent_streams = {streams}\nlockstep_wait_limit = {wait:?}\n[auth]\ntokens = [{token:?}]\n"
             );
-            if let Ok(cfg) = crate::server::ServerConfig::from_toml(&text) {
+            if let Ok(cfg) = crate::config::ServerConfig::from_toml(&text) {
                 prop_assert!((1..=256).contains(&cfg.plan_threads));
                 prop_assert!(cfg.limits.max_queued_plans >= 1 && cfg.limits.max_plans_per_session >= 1);
                 prop_assert!(cfg.limits.max_message_bytes >= 1024 && cfg.limits.max_concurrent_streams >= 1);
                 prop_assert!(cfg.limits.lockstep_wait_limit > std::time::Duration::ZERO);
                 prop_assert!(cfg.auth.tokens.iter().all(|t| t.0.len() >= 16 && t.0.bytes().all(|b| b.is_ascii_graphic())));
             }
-            let _ = crate::server::ServerConfig::from_toml(&junk);
-            let _ = crate::server::ServerConfig::from_toml(&format!("{text}{junk}"));
+            let _ = crate::config::ServerConfig::from_toml(&junk);
+            let _ = crate::config::ServerConfig::from_toml(&format!("{text}{junk}"));
         }
     }
 }

@@ -358,7 +358,7 @@ impl Registry {
 mod tests {
     use super::*;
     use crate::config::AgentConfig;
-    use crate::train::replay::StoredTransition;
+    use crate::transition::StoredTransition;
     use crate::world::Snapshot;
     use std::time::{Duration, Instant};
 

@@ -17,7 +17,8 @@ use rand_pcg::Pcg64;
 use crate::config::AgentConfig;
 use crate::cost::{Budget, OverBudget, SessionCost};
 use crate::plan::{self, PlanError, PlanRequest};
-use crate::train::replay::{ReplayBuffer, StoredTransition};
+use crate::train::replay::ReplayBuffer;
+use crate::transition::{ActionBounds, StoredTransition};
 use crate::store::LogError;
 use crate::train::gp::GpStatus;
 use crate::train::{Fault, Progress, TrainingShared};
@@ -34,6 +35,12 @@ pub struct SessionSpec {
     pub action_high: Vec<f32>,
     pub seed: u64,
     pub config: AgentConfig,
+}
+
+impl SessionSpec {
+    pub fn bounds(&self) -> ActionBounds<'_> {
+        ActionBounds { low: &self.action_low, high: &self.action_high }
+    }
 }
 
 #[derive(Debug, Clone)]
@@ -187,22 +194,6 @@ impl Session {
         self.spec.config.training.updates_due(stored)
     }
 
-    pub fn normalize_action(&self, action: &[f32]) -> Vec<f32> {
-        action
-            .iter()
-            .zip(self.spec.action_low.iter().zip(&self.spec.action_high))
-            .map(|(a, (lo, hi))| 2.0 * (a - lo) / (hi - lo) - 1.0)
-            .collect()
-    }
-
-    fn denormalize_action(&self, action: &[f32]) -> Vec<f32> {
-        action
-            .iter()
-            .zip(self.spec.action_low.iter().zip(&self.spec.action_high))
-            .map(|(a, (lo, hi))| (lo + (a + 1.0) * 0.5 * (hi - lo)).clamp(*lo, *hi))
-            .collect()
-    }
-
     /// Appends validated transitions to the log (with a data directory) and the replay;
     /// returns the number now stored. A transition the log refuses enters neither.
     pub fn store(&self, transitions: impl IntoIterator<Item = StoredTransition>) -> Result<u64, LogError> {
@@ -273,7 +264,7 @@ impl Session {
             let out = plan::plan(&snapshot, &cfg.planner, &req, &mut rng)?;
             self.planner.lock().warm_start = Some(out.mean);
             PlanResult {
-                action: self.denormalize_action(&out.action),
+                action: self.spec.bounds().denormalize(&out.action),
                 model_version: snapshot.version,
                 planning_time: Duration::ZERO,
                 value: out.value,

@@ -21,42 +21,13 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use serde::de::DeserializeOwned;
-use serde::{Deserialize, Serialize};
+use serde::Serialize;
 
-use crate::train::replay::StoredTransition;
+use crate::transition::StoredTransition;
 pub use checkpoint::{Checkpoint, CheckpointDir, CheckpointMeta};
 pub use log::{LogError, LogWriter, TornTail};
 
-/// When transitions are fsynced.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, Serialize)]
-#[serde(rename_all = "snake_case")]
-pub enum FsyncPolicy {
-    /// fsync the log before a StreamTransitions stream is acknowledged: an acknowledged
-    /// transition survives a crash of the machine.
-    #[default]
-    BeforeAck,
-    /// Write to the OS before the acknowledgement, fsync never: an acknowledged transition
-    /// survives a crash of the server process, not of the machine.
-    Never,
-}
-
-/// The `[durability]` table of the server's configuration (used only with a `data_dir`).
-#[derive(Debug, Clone, PartialEq, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct DurabilityConfig {
-    pub fsync: FsyncPolicy,
-    /// A checkpoint after a publication once this many updates have passed since the last
-    /// (and one when the server stops). After a crash, at most this many updates are redone.
-    pub checkpoint_every_updates: u64,
-    /// Checkpoints kept per session (the newest; an older one is used if the newest is bad).
-    pub keep_checkpoints: usize,
-}
-
-impl Default for DurabilityConfig {
-    fn default() -> Self {
-        Self { fsync: FsyncPolicy::BeforeAck, checkpoint_every_updates: 500, keep_checkpoints: 2 }
-    }
-}
+pub use crate::config::{DurabilityConfig, FsyncPolicy};
 
 const SPEC_FILE: &str = "spec.json";
 const LOG_FILE: &str = "transitions.log";

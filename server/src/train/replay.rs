@@ -8,22 +8,8 @@
 use faer::Mat;
 use rand::Rng;
 
+use crate::transition::StoredTransition;
 use crate::world::Batch;
-
-/// One validated transition with actions already normalised to [-1, 1].
-#[derive(Debug, Clone, PartialEq)]
-pub struct StoredTransition {
-    pub episode: u64,
-    pub step: u64,
-    pub obs: Vec<f32>,
-    pub action: Vec<f32>,
-    pub reward: f32,
-    pub next_obs: Vec<f32>,
-    pub terminated: bool,
-    /// Ended by a time limit; with `terminated`, what closes an episode (the GP's default
-    /// refit cadence). Not kept in the buffer: bootstrapping needs only `terminated`.
-    pub truncated: bool,
-}
 
 /// Binary sum tree over slot priorities (already raised to α).
 struct SumTree {

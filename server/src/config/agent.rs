@@ -1,7 +1,6 @@
-//! Agent configuration: the reference's defaults, validation with field-named errors, and the
-//! conversions to and from the wire types.
+//! One session's agent settings: the reference's defaults and validation with field-named
+//! errors. The wire form of these settings is `rpc::convert`'s.
 
-use gpmpc_proto::v1 as pb;
 use serde::{Deserialize, Serialize};
 
 use crate::gp::KernelKind;
@@ -314,153 +313,6 @@ impl AgentConfig {
         cfg.validate()?;
         Ok(cfg)
     }
-
-    /// Applies the fields set in a request over the defaults.
-    pub fn from_proto(c: Option<&pb::AgentConfig>) -> Result<Self, ConfigError> {
-        let mut cfg = AgentConfig::default();
-        if let Some(c) = c {
-            if let Some(p) = &c.planner {
-                let d = &mut cfg.planner;
-                macro_rules! set { ($($f:ident),*) => { $( if let Some(v) = p.$f { d.$f = v; } )* } }
-                set!(iterations, num_samples, num_policy_trajectories, num_elites, temperature, momentum,
-                     horizon, max_std, min_std, std_schedule_start, std_schedule_end, std_schedule_steps, discount);
-            }
-            if let Some(m) = &c.model {
-                if let Some(v) = m.hidden_dim {
-                    cfg.model.hidden_dim = v;
-                }
-            }
-            if let Some(t) = &c.training {
-                let d = &mut cfg.training;
-                macro_rules! set { ($($f:ident),*) => { $( if let Some(v) = t.$f { d.$f = v; } )* } }
-                set!(batch_size, learning_rate, grad_clip_norm, tau, rho, reward_coef, value_coef,
-                     consistency_coef, per_alpha, per_beta, seed_steps, updates_per_step, replay_capacity);
-                if t.initial_updates.is_some() {
-                    d.initial_updates = t.initial_updates;
-                }
-            }
-            if let Some(g) = &c.gp {
-                let d = &mut cfg.gp;
-                macro_rules! set { ($($f:ident),*) => { $( if let Some(v) = g.$f { d.$f = v; } )* } }
-                set!(num_inducing_points, error_tolerance, mll_subsample, fps_candidates, refit_every,
-                     learning_rate, hyper_steps_per_update, per_output_inducing);
-                if let Some(k) = &g.kernel {
-                    d.kernel = k.clone();
-                }
-            }
-            cfg.mode = match pb::Mode::try_from(c.mode) {
-                Ok(pb::Mode::Unspecified) | Ok(pb::Mode::Realtime) => Mode::Realtime,
-                Ok(pb::Mode::Lockstep) => Mode::Lockstep,
-                Err(_) => return Err(ConfigError::new("mode", format!("unknown mode {}", c.mode))),
-            };
-        }
-        cfg.validate()?;
-        Ok(cfg)
-    }
-
-    /// The request form of this configuration, every field set (what a client sends).
-    pub fn to_proto(&self) -> pb::AgentConfig {
-        let p = &self.planner;
-        let t = &self.training;
-        pb::AgentConfig {
-            planner: Some(pb::PlannerConfig {
-                iterations: Some(p.iterations),
-                num_samples: Some(p.num_samples),
-                num_policy_trajectories: Some(p.num_policy_trajectories),
-                num_elites: Some(p.num_elites),
-                temperature: Some(p.temperature),
-                momentum: Some(p.momentum),
-                horizon: Some(p.horizon),
-                max_std: Some(p.max_std),
-                min_std: Some(p.min_std),
-                std_schedule_start: Some(p.std_schedule_start),
-                std_schedule_end: Some(p.std_schedule_end),
-                std_schedule_steps: Some(p.std_schedule_steps),
-                discount: Some(p.discount),
-            }),
-            model: Some(pb::ModelConfig { hidden_dim: Some(self.model.hidden_dim) }),
-            training: Some(pb::TrainingConfig {
-                batch_size: Some(t.batch_size),
-                learning_rate: Some(t.learning_rate),
-                grad_clip_norm: Some(t.grad_clip_norm),
-                tau: Some(t.tau),
-                rho: Some(t.rho),
-                reward_coef: Some(t.reward_coef),
-                value_coef: Some(t.value_coef),
-                consistency_coef: Some(t.consistency_coef),
-                per_alpha: Some(t.per_alpha),
-                per_beta: Some(t.per_beta),
-                seed_steps: Some(t.seed_steps),
-                initial_updates: Some(t.initial_updates()),
-                updates_per_step: Some(t.updates_per_step),
-                replay_capacity: Some(t.replay_capacity),
-            }),
-            mode: self.mode_proto() as i32,
-            gp: Some(pb::GpConfig {
-                kernel: Some(self.gp.kernel.clone()),
-                num_inducing_points: Some(self.gp.num_inducing_points),
-                error_tolerance: Some(self.gp.error_tolerance),
-                mll_subsample: Some(self.gp.mll_subsample),
-                fps_candidates: Some(self.gp.fps_candidates),
-                refit_every: Some(self.gp.refit_every),
-                learning_rate: Some(self.gp.learning_rate),
-                hyper_steps_per_update: Some(self.gp.hyper_steps_per_update),
-                per_output_inducing: Some(self.gp.per_output_inducing),
-            }),
-        }
-    }
-
-    pub fn mode_proto(&self) -> pb::Mode {
-        match self.mode {
-            Mode::Realtime => pb::Mode::Realtime,
-            Mode::Lockstep => pb::Mode::Lockstep,
-        }
-    }
-
-    pub fn to_effective(&self) -> pb::EffectiveConfig {
-        let p = &self.planner;
-        let t = &self.training;
-        pb::EffectiveConfig {
-            iterations: p.iterations,
-            num_samples: p.num_samples,
-            num_policy_trajectories: p.num_policy_trajectories,
-            num_elites: p.num_elites,
-            temperature: p.temperature,
-            momentum: p.momentum,
-            horizon: p.horizon,
-            max_std: p.max_std,
-            min_std: p.min_std,
-            std_schedule_start: p.std_schedule_start,
-            std_schedule_end: p.std_schedule_end,
-            std_schedule_steps: p.std_schedule_steps,
-            discount: p.discount,
-            hidden_dim: self.model.hidden_dim,
-            batch_size: t.batch_size,
-            learning_rate: t.learning_rate,
-            grad_clip_norm: t.grad_clip_norm,
-            tau: t.tau,
-            rho: t.rho,
-            reward_coef: t.reward_coef,
-            value_coef: t.value_coef,
-            consistency_coef: t.consistency_coef,
-            per_alpha: t.per_alpha,
-            per_beta: t.per_beta,
-            seed_steps: t.seed_steps,
-            initial_updates: t.initial_updates(),
-            updates_per_step: t.updates_per_step,
-            replay_capacity: t.replay_capacity,
-            mode: self.mode_proto() as i32,
-            gp_kernel: self.gp.kernel.clone(),
-            gp_num_inducing_points: self.gp.num_inducing_points,
-            gp_error_tolerance: self.gp.error_tolerance,
-            gp_mll_subsample: self.gp.mll_subsample,
-            gp_fps_candidates: self.gp.fps_candidates,
-            gp_refit_every: self.gp.refit_every,
-            gp_learning_rate: self.gp.learning_rate,
-            gp_hyper_steps_per_update: self.gp.hyper_steps_per_update,
-            gp_per_output_inducing: self.gp.per_output_inducing,
-        }
-    }
 }
 
 #[cfg(test)]
@@ -490,40 +342,20 @@ mod tests {
     }
 
     #[test]
-    fn proto_round_trip_and_field_named_errors() {
-        let mut c = AgentConfig::default();
-        c.mode = Mode::Lockstep;
-        c.planner.horizon = 7;
-        let back = AgentConfig::from_proto(Some(&c.to_proto())).unwrap();
-        assert_eq!(back.planner.horizon, 7);
-        assert_eq!(back.mode, Mode::Lockstep);
-        let mut bad = c.to_proto();
-        bad.planner.as_mut().unwrap().temperature = Some(f32::NAN);
-        let err = AgentConfig::from_proto(Some(&bad)).unwrap_err();
-        assert_eq!(err.field, "planner.temperature");
-        let err = AgentConfig::from_toml("[planner]\nhorizon = 0\n").unwrap_err();
-        assert_eq!(err.field, "planner.horizon");
-        let err = AgentConfig::from_toml("[planner]\nhorizn = 3\n").unwrap_err();
-        assert!(err.reason.contains("horizn"), "{err}");
-    }
-
-    #[test]
     fn gp_settings_round_trip_validate_and_schedule() {
         let mut c = AgentConfig::default();
         assert!(!c.gp.enabled());
         c.gp.kernel = "matern32".into();
         c.gp.num_inducing_points = 1024;
         c.gp.fps_candidates = 4096;
-        let back = AgentConfig::from_proto(Some(&c.to_proto())).unwrap();
-        assert_eq!(back.gp, c.gp);
-        assert_eq!(back.gp.kernel_kind(), Some(KernelKind::Matern32));
+        assert_eq!(c.gp.kernel_kind(), Some(KernelKind::Matern32));
+        c.validate().unwrap();
         let err = AgentConfig::from_toml("[gp]\nkernel = \"cubic\"\n").unwrap_err();
         assert_eq!(err.field, "gp.kernel");
         let err = AgentConfig::from_toml("[gp]\nkernel = \"rbf\"\nnum_inducing_points = 512\nfps_candidates = 100\n").unwrap_err();
         assert_eq!(err.field, "gp.fps_candidates");
-        let mut bad = c.to_proto();
-        bad.gp.as_mut().unwrap().error_tolerance = Some(f64::NAN);
-        assert_eq!(AgentConfig::from_proto(Some(&bad)).unwrap_err().field, "gp.error_tolerance");
+        let bad = AgentConfig { gp: GpConfig { error_tolerance: f64::NAN, ..c.gp.clone() }, ..c.clone() };
+        assert_eq!(bad.validate().unwrap_err().field, "gp.error_tolerance");
         // Cadence: per episode end by default, else every N transitions after seeding.
         assert_eq!(c.gp.refits_due(3000, 11, 800), 11);
         let every = GpConfig { kernel: "rbf".into(), refit_every: 500, ..GpConfig::default() };
