@@ -10,47 +10,30 @@
 //! waits for any more is skipped when its turn comes). The session permit belongs to the call:
 //! a session's calls in flight, released when the call is answered or abandoned.
 //!
-//! It also owns each session's "deleted" signal, so a lockstep plan waiting on a session
-//! that is deleted is answered at once instead of at its deadline.
 
-use std::collections::HashMap;
-use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::atomic::Ordering;
 use std::sync::Arc;
 
-use parking_lot::Mutex;
-use tokio::sync::{watch, OwnedSemaphorePermit, Semaphore};
+use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 use tonic::Status;
 
 use crate::metrics::metrics;
 use crate::session::{Registry, Session};
 
-struct SessionGate {
-    in_flight: AtomicUsize,
-    deleted: watch::Sender<bool>,
-}
-
 pub struct Admission {
     pool_slots: Arc<Semaphore>,
     capacity: usize,
     per_session: usize,
-    gates: Mutex<HashMap<String, Arc<SessionGate>>>,
 }
 
 /// A plan's place among its session's plans in flight.
 pub struct SessionPermit {
-    gate: Arc<SessionGate>,
-}
-
-impl SessionPermit {
-    /// Resolves when the session is deleted.
-    pub fn deleted(&self) -> watch::Receiver<bool> {
-        self.gate.deleted.subscribe()
-    }
+    session: Arc<Session>,
 }
 
 impl Drop for SessionPermit {
     fn drop(&mut self) {
-        self.gate.in_flight.fetch_sub(1, Ordering::AcqRel);
+        self.session.plans_in_flight.fetch_sub(1, Ordering::AcqRel);
     }
 }
 
@@ -68,23 +51,14 @@ impl Drop for PoolPermit {
 impl Admission {
     pub fn new(capacity: usize, per_session: usize) -> Self {
         metrics().plan_queue_capacity.set(capacity as i64);
-        Self { pool_slots: Arc::new(Semaphore::new(capacity)), capacity, per_session, gates: Mutex::new(HashMap::new()) }
+        Self { pool_slots: Arc::new(Semaphore::new(capacity)), capacity, per_session }
     }
 
     /// Finds the session and takes one of its in-flight slots.
     pub fn enter_session(&self, registry: &Registry, id: &str) -> Result<(Arc<Session>, SessionPermit), Status> {
-        // The registry is asked under the gates' lock, and `session_deleted` removes the gate
-        // under it after the registry forgot the session: a plan either sees the session gone
-        // or holds a gate that the deletion will signal.
-        let mut gates = self.gates.lock();
         let session = registry.get(id).ok_or_else(|| Status::not_found(format!("session_id: no session {id:?}")))?;
-        let gate = gates
-            .entry(id.to_owned())
-            .or_insert_with(|| Arc::new(SessionGate { in_flight: AtomicUsize::new(0), deleted: watch::channel(false).0 }))
-            .clone();
-        drop(gates);
-        let before = gate.in_flight.fetch_add(1, Ordering::AcqRel);
-        let permit = SessionPermit { gate };
+        let before = session.plans_in_flight.fetch_add(1, Ordering::AcqRel);
+        let permit = SessionPermit { session: session.clone() };
         if before >= self.per_session {
             return Err(Status::resource_exhausted(format!(
                 "session_id: session {id:?} already has {} plans in flight (limits.max_plans_per_session); retry later",
@@ -111,13 +85,6 @@ impl Admission {
     /// Plans queued or running now.
     pub fn admitted(&self) -> usize {
         self.capacity - self.pool_slots.available_permits()
-    }
-
-    /// Called after the registry removed `id`: wakes every plan waiting on it.
-    pub fn session_deleted(&self, id: &str) {
-        if let Some(gate) = self.gates.lock().remove(id) {
-            gate.deleted.send_replace(true);
-        }
     }
 }
 

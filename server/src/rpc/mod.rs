@@ -185,16 +185,13 @@ impl PlannerService {
         }
         if session.config().mode == Mode::Lockstep {
             let wait_until = deadline.unwrap_or(received + self.limits.lockstep_wait_limit);
-            let mut progress = session.progress();
-            let mut deleted = session_permit.deleted();
             let want = r.wait_for_transitions.unwrap_or(0);
             metrics().lockstep_waiters.inc();
             let _waiting = GaugeGuard(&metrics().lockstep_waiters);
-            let caught_up = progress.wait_for(|p| p.stored >= want && p.caught_up(session.config()));
-            let gone = || Status::not_found(format!("session_id: session {:?} was deleted while this plan waited for it", r.session_id));
             tokio::select! {
-                waited = caught_up => if waited.is_err() { return Err(gone()) },
-                _ = deleted.wait_for(|d| *d) => return Err(gone()),
+                waited = session.wait_for_lockstep(want) => if waited.is_err() {
+                    return Err(Status::not_found(format!("session_id: session {:?} was deleted while this plan waited for it", r.session_id)));
+                },
                 _ = tokio::time::sleep_until(wait_until.into()) => return Err(deadline_exceeded("waiting for the lockstep trainer")),
             }
         }
@@ -402,7 +399,6 @@ impl PlannerService {
             .map_err(|e| Status::internal(format!("delete panicked: {e}")))?;
         match removed {
             Some(id) => {
-                self.admission.session_deleted(&id);
                 tracing::info!(session = %id, "session deleted");
                 Ok(Response::new(pb::DeleteSessionResponse {}))
             }

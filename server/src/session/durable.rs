@@ -151,12 +151,12 @@ pub(super) fn restore_gp(spec: &SessionSpec, training: &TrainingShared, saved: O
     if let Err(e) = fitter.restore(&saved.fitter_before_refit) {
         return (None, failed(format!("GP state not restored ({e}); the GP starts again")));
     }
-    let snapshot = training.snapshot.load_full();
+    let snapshot = training.snapshot();
     match fitter.refit_as_of(&training.replay, Some(saved.refit_stored), &snapshot, false) {
         Ok((correction, report, _)) => {
             let mut corrected = (*snapshot).clone();
             corrected.correction = Some(Arc::new(correction));
-            training.snapshot.store(Arc::new(corrected));
+            training.publish(corrected);
             *training.gp_status.lock() = Some(GpStatus { last_mll: fitter.last_mll.unwrap_or(f64::NAN), ..saved.status.clone() });
             training.progress.send_modify(|p| p.refits_done = saved.refits_done);
             let note = format!("GP correction rebuilt from {} transitions in {:.2} s", saved.refit_stored, report.total_s);

@@ -117,6 +117,10 @@ pub struct Session {
     planner: Mutex<PlannerState>,
     latencies: Mutex<LatencyWindow>,
     plans_served: AtomicU64,
+    /// Plans of this session admitted and not yet answered (the per-session admission bound).
+    pub plans_in_flight: std::sync::atomic::AtomicUsize,
+    /// Raised once when the registry removes this session: wakes whatever waits on it.
+    deleted: tokio::sync::watch::Sender<bool>,
     durable: Option<Durable>,
 }
 
@@ -173,6 +177,8 @@ impl Session {
             trainer: Mutex::new(Some((handle, finished))),
             latencies: Mutex::new(LatencyWindow { samples: Vec::new(), next: 0 }),
             plans_served: AtomicU64::new(0),
+            plans_in_flight: std::sync::atomic::AtomicUsize::new(0),
+            deleted: tokio::sync::watch::channel(false).0,
             durable: parts.durable,
         }))
     }
@@ -183,11 +189,23 @@ impl Session {
 
     /// The model plans use now.
     pub fn current_snapshot(&self) -> Arc<Snapshot> {
-        self.training.snapshot.load_full()
+        self.training.snapshot()
     }
 
     pub fn progress(&self) -> tokio::sync::watch::Receiver<Progress> {
         self.training.progress.subscribe()
+    }
+
+    /// Resolves once `want` transitions are stored and the trainer owes no update for them
+    /// (what a lockstep plan waits for); `Err(Deleted)` as soon as the session is deleted.
+    pub async fn wait_for_lockstep(&self, want: u64) -> Result<(), Deleted> {
+        let mut progress = self.progress();
+        let mut deleted = self.deleted.subscribe();
+        let config = &self.spec.config;
+        tokio::select! {
+            waited = progress.wait_for(|p| p.stored >= want && p.caught_up(config)) => waited.map(|_| ()).map_err(|_| Deleted),
+            _ = deleted.wait_for(|d| *d) => Err(Deleted),
+        }
     }
 
     pub fn updates_due_for(&self, stored: u64) -> u64 {
@@ -238,7 +256,7 @@ impl Session {
     /// `abandoned`, once raised, stops the plan at its next step.
     pub fn plan(&self, observation: &[f32], episode_start: bool, explore: bool, deadline: Option<Instant>, abandoned: Option<&AtomicBool>) -> Result<PlanResult, PlanError> {
         let started = Instant::now();
-        let snapshot = self.training.snapshot.load_full();
+        let snapshot = self.training.snapshot();
         let stored = self.training.progress.borrow().stored;
         let cfg = &self.spec.config;
         // Take what this plan needs and release the lock: plans of one session may overlap.
@@ -282,7 +300,7 @@ impl Session {
         let [plan_p50_us, plan_p99_us] = self.latencies.lock().percentiles([0.5, 0.99]);
         let ck = self.training.checkpoint.lock().clone();
         StatusReport {
-            model_version: self.training.snapshot.load().version,
+            model_version: self.training.snapshot().version,
             transitions_stored: p.stored,
             updates_done: self.training.updates_done.load(Ordering::SeqCst),
             updates_due: self.updates_due_for(p.stored),
@@ -315,6 +333,12 @@ impl Session {
         self.training.progress.borrow().caught_up(&self.spec.config)
     }
 
+    /// Marks the session deleted (its waiters are answered) and stops its trainer.
+    fn delete(&self) {
+        self.deleted.send_replace(true);
+        self.shutdown();
+    }
+
     /// Stops the trainer and waits up to [`TRAINER_STOP_GRACE`] for it to finish its current
     /// update or refit stage; a trainer still busy then is left to stop at its next check
     /// (it holds nothing the registry needs), so neither deletion nor shutdown waits on it.
@@ -337,6 +361,10 @@ impl Session {
         }
     }
 }
+
+/// The session was deleted while something waited on it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Deleted;
 
 #[derive(Debug, thiserror::Error)]
 pub enum RegistryError {
@@ -488,7 +516,7 @@ impl Registry {
         let (s, _) = inner.by_id.remove(id)?;
         inner.by_name.remove(&s.spec.name);
         drop(inner);
-        s.shutdown();
+        s.delete();
         self.forget(&s.id);
         Some(s)
     }

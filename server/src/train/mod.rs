@@ -126,7 +126,8 @@ impl std::fmt::Display for TrainerState {
 pub struct TrainingShared {
     pub config: AgentConfig,
     pub replay: Mutex<ReplayBuffer>,
-    pub snapshot: ArcSwap<Snapshot>,
+    /// The model plans use: swapped whole, only through [`Self::publish`].
+    snapshot: ArcSwap<Snapshot>,
     pub progress: watch::Sender<Progress>,
     pub losses: Mutex<Losses>,
     pub state: Mutex<TrainerState>,
@@ -166,6 +167,18 @@ impl TrainingShared {
 
     pub fn updates_due(&self) -> u64 {
         self.config.training.updates_due(self.progress.borrow().stored)
+    }
+
+    /// The model plans use now.
+    pub fn snapshot(&self) -> Arc<Snapshot> {
+        self.snapshot.load_full()
+    }
+
+    /// Makes `snap` the model every later plan uses. The one place a snapshot is published:
+    /// the trainer after an update or a refit, and a restore rebuilding the served correction.
+    pub fn publish(&self, snap: Snapshot) {
+        debug_assert!(snap.is_finite(), "a non-finite snapshot reached publication");
+        self.snapshot.store(Arc::new(snap));
     }
 
     /// Records newly stored transitions (`episodes_ended` more of which closed an episode after
@@ -247,7 +260,7 @@ pub fn run_trainer_with(
     restored: Option<RestoredGp>,
 ) {
     crate::simd::flush_denormals();
-    let mut version = shared.snapshot.load().version;
+    let mut version = shared.snapshot().version;
     let batch_size = shared.config.training.batch_size as usize;
     let cfg = shared.config.clone();
     let (restored_fitter, mut gp_checkpoint) = match restored {
@@ -288,7 +301,7 @@ pub fn run_trainer_with(
                 if done > shared.checkpoint.lock().updates {
                     // Publish what the updates since the last publication made, so that the
                     // checkpoint is of a served model.
-                    let current = shared.snapshot.load_full();
+                    let current = shared.snapshot();
                     if current.updates < done && gp_published {
                         // Weights travel only with their refit: checkpoint the served model's
                         // position instead of publishing unfitted weights.
@@ -298,7 +311,7 @@ pub fn run_trainer_with(
                         match model.snapshot(version + 1, done) {
                             Ok(snap) if snap.is_finite() => {
                                 version += 1;
-                                shared.snapshot.store(Arc::new(snap));
+                                shared.publish(snap);
                             }
                             _ => return,
                         }
@@ -342,7 +355,7 @@ pub fn run_trainer_with(
                             st.refit_transitions = stored;
                             st.last_error.clear();
                             tracing::info!(version, transitions = stored, seconds = report.total_s, inducing = ?st.num_inducing, "GP refit published");
-                            shared.snapshot.store(Arc::new(snap));
+                            shared.publish(snap);
                             gp_published = true;
                             let provenance = GpCheckpoint { fitter_before_refit, refit_stored: stored, refits_done: refits_due, status: st.clone() };
                             let provenance = &*gp_checkpoint.insert(provenance);
@@ -416,7 +429,7 @@ pub fn run_trainer_with(
             match snap {
                 Ok(snap) if snap.is_finite() && outcome.losses.is_finite() => {
                     version += 1;
-                    shared.snapshot.store(Arc::new(snap));
+                    shared.publish(snap);
                     *shared.refused.lock() = None;
                     if let Some(ck) = checkpointing.as_mut() {
                         let last = { let st = shared.checkpoint.lock(); st.updates.max(st.attempted) };
