@@ -211,20 +211,29 @@ fn systemd_unit_has_restart_data_dir_and_hardening() {
     }
 }
 
-/// Path of `systemd-analyze`, or None (the sub-check is then skipped, and says so).
-fn systemd_analyze() -> Option<PathBuf> {
+fn which_systemd_analyze() -> Option<PathBuf> {
     let out = Command::new("sh").args(["-c", "command -v systemd-analyze"]).output().ok()?;
     let p = String::from_utf8_lossy(&out.stdout).trim().to_string();
     (out.status.success() && !p.is_empty()).then(|| PathBuf::from(p))
 }
 
+/// Path of `systemd-analyze`, installing Debian's `systemd` package (which ships it) when it
+/// is missing: the check runs wherever the suite runs, or the test fails saying why.
+fn systemd_analyze() -> PathBuf {
+    if let Some(p) = which_systemd_analyze() {
+        return p;
+    }
+    let root = Command::new("id").arg("-u").output().map(|o| String::from_utf8_lossy(&o.stdout).trim() == "0").unwrap_or(false);
+    let apt = if root { "apt-get" } else { "sudo -n apt-get" };
+    let script = format!("{apt} update -qq && DEBIAN_FRONTEND=noninteractive {apt} install -y -qq --no-install-recommends systemd");
+    let out = run_bounded(Command::new("sh").args(["-c", &script]), Duration::from_secs(600));
+    assert!(out.status.success(), "systemd-analyze is missing and installing Debian's systemd package failed:\n{}", text(&out));
+    which_systemd_analyze().expect("the systemd package installed no systemd-analyze")
+}
+
 #[test]
 fn systemd_unit_passes_systemd_analyze_verify() {
-    let Some(analyze) = systemd_analyze() else {
-        println!("SKIPPED: systemd-analyze is not installed here (apt-get install systemd provides it): deploy/gpmpc-server.service was NOT verified");
-        eprintln!("SKIPPED: systemd-analyze is not installed here: deploy/gpmpc-server.service was NOT verified");
-        return;
-    };
+    let analyze = systemd_analyze();
     // verify checks that ExecStart's binary exists and is executable; /usr/local/bin holds no
     // gpmpc-server on a build machine, so a copy of the unit names the binary just built.
     // Every other line is verified as shipped.

@@ -41,9 +41,9 @@ fn sim_bridge_seed(dir: &Path, config: &str, seed: u64, extra: &[&str]) -> Outpu
         .arg(dir.join("run.csv"))
         .arg("--plot")
         .arg(dir.join("run.png"))
-        // The reference curves when this checkout has them; without them it plots ours alone.
+        // The reference curves shipped in the repository.
         .arg("--reference-dir")
-        .arg(common::repo_root().join("../shared/reference/curves"))
+        .arg(common::repo_root().join("reference/curves"))
         .args(extra)
         .env("RUST_LOG", "warn");
     run_bounded(&mut cmd, RUN_TIMEOUT)
