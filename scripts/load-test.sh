@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The load test of issue 5: `gpmpc load` at concurrency 1, 8 and 32 against a server that is
+# The load test: `gpmpc load` at concurrency 1, 8 and 32 against a server that is
 # training two sessions at the same time, both sessions driven at once. Writes one JSON
 # report per level (and the trainers' progress around it) to results/load/.
 #

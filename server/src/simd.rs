@@ -1,9 +1,9 @@
 //! Vectorised f32 math for the planning hot path: exp, ELU, tanh over slices, and the GP
 //! correction's kernel sums (Σ_j w_j k(x_i, z_j) for a stationary kernel).
 //!
-//! Hand-written because candle's CPU activations are scalar libm calls (ELU at 537×256 costs
-//! as much as the 256×256 product it follows, see DESIGN.md) and no crate offers a
-//! branch-free f32 exp that LLVM vectorises. The loops below are plain Rust that LLVM turns
+//! Hand-written because no crate offers a branch-free f32 exp that LLVM vectorises: libm's
+//! scalar calls make an ELU over 537×256 activations cost as much as the 256×256 product
+//! before it. The loops below are plain Rust that LLVM turns
 //! into AVX-512 or AVX2/FMA code inside `#[target_feature]` functions chosen at run time, so the binary
 //! still runs on any x86-64 (and on other targets through the portable path).
 
@@ -244,7 +244,7 @@ pub(crate) fn has_avx2_fma() -> bool {
 ///
 /// faer's AVX-512 kernels leave the upper state dirty; on this machine, legacy-SSE code that
 /// runs next on the same thread (libm, formatting, our portable fallbacks) was measured ~50×
-/// slower until `vzeroupper` ran (DESIGN.md).
+/// slower until `vzeroupper` ran.
 #[inline(always)]
 pub fn clear_upper_state() {
     #[cfg(target_arch = "x86_64")]

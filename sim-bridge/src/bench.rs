@@ -6,6 +6,7 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use crate::bench_envs::process_cpu_seconds;
+use crate::output::outln;
 use gpmpc_client::{proto, GpmpcClient, SessionSpec};
 use faer::Mat;
 use gpmpc_server::config::AgentConfig;
@@ -195,7 +196,7 @@ pub async fn run(iters: usize, json: Option<PathBuf>, gp_only: bool) -> anyhow::
             grpc_median_ms: percentile(&grpc, 0.5),
             grpc_p99_ms: percentile(&grpc, 0.99),
         };
-        println!(
+        outln!(
             "{:<18} obs {:>2} act {}: matmuls {:.2} GFLOP/plan; bare products {:.2} ms on 2 threads ({:.0} GFLOP/s), {:.2} ms on 1 ({:.0} GFLOP/s) | in-process median {:.2} ms p99 {:.2} ms | gRPC median {:.2} ms p99 {:.2} ms",
             f.shape, ds, da, f.matmul_gflop_per_plan, f.bare_matmul_median_ms, f.bare_matmul_gflops,
             f.bare_matmul_one_thread_median_ms, f.bare_matmul_one_thread_gflops,
@@ -246,7 +247,7 @@ pub async fn run(iters: usize, json: Option<PathBuf>, gp_only: bool) -> anyhow::
                     corrected_cpu_ms: cpu,
                     cpu_ratio: cpu / plain_cpu,
                 };
-                println!(
+                outln!(
                     "{:<18} {:<9} m {:>4}: plan without correction median {:.2} ms | with {:.2} ms (p99 {:.2}) = {:.2}x wall | CPU per plan {:.1} vs {:.1} ms = {:.2}x",
                     c.shape, c.kernel, c.inducing_points, c.uncorrected_median_ms, c.corrected_median_ms, c.corrected_p99_ms, c.ratio,
                     c.uncorrected_cpu_ms, c.corrected_cpu_ms, c.cpu_ratio
@@ -277,7 +278,7 @@ pub async fn run(iters: usize, json: Option<PathBuf>, gp_only: bool) -> anyhow::
             total_s: rep.total_s,
             cpu_s,
         };
-        println!(
+        outln!(
             "refit {:<38} B {:>2}: total {:.2} s = MLL step {:.3} + FPS {:.2} + pivoted Cholesky {:.2} + caches {:.2} (m = {}); CPU {:.2} s",
             r.label, b, r.total_s, r.hyper_step_s, r.fps_s, r.pivots_s, r.cache_s, r.inducing_points, r.cpu_s
         );
@@ -285,7 +286,7 @@ pub async fn run(iters: usize, json: Option<PathBuf>, gp_only: bool) -> anyhow::
     }
     if let Some(p) = json {
         std::fs::write(&p, serde_json::to_string_pretty(&AllFigures { plans: all, corrected_plans, refits })?)?;
-        println!("figures: {}", p.display());
+        outln!("figures: {}", p.display());
     }
     Ok(())
 }

@@ -12,6 +12,8 @@ use anyhow::{bail, Context};
 use rand::{Rng, SeedableRng};
 use serde::Serialize;
 
+use crate::output::outln;
+
 const REPEATS: usize = 5;
 
 #[derive(Serialize)]
@@ -102,16 +104,16 @@ pub fn run(steps: usize, envs: &[String], json: Option<&Path>) -> anyhow::Result
         bail!("--steps must be at least 1");
     }
     let gym = gym_rates(&envs, steps)?;
-    println!("{steps} steps per repeat, median of {REPEATS}; steps/s from process CPU time (wall-clock in brackets);");
-    println!("'mj_step alone': Gymnasium's model stepped bare from Python (ctrl + mj_step), no env logic");
-    println!(
+    outln!("{steps} steps per repeat, median of {REPEATS}; steps/s from process CPU time (wall-clock in brackets);");
+    outln!("'mj_step alone': Gymnasium's model stepped bare from Python (ctrl + mj_step), no env logic");
+    outln!(
         "{:<22} {:>22} {:>22} {:>9} {:>16}",
         "env", "sim-bridge", "gymnasium", "speedup", "mj_step alone"
     );
     let mut rows = Vec::new();
     for (env, (gym_cpu, gym_wall, physics)) in envs.iter().zip(gym) {
         let (cpu, wall) = rust_rate(env, steps)?;
-        println!(
+        outln!(
             "{env:<22} {:>11.0} ({:>8.0}) {:>11.0} ({:>8.0}) {:>8.1}x {:>16}",
             cpu,
             wall,
@@ -136,7 +138,7 @@ pub fn run(steps: usize, envs: &[String], json: Option<&Path>) -> anyhow::Result
             std::fs::create_dir_all(d)?;
         }
         std::fs::write(p, serde_json::to_string_pretty(&rows)?)?;
-        println!("JSON: {}", PathBuf::from(p).display());
+        outln!("JSON: {}", PathBuf::from(p).display());
     }
     Ok(())
 }

@@ -1,8 +1,13 @@
 //! `sim-bridge`: steps Gymnasium-exact environments and drives a gpmpc server with them,
 //! episode after episode — against a server URL, or an embedded server in this process.
 
+mod bench;
+mod bench_envs;
+mod output;
 mod report;
+mod rollout;
 
+use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -14,6 +19,7 @@ use gpmpc_server::server::{self, ServerConfig};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::Deserialize;
 
+use output::{errln, outln};
 use report::{CsvWriter, EpisodeRow};
 
 #[global_allocator]
@@ -49,8 +55,10 @@ enum Command {
         /// Reference methods to draw (e.g. NA RBF Matern).
         #[arg(long, num_args = 1.., default_values = ["NA"])]
         methods: Vec<String>,
-        #[arg(long, default_value = "../shared/reference/curves")]
-        reference_dir: PathBuf,
+        /// Folder of the reference curves, one subfolder per env [default: reference/curves
+        /// in the current directory if there is one, else the repository's it was built from].
+        #[arg(long, value_name = "DIR")]
+        reference_dir: Option<PathBuf>,
     },
     /// Replay actions in one env without a server: JSON lines in (one action array per line),
     /// JSON lines out (obs, reward, terminated, truncated, and qpos/qvel for MuJoCo envs).
@@ -129,12 +137,14 @@ struct RunArgs {
     /// PNG of episode reward against steps beside the reference curves.
     #[arg(long)]
     plot: Option<PathBuf>,
-    #[arg(long, default_value = "../shared/reference/curves")]
-    reference_dir: PathBuf,
+    /// Folder of the reference curves, one subfolder per env [default: reference/curves in
+    /// the current directory if there is one, else the repository's it was built from].
+    #[arg(long, value_name = "DIR")]
+    reference_dir: Option<PathBuf>,
     /// Session name (default: <env>-seed<S>-<protocol>).
     #[arg(long)]
     name: Option<String>,
-    /// No progress bar (one line per episode instead).
+    /// No progress bar (one line per episode instead, as whenever stderr is not a terminal).
     #[arg(long)]
     quiet: bool,
     /// Pace the simulator at the env's control rate (dt x action_repeat of wall time per
@@ -177,6 +187,16 @@ fn builtin_config(env: &str) -> Option<&'static str> {
     }
 }
 
+/// The reference curves shipped in the repository: `reference/curves` under the current
+/// directory (a checkout's root), else under the checkout this binary was built from.
+fn default_reference_dir() -> PathBuf {
+    let here = PathBuf::from("reference/curves");
+    if here.is_dir() {
+        return here;
+    }
+    Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap_or(Path::new("..")).join("reference/curves")
+}
+
 fn load_run_file(args: &RunArgs) -> anyhow::Result<RunFile> {
     let (text, origin) = match &args.config {
         Some(p) => (std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?, p.display().to_string()),
@@ -202,16 +222,14 @@ fn main() -> anyhow::Result<()> {
     let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     match cli.command {
         Command::Run(args) => runtime.block_on(run(args)),
-        Command::Plot { env, runs, out, methods, reference_dir } => plot_runs(&env, &runs, &out, &methods, &reference_dir),
+        Command::Plot { env, runs, out, methods, reference_dir } => {
+            plot_runs(&env, &runs, &out, &methods, &reference_dir.unwrap_or_else(default_reference_dir))
+        }
         Command::Bench { iters, json, gp_only } => runtime.block_on(bench::run(iters, json, gp_only)),
         Command::Rollout { env, seed, actions, out } => rollout::run(&env, seed, &actions, &out),
         Command::BenchEnvs { steps, envs, json } => bench_envs::run(steps, &envs, json.as_deref()),
     }
 }
-
-mod bench;
-mod bench_envs;
-mod rollout;
 
 async fn run(args: RunArgs) -> anyhow::Result<()> {
     let mut env = gpmpc_envs::make(&args.env).map_err(anyhow::Error::msg)?;
@@ -283,7 +301,9 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
     let mut csv = CsvWriter::create(&csv_path)?;
     // Decisions per episode: the TimeLimit counts env steps, each decision takes `repeat`.
     let max_steps = (env.max_episode_steps() as u64).div_ceil(repeat);
-    let bar = if args.quiet { ProgressBar::hidden() } else { ProgressBar::new(episodes * max_steps) };
+    // A bar on a terminal; elsewhere (a log file, a pipe, CI) and with --quiet, one line per episode.
+    let lines = args.quiet || !std::io::stderr().is_terminal();
+    let bar = if lines { ProgressBar::hidden() } else { ProgressBar::new(episodes * max_steps) };
     bar.set_style(ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} steps  {msg}")?.progress_chars("=> "));
 
     let started = Instant::now();
@@ -391,8 +411,8 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
         csv.write_row(&row)?;
         rows.push(row);
         let msg = format!("episode {} reward {:.1} (best {:.1})", episode + 1, episode_reward, best);
-        if args.quiet {
-            eprintln!("{msg}");
+        if lines {
+            errln!("{msg}; {sent} steps, {:.1} s", started.elapsed().as_secs_f64());
         } else {
             bar.set_message(msg);
         }
@@ -406,7 +426,7 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
         status = client.status(&session).await?;
     }
     let wall = started.elapsed();
-    println!(
+    outln!(
         "{} seed {}: {} episodes, {} steps in {:.1} s; last reward {:.1}, best-so-far {:.1}; model v{} after {} updates; plan p50 {} us, p99 {} us",
         args.env,
         args.seed,
@@ -421,16 +441,17 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
         status.plan_latency_p99_us
     );
     if args.realtime {
-        println!(
+        outln!(
             "realtime pacing: {:.1} ms per decision, {missed_deadlines} of {sent} deadlines missed (previous action held)",
             period.as_secs_f64() * 1e3
         );
     }
-    println!("CSV: {}", csv_path.display());
+    outln!("CSV: {}", csv_path.display());
     if let Some(plot_path) = &args.plot {
         let label = format!("gpmpc seed {}", args.seed);
-        draw(&args.env, &[(label, rows)], plot_path, &[reference_method(&file.agent.gp.kernel).to_string()], &args.reference_dir)?;
-        println!("plot: {}", plot_path.display());
+        let reference_dir = args.reference_dir.clone().unwrap_or_else(default_reference_dir);
+        draw(&args.env, &[(label, rows)], plot_path, &[reference_method(&file.agent.gp.kernel).to_string()], &reference_dir)?;
+        outln!("plot: {}", plot_path.display());
     }
     if let Some(s) = embedded {
         s.shutdown().await?;
@@ -482,7 +503,7 @@ fn draw(env: &str, ours: &[(String, Vec<EpisodeRow>)], out: &Path, methods: &[St
             }
         }
     } else {
-        eprintln!("warning: no reference curves at {}; plotting our runs alone", dir.display());
+        errln!("warning: no reference curves at {}; plotting our runs alone", dir.display());
     }
     if let Some(d) = out.parent() {
         std::fs::create_dir_all(d)?;
@@ -511,7 +532,7 @@ fn summarize(label: &str, runs: &[&[EpisodeRow]]) {
     let n = finals.len() as f64;
     let list = |f: fn(&(f64, f64, f64)) -> f64, digits: usize| finals.iter().map(|x| format!("{:.*}", digits, f(x))).collect::<Vec<_>>().join(", ");
     let mean = |f: fn(&(f64, f64, f64)) -> f64| finals.iter().map(f).sum::<f64>() / n;
-    println!(
+    outln!(
         "{label}: best-so-far at the last episode {} (mean {:.1}); mean of the last {LAST_EPISODES} episodes {} (mean {:.1}); wall time {} s (mean {:.0} s); {} runs",
         list(|x| x.0, 1),
         mean(|x| x.0),
@@ -538,7 +559,7 @@ fn plot_runs(env: &str, runs: &[PathBuf], out: &Path, methods: &[String], refere
         }
     }
     draw(env, &ours, out, methods, reference_dir)?;
-    println!("plot: {}", out.display());
+    outln!("plot: {}", out.display());
     Ok(())
 }
 

@@ -2,15 +2,13 @@
 //! the report's `metrics_gp_td_mpc_<METHOD>_<SEED>.csv`, so both load the same way), reading
 //! those reference CSVs back, and a PNG of our runs against the reference methods.
 
-// Included by a binary (`mod report;`), where any helper the binary does not call yet would
-// warn as dead code.
-#![allow(dead_code)]
-
 use anyhow::{anyhow, bail, Context, Result};
 use plotters::prelude::*;
 use std::fs::File;
 use std::io::{BufRead, BufReader, BufWriter, Write};
 use std::path::{Path, PathBuf};
+
+use crate::output::errln;
 
 /// The exact header of the metrics CSV.
 pub const CSV_HEADER: &str = "episode,step,env_step,total_time,episode_reward,num_inducing_points";
@@ -70,10 +68,6 @@ impl CsvWriter {
         )
         .and_then(|_| self.out.flush())
         .with_context(|| format!("writing {}", self.path.display()))
-    }
-
-    pub fn path(&self) -> &Path {
-        &self.path
     }
 }
 
@@ -325,7 +319,7 @@ pub fn plot(
 ) -> Result<()> {
     let text = fonts_available();
     if !text {
-        eprintln!(
+        errln!(
             "warning: no font for plot text (install fontconfig and fonts-dejavu-core); \
              {} gets curves only",
             path.display()

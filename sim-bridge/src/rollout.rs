@@ -30,7 +30,16 @@ fn parse_action(line: &str, lineno: usize, dim: usize) -> anyhow::Result<Vec<f32
     Ok(action)
 }
 
+/// Replays `actions` into `out`. Writing to stdout (`--out -`), a reader that goes away
+/// (`| head`) ends the replay there, with success: it has read all it wanted.
 pub fn run(env_id: &str, seed: u64, actions: &Path, out: &Path) -> anyhow::Result<()> {
+    match replay(env_id, seed, actions, out) {
+        Err(e) if out.as_os_str() == "-" && crate::output::is_broken_pipe(&e) => Ok(()),
+        result => result,
+    }
+}
+
+fn replay(env_id: &str, seed: u64, actions: &Path, out: &Path) -> anyhow::Result<()> {
     let mut env = gpmpc_envs::make(env_id).map_err(anyhow::Error::msg)?;
     let input: Box<dyn BufRead> = if actions.as_os_str() == "-" {
         Box::new(std::io::stdin().lock())

@@ -1,4 +1,4 @@
-//! Durability (issue 5): the real `gpmpc-server` with a data directory, killed with SIGKILL
+//! Durability: the real `gpmpc-server` with a data directory, killed with SIGKILL
 //! in the middle of a transition stream, or stopped and given a torn log, then restarted on
 //! the same directory.
 

@@ -1,4 +1,4 @@
-//! Gaussian-process correction of the world model (report §2.3, §3.2; issue #3), f64 throughout.
+//! Gaussian-process correction of the world model (report §2.3, §3.2), f64 throughout.
 //!
 //! Self-contained: nothing here knows about the planner, the trainer or the sessions.
 //!

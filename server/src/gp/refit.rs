@@ -2,8 +2,8 @@
 //! subsamples, inducing points (FPS candidates when the data is large, then pivoted
 //! Cholesky), and one variational cache per output.
 //!
-//! This is the unit of work the background trainer will run per episode (issue #3 "Schedule");
-//! it does not know about the trainer. Everything it returns is either complete and finite or
+//! This is the unit of work the background trainer runs on its refit cadence (per episode by
+//! default); it does not know about the trainer. Everything it returns is either complete and finite or
 //! an error: a failed refit leaves nothing half-built to publish.
 
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -23,7 +23,7 @@ use super::linalg::GpError;
 /// Where the outputs' inducing points come from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum InducingMode {
-    /// One set for all outputs (issue #3: the outputs "share inputs and inducing points"):
+    /// One set for all outputs (the outputs share inputs, so they share inducing points):
     /// pivoted Cholesky of the mean of the outputs' kernels normalised to unit output scale;
     /// FPS on inputs scaled by the per-dimension geometric mean of their lengthscales.
     Shared,

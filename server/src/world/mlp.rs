@@ -1,9 +1,8 @@
 //! Trainable three-layer networks with hand-written backpropagation over faer products.
 //!
-//! Hand-written because candle's CPU autograd measured 390–430 ms per TD-MPC update at the
-//! reference size on this machine (scalar `expm1f`/`tanhf` activations, an allocation and a
-//! page fault per op, rayon spin-waits: `examples/update.rs`), four times the Python
-//! reference. These networks are small and fixed in shape, so the backward pass is a few
+//! Hand-written because a general CPU autograd (candle's) takes 390–430 ms per TD-MPC update
+//! at the reference size (scalar `expm1f`/`tanhf` activations, an allocation and a page fault
+//! per op, rayon spin-waits), four times the Python reference. These networks are small and fixed in shape, so the backward pass is a few
 //! products per layer, written out below and checked against finite differences in the tests.
 
 use faer::linalg::matmul::matmul;
