@@ -7,9 +7,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         std::env::set_var("PROTOC", protoc_bin_vendored::protoc_bin_path()?);
     }
     let out_dir = PathBuf::from(std::env::var("OUT_DIR")?);
-    tonic_prost_build::configure()
-        .file_descriptor_set_path(out_dir.join("gpmpc_descriptor.bin"))
-        .compile_protos(&["gpmpc/v1/planner.proto"], &["."])?;
+    tonic_prost_build::configure().file_descriptor_set_path(out_dir.join("gpmpc_descriptor.bin")).compile_protos(&["gpmpc/v1/planner.proto"], &["."])?;
     println!("cargo:rerun-if-changed=gpmpc/v1/planner.proto");
     Ok(())
 }

@@ -72,9 +72,8 @@ pub use gpmpc_proto::v1 as proto;
 
 use proto::planner_client::PlannerClient;
 use proto::{
-    AgentConfig, CreateSessionRequest, DeleteSessionRequest, EffectiveConfig, GetStatusRequest,
-    ListSessionsRequest, PlanRequest, PlanResponse, SessionStatus, SessionSummary,
-    StreamTransitionsResponse, Transition,
+    AgentConfig, CreateSessionRequest, DeleteSessionRequest, EffectiveConfig, GetStatusRequest, ListSessionsRequest, PlanRequest, PlanResponse, SessionStatus,
+    SessionSummary, StreamTransitionsResponse, Transition,
 };
 
 /// Connect timeout used by [`GpmpcClient::connect`].
@@ -195,9 +194,8 @@ impl BearerToken {
         match token {
             None => Ok(Self(None)),
             Some(t) => {
-                let mut v: tonic::metadata::MetadataValue<tonic::metadata::Ascii> = format!("Bearer {t}")
-                    .parse()
-                    .map_err(|_| ClientError::InvalidArgument("token: must be visible ASCII".into()))?;
+                let mut v: tonic::metadata::MetadataValue<tonic::metadata::Ascii> =
+                    format!("Bearer {t}").parse().map_err(|_| ClientError::InvalidArgument("token: must be visible ASCII".into()))?;
                 v.set_sensitive(true);
                 Ok(Self(Some(v)))
             }
@@ -237,18 +235,13 @@ impl GpmpcClient {
     }
 
     /// [`connect`](Self::connect) with another connect timeout.
-    pub async fn connect_with_timeout(
-        url: impl Into<String>,
-        connect_timeout: Duration,
-    ) -> Result<Self, ClientError> {
+    pub async fn connect_with_timeout(url: impl Into<String>, connect_timeout: Duration) -> Result<Self, ClientError> {
         Self::connect_with(url, ConnectOptions { connect_timeout: Some(connect_timeout), ..Default::default() }).await
     }
 
     /// Connects with a token and/or TLS (an `https://` URL).
     pub async fn connect_with(url: impl Into<String>, options: ConnectOptions) -> Result<Self, ClientError> {
-        let mut endpoint = endpoint(url)?
-            .connect_timeout(options.connect_timeout.unwrap_or(DEFAULT_CONNECT_TIMEOUT))
-            .tcp_nodelay(true);
+        let mut endpoint = endpoint(url)?.connect_timeout(options.connect_timeout.unwrap_or(DEFAULT_CONNECT_TIMEOUT)).tcp_nodelay(true);
         if endpoint.uri().scheme_str() == Some("https") {
             let mut tls = ClientTlsConfig::new();
             tls = match &options.ca_cert_pem {
@@ -288,29 +281,13 @@ impl GpmpcClient {
 
     /// Creates (or, same name and spec, returns) a session.
     pub async fn create_session(&mut self, spec: SessionSpec) -> Result<CreatedSession, Status> {
-        let r = self
-            .inner
-            .create_session(CreateSessionRequest::from(spec))
-            .await?
-            .into_inner();
+        let r = self.inner.create_session(CreateSessionRequest::from(spec)).await?.into_inner();
         Ok(CreatedSession { session_id: r.session_id, created: r.created, config: r.config })
     }
 
     /// Plans one action for `observation`, without a deadline.
-    pub async fn plan(
-        &mut self,
-        session_id: &str,
-        observation: &[f32],
-        episode_start: bool,
-        explore: bool,
-    ) -> Result<PlanResponse, Status> {
-        let req = PlanRequest {
-            session_id: session_id.to_owned(),
-            observation: observation.to_vec(),
-            episode_start,
-            explore,
-            wait_for_transitions: None,
-        };
+    pub async fn plan(&mut self, session_id: &str, observation: &[f32], episode_start: bool, explore: bool) -> Result<PlanResponse, Status> {
+        let req = PlanRequest { session_id: session_id.to_owned(), observation: observation.to_vec(), episode_start, explore, wait_for_transitions: None };
         self.plan_with(req, None).await
     }
 
@@ -319,11 +296,7 @@ impl GpmpcClient {
     /// When the deadline passes, tonic's client-side timer reports `CANCELLED "Timeout
     /// expired"` if it fires before the server's `DEADLINE_EXCEEDED` arrives; both are
     /// returned as `DEADLINE_EXCEEDED` here so that callers see one code for one cause.
-    pub async fn plan_with(
-        &mut self,
-        req: PlanRequest,
-        timeout: Option<Duration>,
-    ) -> Result<PlanResponse, Status> {
+    pub async fn plan_with(&mut self, req: PlanRequest, timeout: Option<Duration>) -> Result<PlanResponse, Status> {
         let mut request = tonic::Request::new(req);
         if let Some(t) = timeout {
             request.set_timeout(t);
@@ -336,16 +309,9 @@ impl GpmpcClient {
     }
 
     /// Streams `transitions` in one client-streaming call and returns the server's tally.
-    pub async fn stream_transitions(
-        &mut self,
-        transitions: impl IntoIterator<Item = Transition>,
-    ) -> Result<StreamTransitionsResponse, Status> {
+    pub async fn stream_transitions(&mut self, transitions: impl IntoIterator<Item = Transition>) -> Result<StreamTransitionsResponse, Status> {
         let batch: Vec<Transition> = transitions.into_iter().collect();
-        Ok(self
-            .inner
-            .stream_transitions(tokio_stream::iter(batch))
-            .await?
-            .into_inner())
+        Ok(self.inner.stream_transitions(tokio_stream::iter(batch)).await?.into_inner())
     }
 
     /// Opens a long-lived transition stream: the call runs in a spawned task fed by a
@@ -359,22 +325,14 @@ impl GpmpcClient {
     pub fn open_transition_stream_with_buffer(&self, buffer: usize) -> TransitionSender {
         let (tx, rx) = mpsc::channel(buffer.max(1));
         let mut inner = self.inner.clone();
-        let task = tokio::spawn(async move {
-            inner
-                .stream_transitions(tokio_stream::wrappers::ReceiverStream::new(rx))
-                .await
-                .map(tonic::Response::into_inner)
-        });
+        let task =
+            tokio::spawn(async move { inner.stream_transitions(tokio_stream::wrappers::ReceiverStream::new(rx)).await.map(tonic::Response::into_inner) });
         TransitionSender { tx, task }
     }
 
     /// The status of one session.
     pub async fn status(&mut self, session_id: &str) -> Result<SessionStatus, Status> {
-        Ok(self
-            .inner
-            .get_status(GetStatusRequest { session_id: session_id.to_owned() })
-            .await?
-            .into_inner())
+        Ok(self.inner.get_status(GetStatusRequest { session_id: session_id.to_owned() }).await?.into_inner())
     }
 
     /// All sessions of the server.
@@ -384,9 +342,7 @@ impl GpmpcClient {
 
     /// Deletes one session.
     pub async fn delete_session(&mut self, session_id: &str) -> Result<(), Status> {
-        self.inner
-            .delete_session(DeleteSessionRequest { session_id: session_id.to_owned() })
-            .await?;
+        self.inner.delete_session(DeleteSessionRequest { session_id: session_id.to_owned() }).await?;
         Ok(())
     }
 }
@@ -427,15 +383,8 @@ fn endpoint(url: impl Into<String>) -> Result<Endpoint, ClientError> {
     if trimmed.is_empty() {
         return Err(ClientError::InvalidUrl { url, reason: "empty".into() });
     }
-    let full = if trimmed.contains("://") || trimmed.starts_with("unix:") {
-        trimmed.to_owned()
-    } else {
-        format!("http://{trimmed}")
-    };
-    let endpoint = Endpoint::from_shared(full).map_err(|e| ClientError::InvalidUrl {
-        url: url.clone(),
-        reason: error_chain(&e),
-    })?;
+    let full = if trimmed.contains("://") || trimmed.starts_with("unix:") { trimmed.to_owned() } else { format!("http://{trimmed}") };
+    let endpoint = Endpoint::from_shared(full).map_err(|e| ClientError::InvalidUrl { url: url.clone(), reason: error_chain(&e) })?;
     if endpoint.uri().host().is_none() && !url.trim().starts_with("unix:") {
         return Err(ClientError::InvalidUrl { url, reason: "no host".into() });
     }
@@ -538,8 +487,7 @@ mod tests {
     #[tokio::test]
     async fn connect_refused_is_transport_error() {
         // Port 1 on localhost: nothing listens there.
-        let r = GpmpcClient::connect_with_timeout("http://127.0.0.1:1", Duration::from_millis(500))
-            .await;
+        let r = GpmpcClient::connect_with_timeout("http://127.0.0.1:1", Duration::from_millis(500)).await;
         assert!(matches!(r, Err(ClientError::Transport(_))), "{r:?}");
     }
 }

@@ -71,32 +71,19 @@ pub struct LoadReport {
 impl LoadReport {
     /// Builds a report from the latencies of the successful calls (any order), the error
     /// counts and the wall time of the run.
-    pub fn from_samples(
-        latencies_us: Vec<u64>,
-        errors_by_code: BTreeMap<String, u64>,
-        elapsed: Duration,
-    ) -> Self {
+    pub fn from_samples(latencies_us: Vec<u64>, errors_by_code: BTreeMap<String, u64>, elapsed: Duration) -> Self {
         Self::from_samples_with_overload(latencies_us, errors_by_code, Vec::new(), elapsed)
     }
 
     /// [`from_samples`](Self::from_samples) plus the latencies of the RESOURCE_EXHAUSTED
     /// answers.
-    pub fn from_samples_with_overload(
-        mut latencies_us: Vec<u64>,
-        errors_by_code: BTreeMap<String, u64>,
-        mut overload_us: Vec<u64>,
-        elapsed: Duration,
-    ) -> Self {
+    pub fn from_samples_with_overload(mut latencies_us: Vec<u64>, errors_by_code: BTreeMap<String, u64>, mut overload_us: Vec<u64>, elapsed: Duration) -> Self {
         latencies_us.sort_unstable();
         overload_us.sort_unstable();
         let ok = latencies_us.len() as u64;
         let errors: u64 = errors_by_code.values().sum();
         let duration_s = elapsed.as_secs_f64();
-        let mean_us = if latencies_us.is_empty() {
-            0.0
-        } else {
-            latencies_us.iter().map(|&x| x as f64).sum::<f64>() / latencies_us.len() as f64
-        };
+        let mean_us = if latencies_us.is_empty() { 0.0 } else { latencies_us.iter().map(|&x| x as f64).sum::<f64>() / latencies_us.len() as f64 };
         LoadReport {
             calls: ok + errors,
             ok,
@@ -179,9 +166,7 @@ pub async fn run(client: &GpmpcClient, config: &LoadConfig) -> Result<LoadReport
     let mut all = Samples::default();
     let mut by_session: Vec<Samples> = config.session_ids.iter().map(|_| Samples::default()).collect();
     while let Some(joined) = tasks.join_next().await {
-        let per_session = joined.map_err(|e| {
-            ClientError::Rpc(tonic::Status::internal(format!("load task failed: {e}")))
-        })?;
+        let per_session = joined.map_err(|e| ClientError::Rpc(tonic::Status::internal(format!("load task failed: {e}"))))?;
         for (which, samples) in per_session.iter().enumerate() {
             all.absorb(samples);
             by_session[which].absorb(samples);
@@ -191,9 +176,7 @@ pub async fn run(client: &GpmpcClient, config: &LoadConfig) -> Result<LoadReport
     let mut report = LoadReport::from_samples_with_overload(all.latencies_us, all.errors_by_code, all.overload_us, elapsed);
     if config.session_ids.len() > 1 {
         for (id, s) in config.session_ids.iter().zip(by_session) {
-            report
-                .per_session
-                .insert(id.clone(), LoadReport::from_samples_with_overload(s.latencies_us, s.errors_by_code, s.overload_us, elapsed));
+            report.per_session.insert(id.clone(), LoadReport::from_samples_with_overload(s.latencies_us, s.errors_by_code, s.overload_us, elapsed));
         }
     }
     Ok(report)
@@ -219,13 +202,7 @@ async fn caller(
         let (session_id, dim) = &targets[which];
         let samples = &mut per_session[which];
         let observation: Vec<f32> = (0..*dim).map(|_| rng.random_range(-1.0f32..=1.0)).collect();
-        let req = PlanRequest {
-            session_id: session_id.clone(),
-            observation,
-            episode_start: false,
-            explore: false,
-            wait_for_transitions: None,
-        };
+        let req = PlanRequest { session_id: session_id.clone(), observation, episode_start: false, explore: false, wait_for_transitions: None };
         let t0 = Instant::now();
         let result = tokio::select! {
             r = client.plan_with(req, timeout) => r,
@@ -314,14 +291,8 @@ mod tests {
     async fn rejects_bad_config() {
         let channel = tonic::transport::Endpoint::from_static("http://127.0.0.1:1").connect_lazy();
         let client = GpmpcClient::from_channel(channel);
-        let mut cfg = LoadConfig {
-            session_ids: vec!["s".into()],
-            concurrency: 0,
-            duration: Duration::from_millis(10),
-            timeout: None,
-            seed: 0,
-            backoff: Duration::ZERO,
-        };
+        let mut cfg =
+            LoadConfig { session_ids: vec!["s".into()], concurrency: 0, duration: Duration::from_millis(10), timeout: None, seed: 0, backoff: Duration::ZERO };
         assert!(matches!(run(&client, &cfg).await, Err(ClientError::InvalidArgument(_))));
         cfg.concurrency = 1;
         cfg.duration = Duration::ZERO;

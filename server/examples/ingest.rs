@@ -73,12 +73,7 @@ async fn run(label: &str, data_dir: Option<PathBuf>, fsync: FsyncPolicy, total: 
     }
     let elapsed = started.elapsed();
     acks.sort();
-    println!(
-        "| {label} | {per_stream} | {:.0} | {:.2} | {:.2} |",
-        (streams * per_stream) as f64 / elapsed.as_secs_f64(),
-        pct(&acks, 0.5),
-        pct(&acks, 0.99)
-    );
+    println!("| {label} | {per_stream} | {:.0} | {:.2} | {:.2} |", (streams * per_stream) as f64 / elapsed.as_secs_f64(), pct(&acks, 0.5), pct(&acks, 0.99));
     running.shutdown().await
 }
 
@@ -144,7 +139,12 @@ fn main() -> anyhow::Result<()> {
         bytes = std::fs::metadata(path)?.len();
     }
     times.sort();
-    println!("checkpoint at hidden 256: {:.1} MB, export + encode + write + fsync + rename median {:.1} ms, max {:.1} ms", bytes as f64 / 1e6, pct(&times, 0.5), pct(&times, 1.0));
+    println!(
+        "checkpoint at hidden 256: {:.1} MB, export + encode + write + fsync + rename median {:.1} ms, max {:.1} ms",
+        bytes as f64 / 1e6,
+        pct(&times, 0.5),
+        pct(&times, 1.0)
+    );
     let _ = std::fs::remove_dir_all(&base);
     Ok(())
 }

@@ -76,10 +76,8 @@ impl SessionCost {
         // Orthogonal initialisation (modified Gram–Schmidt, world/mlp.rs): 2·short²·long per
         // weight matrix.
         let gram_schmidt = |a: f64, b: f64| 2.0 * a.min(b).powi(2) * a.max(b);
-        let init_flops = [(sa, ds), (sa, 1.0), (sa, 1.0), (sa, 1.0), (ds, da)]
-            .iter()
-            .map(|&(i, o)| gram_schmidt(i, h) + gram_schmidt(h, h) + gram_schmidt(h, o))
-            .sum();
+        let init_flops =
+            [(sa, ds), (sa, 1.0), (sa, 1.0), (sa, 1.0), (ds, da)].iter().map(|&(i, o)| gram_schmidt(i, h) + gram_schmidt(h, h) + gram_schmidt(h, o)).sum();
 
         // Planning: the population's rollouts through dynamics and reward, the terminal
         // policy and twin Q, and the policy prior's rollout.
@@ -178,7 +176,14 @@ impl Default for Budget {
 impl Budget {
     /// No limit at all (library use and tests that size nothing).
     pub fn unlimited() -> Self {
-        Self { max_session_bytes: u64::MAX, max_total_bytes: u64::MAX, max_plan_flops: f64::INFINITY, max_update_flops: f64::INFINITY, max_refit_flops: f64::INFINITY, max_init_flops: f64::INFINITY }
+        Self {
+            max_session_bytes: u64::MAX,
+            max_total_bytes: u64::MAX,
+            max_plan_flops: f64::INFINITY,
+            max_update_flops: f64::INFINITY,
+            max_refit_flops: f64::INFINITY,
+            max_init_flops: f64::INFINITY,
+        }
     }
 
     /// Checks one session against the per-session limits; the refusal names the field and
@@ -186,9 +191,30 @@ impl Budget {
     pub fn admit(&self, cost: &SessionCost) -> Result<(), OverBudget> {
         let work = [
             (cost.init_flops, self.max_init_flops, "config.model.hidden_dim", "initialising the networks", "max_init_flops", "hidden_dim"),
-            (cost.plan_flops, self.max_plan_flops, "config.planner", "one plan", "max_plan_flops", "num_samples, num_policy_trajectories, horizon, iterations, hidden_dim, gp.num_inducing_points"),
-            (cost.update_flops, self.max_update_flops, "config.training.batch_size", "one update", "max_update_flops", "batch_size, horizon, hidden_dim, gp.mll_subsample, gp.hyper_steps_per_update"),
-            (cost.refit_flops, self.max_refit_flops, "config.gp", "one GP refit with the replay full", "max_refit_flops", "gp.num_inducing_points, gp.fps_candidates, gp.kernel, training.replay_capacity"),
+            (
+                cost.plan_flops,
+                self.max_plan_flops,
+                "config.planner",
+                "one plan",
+                "max_plan_flops",
+                "num_samples, num_policy_trajectories, horizon, iterations, hidden_dim, gp.num_inducing_points",
+            ),
+            (
+                cost.update_flops,
+                self.max_update_flops,
+                "config.training.batch_size",
+                "one update",
+                "max_update_flops",
+                "batch_size, horizon, hidden_dim, gp.mll_subsample, gp.hyper_steps_per_update",
+            ),
+            (
+                cost.refit_flops,
+                self.max_refit_flops,
+                "config.gp",
+                "one GP refit with the replay full",
+                "max_refit_flops",
+                "gp.num_inducing_points, gp.fps_candidates, gp.kernel, training.replay_capacity",
+            ),
         ];
         for (need, limit, field, what, key, knobs) in work {
             if need > limit {
@@ -276,7 +302,14 @@ mod tests {
     #[test]
     fn each_limit_names_its_field() {
         let mut cfg = AgentConfig::default();
-        let budget = Budget { max_plan_flops: 1e10, max_update_flops: 1e10, max_refit_flops: 1e12, max_init_flops: 1e10, max_session_bytes: 1 << 30, max_total_bytes: 2 << 30 };
+        let budget = Budget {
+            max_plan_flops: 1e10,
+            max_update_flops: 1e10,
+            max_refit_flops: 1e12,
+            max_init_flops: 1e10,
+            max_session_bytes: 1 << 30,
+            max_total_bytes: 2 << 30,
+        };
         assert!(budget.admit(&SessionCost::of(3, 1, &cfg, 2)).is_ok());
         cfg.planner.horizon = 64;
         assert_eq!(budget.admit(&SessionCost::of(3, 1, &cfg, 2)).unwrap_err().field, "config.planner");

@@ -133,6 +133,7 @@ pub async fn start(config: ServerConfig) -> anyhow::Result<RunningServer> {
     };
 
     let mut builder = tonic::transport::Server::builder()
+        .layer(crate::rpc::deadline::DeadlineLayer)
         .max_concurrent_streams(config.limits.max_concurrent_streams)
         .http2_keepalive_interval(Some(config.limits.http2_keepalive_interval))
         .http2_keepalive_timeout(Some(config.limits.http2_keepalive_timeout));

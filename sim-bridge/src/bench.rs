@@ -7,16 +7,16 @@ use std::time::{Duration, Instant};
 
 use crate::bench_envs::process_cpu_seconds;
 use crate::output::outln;
-use gpmpc_client::{proto, GpmpcClient, SessionSpec};
 use faer::Mat;
+use gpmpc_client::{proto, GpmpcClient, SessionSpec};
 use gpmpc_server::config::AgentConfig;
 use gpmpc_server::gp::{refit, InducingMode, Kernel, KernelKind, MultiOutputGp, RefitConfig};
 use gpmpc_server::plan::{self, PlanRequest};
+use gpmpc_server::server::{self, ServerConfig};
+use gpmpc_server::session::{Session, SessionSpec as CoreSpec};
 use gpmpc_server::world::correction::Correction;
 use gpmpc_server::world::Snapshot;
 use rand::{Rng, SeedableRng};
-use gpmpc_server::server::{self, ServerConfig};
-use gpmpc_server::session::{Session, SessionSpec as CoreSpec};
 use serde::Serialize;
 
 #[derive(Serialize)]
@@ -84,7 +84,14 @@ fn synthetic(n: usize, d: usize, b: usize, seed: u64) -> (Mat<f64>, Mat<f64>) {
 
 /// A refit on synthetic data of the snapshot's shape, as the trainer runs it (one MLL step,
 /// pivoted Cholesky capped at `m`, one cache per output on all rows).
-fn timed_refit(kind: KernelKind, n: usize, d: usize, b: usize, m: usize, fps: usize) -> anyhow::Result<(gpmpc_server::gp::MultiOutputCache, gpmpc_server::gp::RefitReport)> {
+fn timed_refit(
+    kind: KernelKind,
+    n: usize,
+    d: usize,
+    b: usize,
+    m: usize,
+    fps: usize,
+) -> anyhow::Result<(gpmpc_server::gp::MultiOutputCache, gpmpc_server::gp::RefitReport)> {
     let (x, y) = synthetic(n, d, b, 7);
     let mut model = MultiOutputGp::new(Kernel::new(kind, d), b, 1e-3);
     let cfg = RefitConfig {
@@ -211,7 +218,15 @@ pub async fn run(iters: usize, json: Option<PathBuf>, gp_only: bool) -> anyhow::
     for (label, ds, da) in shapes {
         let mut cfg = AgentConfig::default();
         cfg.training.seed_steps = 0;
-        let spec = CoreSpec { name: "bench-gp".into(), obs_dim: ds, act_dim: da, action_low: vec![-1.0; da], action_high: vec![1.0; da], seed: 1, config: cfg.clone() };
+        let spec = CoreSpec {
+            name: "bench-gp".into(),
+            obs_dim: ds,
+            act_dim: da,
+            action_low: vec![-1.0; da],
+            action_high: vec![1.0; da],
+            seed: 1,
+            config: cfg.clone(),
+        };
         let session = Session::start("bench-gp".into(), spec)?;
         let base: Snapshot = (*session.current_snapshot()).clone();
         session.shutdown();
@@ -221,9 +236,11 @@ pub async fn run(iters: usize, json: Option<PathBuf>, gp_only: bool) -> anyhow::
             let mut rng = rand_pcg::Pcg64::seed_from_u64(3);
             let req = PlanRequest { observation: &obs, warm_start: None, std_floor: 0.05, explore: true, deadline: None, abandoned: None };
             let cpu0 = process_cpu_seconds();
-            let t = pool.install(|| time_n(iters, || {
-                plan::plan(snap, &cfg.planner, &req, &mut rng).expect("no deadline");
-            }));
+            let t = pool.install(|| {
+                time_n(iters, || {
+                    plan::plan(snap, &cfg.planner, &req, &mut rng).expect("no deadline");
+                })
+            });
             let cpu_ms = (process_cpu_seconds() - cpu0) * 1e3 / (iters + iters.min(10)) as f64;
             (t, cpu_ms)
         };
@@ -259,7 +276,9 @@ pub async fn run(iters: usize, json: Option<PathBuf>, gp_only: bool) -> anyhow::
 
     // Full refits: one MLL step + inducing points + caches, on the 2-thread pool.
     let mut refits = Vec::new();
-    for (label, n, d, b, m, fps) in [("Pendulum n=3,200 m=256", 3200usize, 4usize, 4usize, 256usize, 0usize), ("Swimmer n=15,000 m=1,024 (4,096 FPS)", 15_000, 10, 9, 1024, 4096)] {
+    for (label, n, d, b, m, fps) in
+        [("Pendulum n=3,200 m=256", 3200usize, 4usize, 4usize, 256usize, 0usize), ("Swimmer n=15,000 m=1,024 (4,096 FPS)", 15_000, 10, 9, 1024, 4096)]
+    {
         let cpu0 = process_cpu_seconds();
         let (_, rep) = pool.install(|| timed_refit(KernelKind::Rbf, n, d, b, m, fps))?;
         let cpu_s = process_cpu_seconds() - cpu0;
@@ -280,7 +299,15 @@ pub async fn run(iters: usize, json: Option<PathBuf>, gp_only: bool) -> anyhow::
         };
         outln!(
             "refit {:<38} B {:>2}: total {:.2} s = MLL step {:.3} + FPS {:.2} + pivoted Cholesky {:.2} + caches {:.2} (m = {}); CPU {:.2} s",
-            r.label, b, r.total_s, r.hyper_step_s, r.fps_s, r.pivots_s, r.cache_s, r.inducing_points, r.cpu_s
+            r.label,
+            b,
+            r.total_s,
+            r.hyper_step_s,
+            r.fps_s,
+            r.pivots_s,
+            r.cache_s,
+            r.inducing_points,
+            r.cpu_s
         );
         refits.push(r);
     }

@@ -50,8 +50,7 @@ fn rust_rate(env_id: &str, steps: usize) -> anyhow::Result<(f64, f64)> {
         let mut env = gpmpc_envs::make(env_id).map_err(anyhow::Error::msg)?;
         let (lo, hi) = (env.action_low(), env.action_high());
         let mut rng = rand_pcg::Pcg64::seed_from_u64(r as u64);
-        let actions: Vec<Vec<f32>> =
-            (0..steps).map(|_| lo.iter().zip(&hi).map(|(&l, &h)| rng.random_range(l..=h)).collect()).collect();
+        let actions: Vec<Vec<f32>> = (0..steps).map(|_| lo.iter().zip(&hi).map(|(&l, &h)| rng.random_range(l..=h)).collect()).collect();
         env.reset(Some(0));
         let (c0, w0) = (process_cpu_seconds(), Instant::now());
         for a in &actions {
@@ -98,18 +97,14 @@ fn gym_rates(envs: &[String], steps: usize) -> anyhow::Result<Vec<(f64, f64, Opt
 }
 
 pub fn run(steps: usize, envs: &[String], json: Option<&Path>) -> anyhow::Result<()> {
-    let envs: Vec<String> =
-        if envs.is_empty() { gpmpc_envs::KNOWN_IDS.iter().map(|s| s.to_string()).collect() } else { envs.to_vec() };
+    let envs: Vec<String> = if envs.is_empty() { gpmpc_envs::KNOWN_IDS.iter().map(|s| s.to_string()).collect() } else { envs.to_vec() };
     if steps == 0 {
         bail!("--steps must be at least 1");
     }
     let gym = gym_rates(&envs, steps)?;
     outln!("{steps} steps per repeat, median of {REPEATS}; steps/s from process CPU time (wall-clock in brackets);");
     outln!("'mj_step alone': Gymnasium's model stepped bare from Python (ctrl + mj_step), no env logic");
-    outln!(
-        "{:<22} {:>22} {:>22} {:>9} {:>16}",
-        "env", "sim-bridge", "gymnasium", "speedup", "mj_step alone"
-    );
+    outln!("{:<22} {:>22} {:>22} {:>9} {:>16}", "env", "sim-bridge", "gymnasium", "speedup", "mj_step alone");
     let mut rows = Vec::new();
     for (env, (gym_cpu, gym_wall, physics)) in envs.iter().zip(gym) {
         let (cpu, wall) = rust_rate(env, steps)?;

@@ -441,10 +441,7 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
         status.plan_latency_p99_us
     );
     if args.realtime {
-        outln!(
-            "realtime pacing: {:.1} ms per decision, {missed_deadlines} of {sent} deadlines missed (previous action held)",
-            period.as_secs_f64() * 1e3
-        );
+        outln!("realtime pacing: {:.1} ms per decision, {missed_deadlines} of {sent} deadlines missed (previous action held)", period.as_secs_f64() * 1e3);
     }
     outln!("CSV: {}", csv_path.display());
     if let Some(plot_path) = &args.plot {
@@ -562,7 +559,6 @@ fn plot_runs(env: &str, runs: &[PathBuf], out: &Path, methods: &[String], refere
     outln!("plot: {}", out.display());
     Ok(())
 }
-
 
 #[cfg(test)]
 mod tests {

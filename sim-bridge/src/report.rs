@@ -42,32 +42,18 @@ impl CsvWriter {
             std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
         }
         let file = File::create(path).with_context(|| format!("creating {}", path.display()))?;
-        let mut w = CsvWriter {
-            out: BufWriter::new(file),
-            path: path.to_owned(),
-        };
+        let mut w = CsvWriter { out: BufWriter::new(file), path: path.to_owned() };
         writeln!(w.out, "{CSV_HEADER}")?;
-        w.out
-            .flush()
-            .with_context(|| format!("writing {}", w.path.display()))?;
+        w.out.flush().with_context(|| format!("writing {}", w.path.display()))?;
         Ok(w)
     }
 
     /// Appends one row and flushes it, so a run that dies later keeps its finished episodes.
     pub fn write_row(&mut self, row: &EpisodeRow) -> Result<()> {
         // `{:?}` is the shortest repr that parses back to the same f64, as Python's repr.
-        writeln!(
-            self.out,
-            "{},{},{},{:?},{:?},{}",
-            row.episode,
-            row.step,
-            row.env_step,
-            row.total_time,
-            row.episode_reward,
-            row.num_inducing_points
-        )
-        .and_then(|_| self.out.flush())
-        .with_context(|| format!("writing {}", self.path.display()))
+        writeln!(self.out, "{},{},{},{:?},{:?},{}", row.episode, row.step, row.env_step, row.total_time, row.episode_reward, row.num_inducing_points)
+            .and_then(|_| self.out.flush())
+            .with_context(|| format!("writing {}", self.path.display()))
     }
 }
 
@@ -76,9 +62,7 @@ fn parse_u64(field: &str) -> Result<u64> {
     if let Ok(v) = field.parse::<u64>() {
         return Ok(v);
     }
-    let f: f64 = field
-        .parse()
-        .map_err(|_| anyhow!("not an integer: {field:?}"))?;
+    let f: f64 = field.parse().map_err(|_| anyhow!("not an integer: {field:?}"))?;
     if f >= 0.0 && f.fract() == 0.0 && f < 2f64.powi(64) {
         Ok(f as u64)
     } else {
@@ -90,24 +74,10 @@ fn parse_u64(field: &str) -> Result<u64> {
 pub fn read_metrics_csv(path: &Path) -> Result<Vec<EpisodeRow>> {
     let file = File::open(path).with_context(|| format!("opening {}", path.display()))?;
     let mut lines = BufReader::new(file).lines();
-    let header = lines
-        .next()
-        .ok_or_else(|| anyhow!("{}: empty file", path.display()))??;
+    let header = lines.next().ok_or_else(|| anyhow!("{}: empty file", path.display()))??;
     let names: Vec<&str> = header.trim().split(',').map(str::trim).collect();
-    let col = |name: &str| {
-        names
-            .iter()
-            .position(|n| *n == name)
-            .ok_or_else(|| anyhow!("{}: no column {name:?}", path.display()))
-    };
-    let idx = [
-        col("episode")?,
-        col("step")?,
-        col("env_step")?,
-        col("total_time")?,
-        col("episode_reward")?,
-        col("num_inducing_points")?,
-    ];
+    let col = |name: &str| names.iter().position(|n| *n == name).ok_or_else(|| anyhow!("{}: no column {name:?}", path.display()));
+    let idx = [col("episode")?, col("step")?, col("env_step")?, col("total_time")?, col("episode_reward")?, col("num_inducing_points")?];
     let mut rows = Vec::new();
     for (n, line) in lines.enumerate() {
         let line = line?;
@@ -117,13 +87,7 @@ pub fn read_metrics_csv(path: &Path) -> Result<Vec<EpisodeRow>> {
         }
         let f: Vec<&str> = line.split(',').map(str::trim).collect();
         if f.len() != names.len() {
-            bail!(
-                "{}:{}: {} fields, header has {}",
-                path.display(),
-                n + 2,
-                f.len(),
-                names.len()
-            );
+            bail!("{}:{}: {} fields, header has {}", path.display(), n + 2, f.len(), names.len());
         }
         let parse = || -> Result<EpisodeRow> {
             Ok(EpisodeRow {
@@ -154,9 +118,7 @@ pub fn reference_methods(dir: &Path) -> Result<Vec<String>> {
     let mut methods: Vec<String> = std::fs::read_dir(dir)
         .with_context(|| format!("reading {}", dir.display()))?
         .filter_map(|e| e.ok())
-        .filter_map(|e| {
-            parse_reference_name(&e.file_name().to_string_lossy()).map(|(m, _)| m.to_owned())
-        })
+        .filter_map(|e| parse_reference_name(&e.file_name().to_string_lossy()).map(|(m, _)| m.to_owned()))
         .collect();
     methods.sort();
     methods.dedup();
@@ -178,11 +140,7 @@ pub fn load_reference_curves(dir: &Path, method: &str) -> Result<Vec<Vec<Episode
         })
         .collect();
     if files.is_empty() {
-        bail!(
-            "no {REF_PREFIX}{method}_<SEED>.csv in {}; methods there: {}",
-            dir.display(),
-            reference_methods(dir)?.join(", ")
-        );
+        bail!("no {REF_PREFIX}{method}_<SEED>.csv in {}; methods there: {}", dir.display(), reference_methods(dir)?.join(", "));
     }
     files.sort();
     files.iter().map(|(_, p)| read_metrics_csv(p)).collect()
@@ -215,54 +173,28 @@ fn aggregate(seeds: &[Vec<EpisodeRow>]) -> Vec<SeedStats> {
     let len = seeds.iter().map(Vec::len).max().unwrap_or(0);
     (0..len)
         .map(|i| {
-            let here: Vec<(&EpisodeRow, f64)> = seeds
-                .iter()
-                .zip(&bests)
-                .filter_map(|(s, b)| s.get(i).map(|r| (r, b[i])))
-                .collect();
+            let here: Vec<(&EpisodeRow, f64)> = seeds.iter().zip(&bests).filter_map(|(s, b)| s.get(i).map(|r| (r, b[i]))).collect();
             let n = here.len() as f64;
             let rewards = here.iter().map(|(r, _)| r.episode_reward);
             let mean = rewards.clone().sum::<f64>() / n;
             let min = rewards.clone().fold(f64::INFINITY, f64::min);
             let max = rewards.fold(f64::NEG_INFINITY, f64::max);
             let best = here.iter().map(|(_, b)| b).sum::<f64>() / n;
-            SeedStats {
-                step: here[0].0.step as f64,
-                mean,
-                min,
-                max,
-                best,
-            }
+            SeedStats { step: here[0].0.step as f64, mean, min, max, best }
         })
         .collect()
 }
 
 /// The chart corner (a box of about a third of each axis, the legend's size) over which the
 /// fewest points are drawn, for the legend.
-fn quietest_corner(
-    ours: &[(String, Vec<EpisodeRow>)],
-    refs: &[(&str, Vec<SeedStats>)],
-    (x0, x1): (f64, f64),
-    (y0, y1): (f64, f64),
-) -> SeriesLabelPosition {
+fn quietest_corner(ours: &[(String, Vec<EpisodeRow>)], refs: &[(&str, Vec<SeedStats>)], (x0, x1): (f64, f64), (y0, y1): (f64, f64)) -> SeriesLabelPosition {
     let pts: Vec<(f64, f64)> = ours
         .iter()
         .flat_map(|(_, rows)| {
             let best = best_so_far(rows);
-            rows.iter()
-                .zip(best)
-                .flat_map(|(r, b)| [(r.step as f64, r.episode_reward), (r.step as f64, b)])
+            rows.iter().zip(best).flat_map(|(r, b)| [(r.step as f64, r.episode_reward), (r.step as f64, b)])
         })
-        .chain(refs.iter().flat_map(|(_, a)| {
-            a.iter().flat_map(|p| {
-                [
-                    (p.step, p.mean),
-                    (p.step, p.min),
-                    (p.step, p.max),
-                    (p.step, p.best),
-                ]
-            })
-        }))
+        .chain(refs.iter().flat_map(|(_, a)| a.iter().flat_map(|p| [(p.step, p.mean), (p.step, p.min), (p.step, p.max), (p.step, p.best)])))
         .map(|(x, y)| ((x - x0) / (x1 - x0), (y - y0) / (y1 - y0)))
         .collect();
     let (w, h) = (0.4, 0.4);
@@ -273,11 +205,7 @@ fn quietest_corner(
         (SeriesLabelPosition::LowerLeft, 0.0, 0.0),
     ]
     .into_iter()
-    .min_by_key(|&(_, cx, cy)| {
-        pts.iter()
-            .filter(|(x, y)| (cx..=cx + w).contains(x) && (cy..=cy + h).contains(y))
-            .count()
-    })
+    .min_by_key(|&(_, cx, cy)| pts.iter().filter(|(x, y)| (cx..=cx + w).contains(x) && (cy..=cy + h).contains(y)).count())
     .map(|(pos, _, _)| pos)
     .unwrap()
 }
@@ -302,21 +230,14 @@ const FONT: &str = "sans-serif";
 /// system (font-kit -> fontconfig), so this needs fontconfig and at least one font installed
 /// (Debian: fonts-dejavu-core).
 pub fn fonts_available() -> bool {
-    FontDesc::new(FontFamily::Name(FONT), 12.0, FontStyle::Normal)
-        .box_size("Ag")
-        .is_ok()
+    FontDesc::new(FontFamily::Name(FONT), 12.0, FontStyle::Normal).box_size("Ag").is_ok()
 }
 
 /// Plots episode reward against `step`: each of our runs as a line with its best-so-far dashed;
 /// each reference method as the mean over its seeds with a min-max band and the seeds' mean
 /// best-so-far dashed. Writes a 1000x600 PNG. Without a usable font it still writes the
 /// curves, with no text at all, and warns on stderr.
-pub fn plot(
-    path: &Path,
-    title: &str,
-    ours: &[(String, Vec<EpisodeRow>)],
-    reference: &[(String, Vec<Vec<EpisodeRow>>)],
-) -> Result<()> {
+pub fn plot(path: &Path, title: &str, ours: &[(String, Vec<EpisodeRow>)], reference: &[(String, Vec<Vec<EpisodeRow>>)]) -> Result<()> {
     let text = fonts_available();
     if !text {
         errln!(
@@ -325,8 +246,7 @@ pub fn plot(
             path.display()
         );
     }
-    draw(path, title, ours, reference, text)
-        .map_err(|e| anyhow!("plotting {}: {e}", path.display()))
+    draw(path, title, ours, reference, text).map_err(|e| anyhow!("plotting {}: {e}", path.display()))
 }
 
 fn draw(
@@ -336,28 +256,13 @@ fn draw(
     reference: &[(String, Vec<Vec<EpisodeRow>>)],
     text: bool,
 ) -> std::result::Result<(), Box<dyn std::error::Error>> {
-    let refs: Vec<(&str, Vec<SeedStats>)> = reference
-        .iter()
-        .map(|(name, seeds)| (name.as_str(), aggregate(seeds)))
-        .collect();
+    let refs: Vec<(&str, Vec<SeedStats>)> = reference.iter().map(|(name, seeds)| (name.as_str(), aggregate(seeds))).collect();
 
-    let xs = ours
-        .iter()
-        .flat_map(|(_, rows)| rows.iter().map(|r| r.step as f64))
-        .chain(refs.iter().flat_map(|(_, a)| a.iter().map(|p| p.step)));
-    let ys = ours
-        .iter()
-        .flat_map(|(_, rows)| rows.iter().map(|r| r.episode_reward))
-        .chain(
-            refs.iter()
-                .flat_map(|(_, a)| a.iter().flat_map(|p| [p.min, p.max])),
-        );
+    let xs = ours.iter().flat_map(|(_, rows)| rows.iter().map(|r| r.step as f64)).chain(refs.iter().flat_map(|(_, a)| a.iter().map(|p| p.step)));
+    let ys =
+        ours.iter().flat_map(|(_, rows)| rows.iter().map(|r| r.episode_reward)).chain(refs.iter().flat_map(|(_, a)| a.iter().flat_map(|p| [p.min, p.max])));
     let range = |it: &mut dyn Iterator<Item = f64>| {
-        let (lo, hi) = it
-            .filter(|v| v.is_finite())
-            .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), v| {
-                (lo.min(v), hi.max(v))
-            });
+        let (lo, hi) = it.filter(|v| v.is_finite()).fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), v| (lo.min(v), hi.max(v)));
         if lo > hi {
             (0.0, 1.0)
         } else if lo == hi {
@@ -383,17 +288,13 @@ fn draw(
     let mut builder = ChartBuilder::on(&root);
     builder.margin(15);
     if text {
-        builder
-            .caption(title, (FONT, 24))
-            .x_label_area_size(45)
-            .y_label_area_size(75);
+        builder.caption(title, (FONT, 24)).x_label_area_size(45).y_label_area_size(75);
     }
     let mut chart = builder.build_cartesian_2d(x0..x1, y0..y1)?;
     let fmt_x = |x: &f64| format!("{x:.0}");
     let fmt_y = |y: &f64| format!("{y:.y_decimals$}");
     let mut mesh = chart.configure_mesh();
-    mesh.light_line_style(BLACK.mix(0.06))
-        .bold_line_style(BLACK.mix(0.15));
+    mesh.light_line_style(BLACK.mix(0.06)).bold_line_style(BLACK.mix(0.15));
     if text {
         mesh.x_desc("environment steps")
             .y_desc("episode reward")
@@ -410,38 +311,22 @@ fn draw(
     let dashed_legend = |c: RGBColor| {
         move |(x, y): (i32, i32)| {
             let s = c.stroke_width(2);
-            EmptyElement::at((x, y))
-                + PathElement::new(vec![(0, 0), (7, 0)], s)
-                + PathElement::new(vec![(12, 0), (19, 0)], s)
+            EmptyElement::at((x, y)) + PathElement::new(vec![(0, 0), (7, 0)], s) + PathElement::new(vec![(12, 0), (19, 0)], s)
         }
     };
-    let solid_legend = |c: RGBColor, w: u32| {
-        move |(x, y): (i32, i32)| PathElement::new(vec![(x, y), (x + 19, y)], c.stroke_width(w))
-    };
+    let solid_legend = |c: RGBColor, w: u32| move |(x, y): (i32, i32)| PathElement::new(vec![(x, y), (x + 19, y)], c.stroke_width(w));
 
     for (k, (name, agg)) in refs.iter().enumerate() {
         let c = PALETTE[(ours.len() + k) % PALETTE.len()];
         let n = reference[k].1.len();
-        let band: Vec<(f64, f64)> = agg
-            .iter()
-            .map(|p| (p.step, p.max))
-            .chain(agg.iter().rev().map(|p| (p.step, p.min)))
-            .collect();
+        let band: Vec<(f64, f64)> = agg.iter().map(|p| (p.step, p.max)).chain(agg.iter().rev().map(|p| (p.step, p.min))).collect();
         chart.draw_series(std::iter::once(Polygon::new(band, c.mix(0.12).filled())))?;
         chart
-            .draw_series(LineSeries::new(
-                agg.iter().map(|p| (p.step, p.mean)),
-                c.stroke_width(2),
-            ))?
+            .draw_series(LineSeries::new(agg.iter().map(|p| (p.step, p.mean)), c.stroke_width(2)))?
             .label(format!("{name} (mean of {n} seeds, min-max band)"))
             .legend(solid_legend(c, 2));
         chart
-            .draw_series(DashedLineSeries::new(
-                agg.iter().map(|p| (p.step, p.best)),
-                8,
-                5,
-                c.stroke_width(2),
-            ))?
+            .draw_series(DashedLineSeries::new(agg.iter().map(|p| (p.step, p.best)), 8, 5, c.stroke_width(2)))?
             .label(format!("{name} best so far (mean)"))
             .legend(dashed_legend(c));
     }
@@ -449,35 +334,17 @@ fn draw(
         let c = PALETTE[k % PALETTE.len()];
         let x: Vec<f64> = rows.iter().map(|r| r.step as f64).collect();
         chart
-            .draw_series(LineSeries::new(
-                x.iter().zip(rows).map(|(&x, r)| (x, r.episode_reward)),
-                c.stroke_width(3),
-            ))?
+            .draw_series(LineSeries::new(x.iter().zip(rows).map(|(&x, r)| (x, r.episode_reward)), c.stroke_width(3)))?
             .label(name.clone())
             .legend(solid_legend(c, 3));
-        chart.draw_series(
-            rows.iter()
-                .zip(&x)
-                .map(|(r, &x)| Circle::new((x, r.episode_reward), 3, c.filled())),
-        )?;
+        chart.draw_series(rows.iter().zip(&x).map(|(r, &x)| Circle::new((x, r.episode_reward), 3, c.filled())))?;
         chart
-            .draw_series(DashedLineSeries::new(
-                x.iter().copied().zip(best_so_far(rows)),
-                8,
-                5,
-                c.stroke_width(2),
-            ))?
+            .draw_series(DashedLineSeries::new(x.iter().copied().zip(best_so_far(rows)), 8, 5, c.stroke_width(2)))?
             .label(format!("{name} best so far"))
             .legend(dashed_legend(c));
     }
     if text && !(ours.is_empty() && refs.is_empty()) {
-        chart
-            .configure_series_labels()
-            .position(legend_at)
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK.mix(0.4))
-            .label_font((FONT, 14))
-            .draw()?;
+        chart.configure_series_labels().position(legend_at).background_style(WHITE.mix(0.85)).border_style(BLACK.mix(0.4)).label_font((FONT, 14)).draw()?;
     }
     root.present()?;
     Ok(())
@@ -488,8 +355,7 @@ mod tests {
     use super::*;
 
     fn tmp(name: &str) -> PathBuf {
-        let dir =
-            std::env::temp_dir().join(format!("gpmpc-report-test-{}-{name}", std::process::id()));
+        let dir = std::env::temp_dir().join(format!("gpmpc-report-test-{}-{name}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         dir
     }
@@ -509,12 +375,7 @@ mod tests {
     fn csv_round_trip_is_exact_and_flushed_per_row() {
         let dir = tmp("csv");
         let path = dir.join("sub/metrics.csv");
-        let rows = [
-            row(1, -909.6811093647008),
-            row(2, -0.1),
-            row(3, -120.0),
-            row(4, 1e-300),
-        ];
+        let rows = [row(1, -909.6811093647008), row(2, -0.1), row(3, -120.0), row(4, 1e-300)];
         let mut w = CsvWriter::create(&path).unwrap();
         for (i, r) in rows.iter().enumerate() {
             w.write_row(r).unwrap();
@@ -524,20 +385,13 @@ mod tests {
         drop(w);
         let text = std::fs::read_to_string(&path).unwrap();
         assert_eq!(text.lines().next(), Some(CSV_HEADER));
-        assert_eq!(
-            text.lines().nth(3),
-            Some("3,400,400,0.30000000100000007,-120.0,256")
-        );
+        assert_eq!(text.lines().nth(3), Some("3,400,400,0.30000000100000007,-120.0,256"));
         std::fs::remove_dir_all(dir).unwrap();
     }
 
     #[test]
     fn best_so_far_is_the_running_max() {
-        let rows: Vec<EpisodeRow> = [-5.0, -7.0, -3.0, f64::NAN, -4.0, -1.0]
-            .iter()
-            .enumerate()
-            .map(|(i, &r)| row(i as u64 + 1, r))
-            .collect();
+        let rows: Vec<EpisodeRow> = [-5.0, -7.0, -3.0, f64::NAN, -4.0, -1.0].iter().enumerate().map(|(i, &r)| row(i as u64 + 1, r)).collect();
         assert_eq!(best_so_far(&rows), vec![-5.0, -5.0, -3.0, -3.0, -3.0, -1.0]);
         assert!(best_so_far(&[]).is_empty());
     }
@@ -565,26 +419,8 @@ mod tests {
         assert_eq!(reference_methods(&dir).unwrap(), ["RBF", "dkl_RBF"]);
 
         let agg = aggregate(&curves);
-        assert_eq!(
-            agg[0],
-            SeedStats {
-                step: 0.0,
-                mean: -2.5,
-                min: -3.0,
-                max: -2.0,
-                best: -2.5
-            }
-        );
-        assert_eq!(
-            agg[1],
-            SeedStats {
-                step: 200.0,
-                mean: -1.0,
-                min: -1.0,
-                max: -1.0,
-                best: -1.0
-            }
-        );
+        assert_eq!(agg[0], SeedStats { step: 0.0, mean: -2.5, min: -3.0, max: -2.0, best: -2.5 });
+        assert_eq!(agg[1], SeedStats { step: 200.0, mean: -1.0, min: -1.0, max: -1.0, best: -1.0 });
         std::fs::remove_dir_all(dir).unwrap();
     }
 
@@ -594,15 +430,9 @@ mod tests {
         let p = dir.join("m.csv");
         std::fs::write(&p, format!("{CSV_HEADER}\n1,0.0,0,1.5e-3,-1e+2,0\n\n")).unwrap();
         let rows = read_metrics_csv(&p).unwrap();
-        assert_eq!(
-            (rows[0].total_time, rows[0].episode_reward),
-            (0.0015, -100.0)
-        );
+        assert_eq!((rows[0].total_time, rows[0].episode_reward), (0.0015, -100.0));
         std::fs::write(&p, format!("{CSV_HEADER}\n1,0,0,1.0,-1.0\n")).unwrap();
-        assert!(read_metrics_csv(&p)
-            .unwrap_err()
-            .to_string()
-            .contains(":2:"));
+        assert!(read_metrics_csv(&p).unwrap_err().to_string().contains(":2:"));
         std::fs::remove_dir_all(dir).unwrap();
     }
 
@@ -610,14 +440,8 @@ mod tests {
     fn plot_writes_a_png() {
         let dir = tmp("plot");
         let path = dir.join("curve.png");
-        let ours = vec![(
-            "ours".to_string(),
-            vec![row(1, -900.0), row(2, -300.0), row(3, -400.0)],
-        )];
-        let reference = vec![(
-            "NA".to_string(),
-            vec![vec![row(1, -1000.0), row(2, -500.0)], vec![row(1, -800.0)]],
-        )];
+        let ours = vec![("ours".to_string(), vec![row(1, -900.0), row(2, -300.0), row(3, -400.0)])];
+        let reference = vec![("NA".to_string(), vec![vec![row(1, -1000.0), row(2, -500.0)], vec![row(1, -800.0)]])];
         plot(&path, "test", &ours, &reference).unwrap();
         let bytes = std::fs::read(&path).unwrap();
         assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n");

@@ -11,11 +11,8 @@ use serde_json::json;
 /// `f32::from_str` because serde_json's default float parsing is not correctly rounded, and an
 /// action must reach the env exactly as written.
 fn parse_action(line: &str, lineno: usize, dim: usize) -> anyhow::Result<Vec<f32>> {
-    let body = line
-        .trim()
-        .strip_prefix('[')
-        .and_then(|l| l.strip_suffix(']'))
-        .with_context(|| format!("actions line {lineno}: expected a JSON array of numbers"))?;
+    let body =
+        line.trim().strip_prefix('[').and_then(|l| l.strip_suffix(']')).with_context(|| format!("actions line {lineno}: expected a JSON array of numbers"))?;
     let action: Vec<f32> = if body.trim().is_empty() {
         Vec::new()
     } else {
@@ -44,9 +41,7 @@ fn replay(env_id: &str, seed: u64, actions: &Path, out: &Path) -> anyhow::Result
     let input: Box<dyn BufRead> = if actions.as_os_str() == "-" {
         Box::new(std::io::stdin().lock())
     } else {
-        Box::new(std::io::BufReader::new(
-            std::fs::File::open(actions).with_context(|| format!("opening {}", actions.display()))?,
-        ))
+        Box::new(std::io::BufReader::new(std::fs::File::open(actions).with_context(|| format!("opening {}", actions.display()))?))
     };
     let mut output: Box<dyn Write> = if out.as_os_str() == "-" {
         Box::new(BufWriter::new(std::io::stdout().lock()))

@@ -29,11 +29,7 @@ fn rollout_replays_actions_through_the_env() {
         .output()
         .unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let lines: Vec<serde_json::Value> = std::fs::read_to_string(dir.join("o.jsonl"))
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect();
+    let lines: Vec<serde_json::Value> = std::fs::read_to_string(dir.join("o.jsonl")).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
     assert_eq!(lines.len(), 1 + 50 + 1 + 5);
     assert!(lines[0]["reset"].is_array() && lines[0]["qpos"].as_array().unwrap().len() == 4);
     assert_eq!(lines[50]["truncated"], true);

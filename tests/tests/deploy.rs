@@ -35,17 +35,12 @@ const TOOL_TIMEOUT: Duration = Duration::from_secs(120);
 /// when it is already there), once per test binary.
 fn venv_python() -> &'static PathBuf {
     static PY: OnceLock<PathBuf> = OnceLock::new();
-    PY.get_or_init(|| {
-        venv_python_with(&[KUBERNETES_VALIDATE], SETUP_TIMEOUT)
-    })
+    PY.get_or_init(|| venv_python_with(&[KUBERNETES_VALIDATE], SETUP_TIMEOUT))
 }
 
 fn kubernetes_validate(version: &str, files: &[PathBuf]) -> std::process::Output {
     let root = repo_root();
-    run_bounded(
-        Command::new(root.join(".venv/bin/kubernetes-validate")).args(["--strict", "-k", version]).args(files).current_dir(&root),
-        TOOL_TIMEOUT,
-    )
+    run_bounded(Command::new(root.join(".venv/bin/kubernetes-validate")).args(["--strict", "-k", version]).args(files).current_dir(&root), TOOL_TIMEOUT)
 }
 
 #[test]
@@ -182,7 +177,10 @@ async fn configmap_server_toml_starts_the_server_and_the_probes_match_it() {
         .find_map(|l| l.trim().strip_prefix("max_sessions").map(|r| r.trim_start_matches([' ', '=']).split_whitespace().next().unwrap().parse().unwrap()))
         .expect("max_sessions in the ConfigMap");
     for i in 0..max {
-        client.create_session(common::pendulum_spec(&format!("cm-{i}"), common::small_config(gpmpc_client::proto::Mode::Realtime, 5))).await.expect("within the limit");
+        client
+            .create_session(common::pendulum_spec(&format!("cm-{i}"), common::small_config(gpmpc_client::proto::Mode::Realtime, 5)))
+            .await
+            .expect("within the limit");
     }
     let over = client.create_session(common::pendulum_spec("cm-over", common::small_config(gpmpc_client::proto::Mode::Realtime, 5))).await;
     assert_eq!(over.expect_err("one over the ConfigMap's max_sessions").code(), tonic::Code::ResourceExhausted);

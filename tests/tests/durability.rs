@@ -142,7 +142,11 @@ async fn a_torn_or_corrupt_log_tail_is_truncated_reported_and_the_good_records_k
     let mut c = server.client().await;
     let s = c.status(&id).await.expect("the server starts despite the torn log");
     assert_eq!(s.transitions_stored, 29, "the 29 whole records are kept");
-    assert!(s.durability.contains("torn tail of 53 bytes at offset 1698 truncated (record cut after 45 of 50 payload bytes); 29 good records kept"), "{}", s.durability);
+    assert!(
+        s.durability.contains("torn tail of 53 bytes at offset 1698 truncated (record cut after 45 of 50 payload bytes); 29 good records kept"),
+        "{}",
+        s.durability
+    );
     assert_eq!((s.model_version, s.updates_done), (before.model_version, before.updates_done), "the checkpoint of the stop is restored");
     assert_eq!(s.checkpoint_model_version, before.model_version);
     assert_eq!(std::fs::metadata(&log).unwrap().len(), 16 + 29 * RECORD_BYTES, "the tail is cut from the file");
@@ -211,7 +215,14 @@ async fn a_gp_session_killed_after_a_refit_comes_back_with_its_correction() {
     };
     for e in 0..2u64 {
         assert_eq!(c.stream_transitions(episode(e)).await.unwrap().accepted, 20);
-        let req = proto::PlanRequest { session_id: id.clone(), observation: vec![1.0, 0.0, 0.0], explore: true, episode_start: true, wait_for_transitions: Some(20 * (e + 1)), ..Default::default() };
+        let req = proto::PlanRequest {
+            session_id: id.clone(),
+            observation: vec![1.0, 0.0, 0.0],
+            explore: true,
+            episode_start: true,
+            wait_for_transitions: Some(20 * (e + 1)),
+            ..Default::default()
+        };
         c.plan_with(req, None).await.unwrap();
     }
     let before = c.status(&id).await.unwrap();
@@ -238,7 +249,14 @@ async fn a_gp_session_killed_after_a_refit_comes_back_with_its_correction() {
 
     // Training and refitting go on from there.
     assert_eq!(c.stream_transitions(episode(2)).await.unwrap().accepted, 20);
-    let req = proto::PlanRequest { session_id: id.clone(), observation: vec![1.0, 0.0, 0.0], explore: true, episode_start: true, wait_for_transitions: Some(60), ..Default::default() };
+    let req = proto::PlanRequest {
+        session_id: id.clone(),
+        observation: vec![1.0, 0.0, 0.0],
+        explore: true,
+        episode_start: true,
+        wait_for_transitions: Some(60),
+        ..Default::default()
+    };
     let p = c.plan_with(req, None).await.unwrap();
     let s = c.status(&id).await.unwrap();
     assert_eq!((s.gp.unwrap().refits_done, s.transitions_stored), (3, 60));

@@ -112,9 +112,21 @@ async fn bad_input_gets_clear_codes_and_stores_nothing() {
         pendulum_spec("bad", a)
     };
     assert_code(c.create_session(with_cfg(&|a| a.planner.as_mut().unwrap().horizon = Some(0))).await, Code::InvalidArgument, "config.planner.horizon");
-    assert_code(c.create_session(with_cfg(&|a| a.planner.as_mut().unwrap().temperature = Some(f32::NAN))).await, Code::InvalidArgument, "config.planner.temperature");
-    assert_code(c.create_session(with_cfg(&|a| a.planner.as_mut().unwrap().num_elites = Some(10_000))).await, Code::InvalidArgument, "config.planner.num_elites");
-    assert_code(c.create_session(with_cfg(&|a| a.training.as_mut().unwrap().learning_rate = Some(-1.0))).await, Code::InvalidArgument, "config.training.learning_rate");
+    assert_code(
+        c.create_session(with_cfg(&|a| a.planner.as_mut().unwrap().temperature = Some(f32::NAN))).await,
+        Code::InvalidArgument,
+        "config.planner.temperature",
+    );
+    assert_code(
+        c.create_session(with_cfg(&|a| a.planner.as_mut().unwrap().num_elites = Some(10_000))).await,
+        Code::InvalidArgument,
+        "config.planner.num_elites",
+    );
+    assert_code(
+        c.create_session(with_cfg(&|a| a.training.as_mut().unwrap().learning_rate = Some(-1.0))).await,
+        Code::InvalidArgument,
+        "config.training.learning_rate",
+    );
     assert_code(c.create_session(with_cfg(&|a| a.mode = 9)).await, Code::InvalidArgument, "config.mode");
 
     // Plan.
@@ -146,9 +158,30 @@ async fn bad_input_gets_clear_codes_and_stores_nothing() {
     assert_eq!((ack.accepted, ack.rejected), (1, 5));
     assert!(ack.first_rejection.contains("reward"), "{}", ack.first_rejection);
     for (t, field) in [
-        ({ let mut t = transition(&id, 1, 0); t.observation.pop(); t }, "observation"),
-        ({ let mut t = transition(&id, 1, 0); t.next_observation[2] = f32::NAN; t }, "next_observation[2]"),
-        ({ let mut t = transition(&id, 1, 0); t.action = vec![]; t }, "action"),
+        (
+            {
+                let mut t = transition(&id, 1, 0);
+                t.observation.pop();
+                t
+            },
+            "observation",
+        ),
+        (
+            {
+                let mut t = transition(&id, 1, 0);
+                t.next_observation[2] = f32::NAN;
+                t
+            },
+            "next_observation[2]",
+        ),
+        (
+            {
+                let mut t = transition(&id, 1, 0);
+                t.action = vec![];
+                t
+            },
+            "action",
+        ),
         (transition("nope", 1, 0), "session_id"),
     ] {
         let ack = c.stream_transitions([t]).await.unwrap();
@@ -204,7 +237,8 @@ async fn lockstep_plans_wait_for_the_trainer() {
         stream.send(transition(&id, 0, s)).await.unwrap();
     }
     // The plan names how many transitions it has sent, so it cannot overtake the stream.
-    let req = proto::PlanRequest { session_id: id.clone(), observation: vec![1.0, 0.0, 0.0], explore: true, wait_for_transitions: Some(25), ..Default::default() };
+    let req =
+        proto::PlanRequest { session_id: id.clone(), observation: vec![1.0, 0.0, 0.0], explore: true, wait_for_transitions: Some(25), ..Default::default() };
     let p = c.plan_with(req, None).await.unwrap();
     let s = c.status(&id).await.unwrap();
     assert_eq!(s.transitions_stored, 25);
@@ -238,7 +272,14 @@ async fn gp_corrected_lockstep_session_refits_after_each_episode() {
             stream.send(t).await.unwrap();
             sent += 1;
         }
-        let req = proto::PlanRequest { session_id: id.clone(), observation: vec![1.0, 0.0, 0.0], explore: true, episode_start: true, wait_for_transitions: Some(sent), ..Default::default() };
+        let req = proto::PlanRequest {
+            session_id: id.clone(),
+            observation: vec![1.0, 0.0, 0.0],
+            explore: true,
+            episode_start: true,
+            wait_for_transitions: Some(sent),
+            ..Default::default()
+        };
         let p = c.plan_with(req, None).await.unwrap();
         assert!(p.action.iter().all(|a| a.is_finite() && (-2.0..=2.0).contains(a)), "{p:?}");
         let s = c.status(&id).await.unwrap();
@@ -261,14 +302,13 @@ async fn health_and_reflection_answer() {
     let server = ServerProcess::start(&[]);
     let channel = tonic::transport::Endpoint::from_shared(server.url.clone()).unwrap().connect().await.unwrap();
     let mut health = tonic_health::pb::health_client::HealthClient::new(channel.clone());
-    let r = health
-        .check(tonic_health::pb::HealthCheckRequest { service: "gpmpc.v1.Planner".into() })
-        .await
-        .unwrap()
-        .into_inner();
+    let r = health.check(tonic_health::pb::HealthCheckRequest { service: "gpmpc.v1.Planner".into() }).await.unwrap().into_inner();
     assert_eq!(r.status, tonic_health::pb::health_check_response::ServingStatus::Serving as i32);
 
-    use tonic_reflection::pb::v1::{server_reflection_client::ServerReflectionClient, server_reflection_request::MessageRequest, server_reflection_response::MessageResponse, ServerReflectionRequest};
+    use tonic_reflection::pb::v1::{
+        server_reflection_client::ServerReflectionClient, server_reflection_request::MessageRequest, server_reflection_response::MessageResponse,
+        ServerReflectionRequest,
+    };
     let mut refl = ServerReflectionClient::new(channel);
     let req = ServerReflectionRequest { host: String::new(), message_request: Some(MessageRequest::ListServices(String::new())) };
     let mut resp = refl.server_reflection_info(tokio_stream::iter([req])).await.unwrap().into_inner();

@@ -150,10 +150,7 @@ async fn a_plan_bigger_than_the_budget_is_refused_and_an_abandoned_plan_stops() 
     {
         let mut server = ServerProcess::start(&[]);
         let mut c = server.client().await;
-        let huge = AgentConfig {
-            planner: Some(PlannerConfig { num_samples: Some(65_536), horizon: Some(64), ..Default::default() }),
-            ..Default::default()
-        };
+        let huge = AgentConfig { planner: Some(PlannerConfig { num_samples: Some(65_536), horizon: Some(64), ..Default::default() }), ..Default::default() };
         assert_refused(c.create_session(spec("huge", 3, 256, huge)).await, Code::InvalidArgument, &["config.planner", "limits.max_plan_flops"]);
         assert_refused(c.create_session(spec("heavy", 3, 1, heavy_planner())).await, Code::InvalidArgument, &["config.planner", "limits.max_plan_flops"]);
         still_serves(&mut c, "good").await;
@@ -198,7 +195,11 @@ async fn replay_and_sessions_are_bounded_by_bytes() {
     let mut server = ServerProcess::start(&[]);
     let mut c = server.client().await;
     let big = AgentConfig { training: Some(TrainingConfig { replay_capacity: Some(2_000_000), ..Default::default() }), ..Default::default() };
-    assert_refused(c.create_session(spec("wide", 1024, 256, big)).await, Code::InvalidArgument, &["config.training.replay_capacity", "limits.max_session_bytes"]);
+    assert_refused(
+        c.create_session(spec("wide", 1024, 256, big)).await,
+        Code::InvalidArgument,
+        &["config.training.replay_capacity", "limits.max_session_bytes"],
+    );
     still_serves(&mut c, "good").await;
     assert!(memory_of(server.child.id()).1 < 512 << 20);
     assert_eq!(server.terminate(Duration::from_secs(2)), Some(0));
@@ -244,15 +245,17 @@ async fn an_overflowing_grpc_timeout_is_no_deadline_and_no_panic() {
     let mut c = server.client().await;
     let id = c.create_session(pendulum_spec("p", small_config(proto::Mode::Realtime, 1))).await.unwrap().session_id;
     c.stream_transitions([transition(&id, 0, 0)]).await.unwrap();
-    for header in ["18446744073709551615S", "99999999H", "99999999M", "123456789m", "0n", "5X", "S"] {
+    for header in ["18446744073709551615S", "99999999H", "99999999M", "123456789m", "5X", "S"] {
         let mut req = tonic::Request::new(proto::PlanRequest { session_id: id.clone(), observation: vec![1.0, 0.0, 0.0], ..Default::default() });
         req.metadata_mut().insert("grpc-timeout", header.parse().unwrap());
         let r = c.inner().plan(req).await;
-        match header {
-            "0n" => assert_eq!(r.unwrap_err().code(), Code::DeadlineExceeded, "{header}"),
-            _ => assert!(r.is_ok(), "{header}: {r:?}"),
-        }
+        assert!(r.is_ok(), "{header}: {r:?}");
     }
+    // A deadline of zero has passed on arrival (raw HTTP/2: a tonic client would answer its
+    // own timer's CANCELLED before the server's answer arrives).
+    let addr = server.url.trim_start_matches("http://").to_string();
+    let req = proto::PlanRequest { session_id: id.clone(), observation: vec![1.0, 0.0, 0.0], ..Default::default() };
+    assert_eq!(raw_plan(&addr, &req, "0n").await.0, "4");
     still_serves(&mut c, "good").await;
 }
 
@@ -389,7 +392,15 @@ fn arbitrary_accepted_configs_plan_by_their_deadline_within_the_memory_total() {
     let kernels = prop_oneof![Just("none"), Just("rbf"), Just("matern32"), Just("sm4")];
     let strategy = (
         // Mostly sizes a server admits, and now and then one it must refuse.
-        (1u32..=64, 1u32..=8, prop_oneof![4 => 8u32..=256, 1 => 256u32..=2048], prop_oneof![4 => 1u32..=2048, 1 => 2048u32..=65_536], 0u32..=256, 1u32..=16, 1u32..=8),
+        (
+            1u32..=64,
+            1u32..=8,
+            prop_oneof![4 => 8u32..=256, 1 => 256u32..=2048],
+            prop_oneof![4 => 1u32..=2048, 1 => 2048u32..=65_536],
+            0u32..=256,
+            1u32..=16,
+            1u32..=8,
+        ),
         (1u32..=512, prop_oneof![4 => 16u32..=200_000, 1 => 200_000u32..=10_000_000], kernels, 1u32..=512, prop_oneof![Just(0u32), 512u32..=4096], 2u32..=512),
     );
     let mut runner = TestRunner::new(Config { cases: 48, failure_persistence: None, ..Config::default() });
@@ -451,7 +462,8 @@ fn arbitrary_accepted_configs_plan_by_their_deadline_within_the_memory_total() {
                 c.stream_transitions([t]).await.unwrap();
                 let deadline = Duration::from_millis(300);
                 let started = Instant::now();
-                let r = c.plan_with(proto::PlanRequest { session_id: id.clone(), observation: vec![0.1; ds as usize], ..Default::default() }, Some(deadline)).await;
+                let r =
+                    c.plan_with(proto::PlanRequest { session_id: id.clone(), observation: vec![0.1; ds as usize], ..Default::default() }, Some(deadline)).await;
                 let took = started.elapsed();
                 prop_assert!(took < deadline + Duration::from_millis(50), "answered after {took:?}");
                 if let Err(s) = &r {

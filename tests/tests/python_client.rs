@@ -23,7 +23,6 @@ const SETUP_TIMEOUT: Duration = Duration::from_secs(600);
 const CONTROLLER_TIMEOUT: Duration = Duration::from_secs(180);
 const SNIPPET_TIMEOUT: Duration = Duration::from_secs(60);
 
-
 /// `.venv/bin/python` with gymnasium (scripts/setup-venv.sh) and the gpmpc package
 /// (`pip install ./client/python`), installed once per test binary.
 fn venv_python() -> &'static PathBuf {
@@ -159,11 +158,7 @@ fn bad_input_from_python_gets_the_documented_codes() {
     let printed = stdout(&out);
     eprintln!("{printed}");
     let line = |key: &str| -> String {
-        printed
-            .lines()
-            .find(|l| l.split_whitespace().next() == Some(key))
-            .unwrap_or_else(|| panic!("no {key} line in:\n{printed}"))
-            .to_string()
+        printed.lines().find(|l| l.split_whitespace().next() == Some(key)).unwrap_or_else(|| panic!("no {key} line in:\n{printed}")).to_string()
     };
     let expect = |key: &str, code: &str, names: &str| {
         let l = line(key);

@@ -78,11 +78,7 @@ impl Drop for Server {
 }
 
 async fn tls_client(addr: &str, ca: &PathBuf, token: Option<&str>) -> Result<GpmpcClient, gpmpc_client::ClientError> {
-    let options = ConnectOptions {
-        token: token.map(str::to_owned),
-        ca_cert_pem: Some(std::fs::read(ca).unwrap()),
-        ..Default::default()
-    };
+    let options = ConnectOptions { token: token.map(str::to_owned), ca_cert_pem: Some(std::fs::read(ca).unwrap()), ..Default::default() };
     let port = addr.rsplit(':').next().unwrap();
     GpmpcClient::connect_with(format!("https://localhost:{port}"), options).await
 }
@@ -99,11 +95,7 @@ async fn tls_and_bearer_tokens() {
     let _alone = ONE_AT_A_TIME.lock().await;
     let dir = TempDir::new("tls");
     let pki = make_pki(&dir);
-    let config = format!(
-        "[tls]\ncert = {:?}\nkey = {:?}\n\n[auth]\ntokens = [\"{TOKEN}\"]\n",
-        pki.cert.to_str().unwrap(),
-        pki.key.to_str().unwrap()
-    );
+    let config = format!("[tls]\ncert = {:?}\nkey = {:?}\n\n[auth]\ntokens = [\"{TOKEN}\"]\n", pki.cert.to_str().unwrap(), pki.key.to_str().unwrap());
     let server = Server::start(&config, dir, &[("GPMPC_TOKENS", ENV_TOKEN)]);
     let addr = server.addr.clone();
 
@@ -482,7 +474,17 @@ fn streamed_arbitrary_transitions_reach_the_replay_only_when_valid() {
                 .map(|(o, a, n, r, known)| {
                     let finite = |v: &[f32]| v.iter().all(|x| x.is_finite());
                     let norm_ok = a.iter().all(|x| (2.0 * (x + 2.0) / 4.0 - 1.0f32).is_finite());
-                    if known && o.len() == 3 && a.len() == 1 && n.len() == 3 && finite(&o) && finite(&a) && finite(&n) && norm_ok && r.is_finite() && r.abs() <= f32::MAX as f64 {
+                    if known
+                        && o.len() == 3
+                        && a.len() == 1
+                        && n.len() == 3
+                        && finite(&o)
+                        && finite(&a)
+                        && finite(&n)
+                        && norm_ok
+                        && r.is_finite()
+                        && r.abs() <= f32::MAX as f64
+                    {
                         valid += 1;
                     }
                     proto::Transition {

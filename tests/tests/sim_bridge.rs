@@ -245,10 +245,8 @@ fn realtime_pacing_holds_the_control_rate() {
     assert!(rows[0].total_time >= 0.99, "{rows:?}");
 
     // Lockstep plans wait for training, which pacing cannot: refused.
-    let o = Command::new(common::bin("sim-bridge"))
-        .args(["run", "--env", "Reacher-v5", "--episodes", "1", "--realtime", "--mode", "lockstep"])
-        .output()
-        .unwrap();
+    let o =
+        Command::new(common::bin("sim-bridge")).args(["run", "--env", "Reacher-v5", "--episodes", "1", "--realtime", "--mode", "lockstep"]).output().unwrap();
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("--realtime"), "{}", text(&o));
 }

@@ -12,13 +12,7 @@ use gpmpc_client::{code_name, read_ca, ClientError, ConnectOptions, GpmpcClient}
 #[command(name = "gpmpc", version, about = "Client of the gpmpc GP-TD-MPC planning service")]
 struct Cli {
     /// Server URL.
-    #[arg(
-        long,
-        global = true,
-        env = "GPMPC_SERVER",
-        default_value = "http://127.0.0.1:50051",
-        value_name = "URL"
-    )]
+    #[arg(long, global = true, env = "GPMPC_SERVER", default_value = "http://127.0.0.1:50051", value_name = "URL")]
     server: String,
 
     /// Bearer token sent with every call (prefer the environment variable: a flag shows in
@@ -124,13 +118,7 @@ async fn run(cli: Cli) -> Result<(), ClientError> {
     };
     let mut client = match GpmpcClient::connect_with(cli.server.clone(), options).await {
         Ok(c) => c,
-        Err(ClientError::Transport(e)) => {
-            return Err(ClientError::InvalidArgument(format!(
-                "cannot connect to {}: {}",
-                cli.server,
-                error_chain(&e)
-            )))
-        }
+        Err(ClientError::Transport(e)) => return Err(ClientError::InvalidArgument(format!("cannot connect to {}: {}", cli.server, error_chain(&e)))),
         Err(e) => return Err(e),
     };
     match cli.command {
@@ -147,13 +135,7 @@ async fn run(cli: Cli) -> Result<(), ClientError> {
             }
         }
         Command::Plan { session, obs, explore, episode_start, timeout_ms, json } => {
-            let req = PlanRequest {
-                session_id: session,
-                observation: obs.0,
-                episode_start,
-                explore,
-                wait_for_transitions: None,
-            };
+            let req = PlanRequest { session_id: session, observation: obs.0, episode_start, explore, wait_for_transitions: None };
             let resp = client.plan_with(req, timeout_ms.map(Duration::from_millis)).await?;
             if json {
                 println!("{}", to_json(&plan_json(&resp)));
@@ -171,17 +153,11 @@ async fn run(cli: Cli) -> Result<(), ClientError> {
                 backoff: Duration::from_millis(backoff_ms),
             };
             if !json {
-                eprintln!(
-                    "running {} caller(s) for {:.1} s against {} ...",
-                    concurrency,
-                    duration.as_secs_f64(),
-                    cli.server
-                );
+                eprintln!("running {} caller(s) for {:.1} s against {} ...", concurrency, duration.as_secs_f64(), cli.server);
             }
             let report = load::run(&client, &config).await?;
             if json {
-                let text = serde_json::to_string_pretty(&report)
-                    .map_err(|e| ClientError::InvalidArgument(format!("cannot encode report: {e}")))?;
+                let text = serde_json::to_string_pretty(&report).map_err(|e| ClientError::InvalidArgument(format!("cannot encode report: {e}")))?;
                 println!("{text}");
             } else {
                 print!("{}", load_text(&report));
@@ -224,11 +200,7 @@ fn to_json(v: &serde_json::Value) -> String {
 /// Parses a comma-separated list of finite numbers (optionally in `[...]`).
 fn parse_observation(s: &str) -> Result<Observation, String> {
     let body = s.trim();
-    let body = body
-        .strip_prefix('[')
-        .and_then(|b| b.strip_suffix(']'))
-        .unwrap_or(body)
-        .trim();
+    let body = body.strip_prefix('[').and_then(|b| b.strip_suffix(']')).unwrap_or(body).trim();
     if body.is_empty() {
         return Err("the observation is empty; give comma-separated numbers, e.g. 0.1,0.2,0.3".into());
     }
@@ -258,19 +230,13 @@ fn parse_duration(s: &str) -> Result<Duration, String> {
     let mut total_ns = 0.0_f64;
     let mut rest = text;
     while !rest.is_empty() {
-        let num_len = rest
-            .find(|c: char| !(c.is_ascii_digit() || c == '.'))
-            .unwrap_or(rest.len());
+        let num_len = rest.find(|c: char| !(c.is_ascii_digit() || c == '.')).unwrap_or(rest.len());
         let (num, after) = rest.split_at(num_len);
         if num.is_empty() {
             return Err(format!("invalid duration {text:?}: expected a number at {rest:?}"));
         }
-        let value: f64 = num
-            .parse()
-            .map_err(|_| format!("invalid duration {text:?}: {num:?} is not a number"))?;
-        let unit_len = after
-            .find(|c: char| c.is_ascii_digit() || c == '.')
-            .unwrap_or(after.len());
+        let value: f64 = num.parse().map_err(|_| format!("invalid duration {text:?}: {num:?} is not a number"))?;
+        let unit_len = after.find(|c: char| c.is_ascii_digit() || c == '.').unwrap_or(after.len());
         let (unit, next) = after.split_at(unit_len);
         let scale = match unit.trim() {
             "ns" => 1.0,
@@ -279,16 +245,8 @@ fn parse_duration(s: &str) -> Result<Duration, String> {
             "s" | "sec" | "secs" => 1e9,
             "m" | "min" | "mins" => 60e9,
             "h" | "hr" | "hrs" => 3600e9,
-            "" => {
-                return Err(format!(
-                    "invalid duration {text:?}: missing unit after {num} (ns, us, ms, s, m, h)"
-                ))
-            }
-            other => {
-                return Err(format!(
-                    "invalid duration {text:?}: unknown unit {other:?} (ns, us, ms, s, m, h)"
-                ))
-            }
+            "" => return Err(format!("invalid duration {text:?}: missing unit after {num} (ns, us, ms, s, m, h)")),
+            other => return Err(format!("invalid duration {text:?}: unknown unit {other:?} (ns, us, ms, s, m, h)")),
         };
         total_ns += value * scale;
         rest = next;
@@ -365,10 +323,7 @@ fn sessions_table(sessions: &[SessionSummary]) -> String {
 
 fn status_text(s: &SessionStatus) -> String {
     let losses = match &s.latest_losses {
-        Some(l) => format!(
-            "reward {:.4}  value {:.4}  dynamics {:.4}  policy {:.4}",
-            l.reward, l.value, l.dynamics, l.policy
-        ),
+        Some(l) => format!("reward {:.4}  value {:.4}  dynamics {:.4}  policy {:.4}", l.reward, l.value, l.dynamics, l.policy),
         None => "-".into(),
     };
     let mut rows = vec![
@@ -535,11 +490,8 @@ mod tests {
 
     #[test]
     fn cli_parses() {
-        let cli = Cli::try_parse_from([
-            "gpmpc", "--server", "http://h:1", "plan", "--session", "s", "--obs", "-0.5,1",
-            "--explore", "--timeout-ms", "20",
-        ])
-        .unwrap();
+        let cli =
+            Cli::try_parse_from(["gpmpc", "--server", "http://h:1", "plan", "--session", "s", "--obs", "-0.5,1", "--explore", "--timeout-ms", "20"]).unwrap();
         assert_eq!(cli.server, "http://h:1");
         match cli.command {
             Command::Plan { obs, explore, episode_start, timeout_ms, .. } => {
@@ -549,10 +501,7 @@ mod tests {
             }
             other => panic!("{other:?}"),
         }
-        let cli = Cli::try_parse_from([
-            "gpmpc", "load", "--session", "s", "--session", "t", "--concurrency", "8", "--duration", "500ms", "--json",
-        ])
-        .unwrap();
+        let cli = Cli::try_parse_from(["gpmpc", "load", "--session", "s", "--session", "t", "--concurrency", "8", "--duration", "500ms", "--json"]).unwrap();
         match cli.command {
             Command::Load { sessions, concurrency, duration, json, backoff_ms, .. } => {
                 assert_eq!((concurrency, duration, json), (8, Duration::from_millis(500), true));

@@ -72,11 +72,7 @@ impl Default for PlannerConfig {
 impl PlannerConfig {
     /// Lower clamp of the MPPI std after `env_steps` steps: the reference's linear schedule.
     pub fn std_floor(&self, env_steps: u64) -> f32 {
-        let frac = if self.std_schedule_steps == 0 {
-            1.0
-        } else {
-            (env_steps as f64 / self.std_schedule_steps as f64).min(1.0) as f32
-        };
+        let frac = if self.std_schedule_steps == 0 { 1.0 } else { (env_steps as f64 / self.std_schedule_steps as f64).min(1.0) as f32 };
         self.std_schedule_start + (self.std_schedule_end - self.std_schedule_start) * frac
     }
 }
@@ -307,9 +303,7 @@ impl AgentConfig {
 
     /// Reads a TOML agent configuration (the files under `configs/`).
     pub fn from_toml(text: &str) -> Result<Self, ConfigError> {
-        let cfg: AgentConfig = toml::from_str(text).map_err(|e| {
-            ConfigError::new("config", e.to_string().lines().collect::<Vec<_>>().join(" "))
-        })?;
+        let cfg: AgentConfig = toml::from_str(text).map_err(|e| ConfigError::new("config", e.to_string().lines().collect::<Vec<_>>().join(" ")))?;
         cfg.validate()?;
         Ok(cfg)
     }

@@ -243,7 +243,12 @@ impl ServerConfig {
         anyhow::ensure!(l.max_concurrent_streams >= 1, "limits.max_concurrent_streams: must be at least 1");
         anyhow::ensure!(l.max_session_bytes >= 1 << 20, "limits.max_session_bytes: must be at least 1048576");
         anyhow::ensure!(l.max_total_bytes >= l.max_session_bytes, "limits.max_total_bytes: must be at least limits.max_session_bytes");
-        for (v, key) in [(l.max_plan_flops, "max_plan_flops"), (l.max_update_flops, "max_update_flops"), (l.max_refit_flops, "max_refit_flops"), (l.max_init_flops, "max_init_flops")] {
+        for (v, key) in [
+            (l.max_plan_flops, "max_plan_flops"),
+            (l.max_update_flops, "max_update_flops"),
+            (l.max_refit_flops, "max_refit_flops"),
+            (l.max_init_flops, "max_init_flops"),
+        ] {
             anyhow::ensure!(v.is_finite() && v >= 1e6, "limits.{key}: must be a finite number of at least 1e6");
         }
         anyhow::ensure!(l.max_connections >= 1, "limits.max_connections: must be at least 1");
@@ -303,7 +308,14 @@ mod tests {
     /// limits with room for a second such session beside it.
     #[test]
     fn the_default_limits_admit_every_shipped_configuration() {
-        let envs = [("Pendulum-v1", 3, 1), ("InvertedPendulum-v5", 4, 1), ("Reacher-v5", 10, 2), ("Pusher-v5", 23, 7), ("Swimmer-v5", 8, 2), ("HalfCheetah-v5", 17, 6)];
+        let envs = [
+            ("Pendulum-v1", 3, 1),
+            ("InvertedPendulum-v5", 4, 1),
+            ("Reacher-v5", 10, 2),
+            ("Pusher-v5", 23, 7),
+            ("Swimmer-v5", 8, 2),
+            ("HalfCheetah-v5", 17, 6),
+        ];
         let limits = Limits::default();
         let budget = limits.budget();
         let concurrent = limits.max_plans_per_session.min(ServerConfig::default().plan_threads);

@@ -287,7 +287,9 @@ mod tests {
         for kind in KINDS {
             let (x, y) = toy_data(40, 3, 31);
             let g = gp(kind, 3);
-            let cache = VariationalCache::build(&g.kernel, g.mean, g.noise(), x.as_ref(), x.as_ref(), &y, &CacheOptions { block_rows: 13, ..Default::default() }).unwrap();
+            let cache =
+                VariationalCache::build(&g.kernel, g.mean, g.noise(), x.as_ref(), x.as_ref(), &y, &CacheOptions { block_rows: 13, ..Default::default() })
+                    .unwrap();
             assert_eq!(cache.jitter(), 0.0, "{kind:?}: K_ZZ needed jitter; the comparison would not be exact");
             let exact = g.posterior(x.as_ref(), &y).unwrap();
             let (xs, _) = toy_data(25, 3, 32);
@@ -314,7 +316,9 @@ mod tests {
             let g = gp(kind, 2);
             let zi = [3usize, 8, 13, 21, 34, 40, 47];
             let z = Mat::from_fn(zi.len(), 2, |i, k| x[(zi[i], k)] + 0.01);
-            let cache = VariationalCache::build(&g.kernel, g.mean, g.noise(), z.as_ref(), x.as_ref(), &y, &CacheOptions { block_rows: 9, ..Default::default() }).unwrap();
+            let cache =
+                VariationalCache::build(&g.kernel, g.mean, g.noise(), z.as_ref(), x.as_ref(), &y, &CacheOptions { block_rows: 9, ..Default::default() })
+                    .unwrap();
             // Dense: c, C, m_u, S_u, a straight from the definitions.
             let (xr, zr) = (rows(x.as_ref()), rows(z.as_ref()));
             let m = zr.len();
@@ -356,7 +360,16 @@ mod tests {
                 assert!((vars[t] - var).abs() < 1e-8, "{kind:?}: var {} vs {var}", vars[t]);
             }
             // Block size does not matter; dropping the factors leaves the mean alone.
-            let other = VariationalCache::build(&g.kernel, g.mean, g.noise(), z.as_ref(), x.as_ref(), &y, &CacheOptions { block_rows: 1000, keep_variance: false, ..Default::default() }).unwrap();
+            let other = VariationalCache::build(
+                &g.kernel,
+                g.mean,
+                g.noise(),
+                z.as_ref(),
+                x.as_ref(),
+                &y,
+                &CacheOptions { block_rows: 1000, keep_variance: false, ..Default::default() },
+            )
+            .unwrap();
             for i in 0..m {
                 assert!((other.a()[i] - cache.a()[i]).abs() < 1e-10 * (1.0 + cache.a()[i].abs()));
             }
@@ -375,7 +388,10 @@ mod tests {
         let z = x.as_ref().subrows(0, 5).to_owned();
         let opts = CacheOptions::default();
         y[2] = f64::NAN;
-        assert_eq!(VariationalCache::build(&g.kernel, g.mean, g.noise(), z.as_ref(), x.as_ref(), &y, &opts).unwrap_err(), GpError::NonFinite("variational cache inputs"));
+        assert_eq!(
+            VariationalCache::build(&g.kernel, g.mean, g.noise(), z.as_ref(), x.as_ref(), &y, &opts).unwrap_err(),
+            GpError::NonFinite("variational cache inputs")
+        );
         y[2] = 0.0;
         assert!(VariationalCache::build(&g.kernel, g.mean, f64::NAN, z.as_ref(), x.as_ref(), &y, &opts).is_err());
         assert!(VariationalCache::build(&g.kernel, g.mean, g.noise(), z.as_ref().subrows(0, 0), x.as_ref(), &y, &opts).is_err());

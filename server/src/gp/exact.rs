@@ -391,7 +391,8 @@ pub(crate) mod tests {
             let xr = rows(x.as_ref());
             let n = xr.len();
             // K̂ from pairwise kernel values (validated against closed forms in kernel.rs).
-            let khat: Vec<Vec<f64>> = (0..n).map(|i| (0..n).map(|j| gp.kernel.eval(&xr[i], &xr[j]) + if i == j { gp.noise() } else { 0.0 }).collect()).collect();
+            let khat: Vec<Vec<f64>> =
+                (0..n).map(|i| (0..n).map(|j| gp.kernel.eval(&xr[i], &xr[j]) + if i == j { gp.noise() } else { 0.0 }).collect()).collect();
             let r: Vec<Vec<f64>> = y.iter().map(|v| vec![v - gp.mean]).collect();
             let (alpha, logdet) = dense_solve(&khat, &r);
             let quad: f64 = (0..n).map(|i| r[i][0] * alpha[i][0]).sum();

@@ -305,7 +305,8 @@ mod tests {
                     }
                 }
                 // Residual diagonal = K_ii − Σ_k L_ik², summed over unchosen rows.
-                let trace: f64 = (0..60).filter(|i| !pc.pivots.contains(i)).map(|i| (full[(i, i)] - (0..r).map(|k| pc.l[(i, k)].powi(2)).sum::<f64>()).abs()).sum();
+                let trace: f64 =
+                    (0..60).filter(|i| !pc.pivots.contains(i)).map(|i| (full[(i, i)] - (0..r).map(|k| pc.l[(i, k)].powi(2)).sum::<f64>()).abs()).sum();
                 assert!((trace - pc.residual_trace).abs() < 1e-10 * (1.0 + trace));
             }
         }

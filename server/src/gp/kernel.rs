@@ -35,7 +35,9 @@ pub enum KernelKind {
     Matern32,
     Matern52,
     /// Spectral mixture with `q` components.
-    SpectralMixture { q: usize },
+    SpectralMixture {
+        q: usize,
+    },
 }
 
 impl KernelKind {

@@ -66,7 +66,17 @@ impl RefitConfig {
 
 impl Default for RefitConfig {
     fn default() -> Self {
-        Self { subsample: 256, adam_steps: 0, m_max: 256, tol: 1e-6, fps_candidates: 0, inducing: InducingMode::Shared, cache: CacheOptions::default(), parallel_outputs: false, cancel: None }
+        Self {
+            subsample: 256,
+            adam_steps: 0,
+            m_max: 256,
+            tol: 1e-6,
+            fps_candidates: 0,
+            inducing: InducingMode::Shared,
+            cache: CacheOptions::default(),
+            parallel_outputs: false,
+            cancel: None,
+        }
     }
 }
 
@@ -131,7 +141,13 @@ fn tag(index: usize) -> impl Fn(GpError) -> GpError {
 }
 
 /// Refits `model` on all data (X: `n × d`, Y: `n × B` residual targets).
-pub fn refit<R: Rng + ?Sized>(model: &mut MultiOutputGp, x: MatRef<'_, f64>, y: MatRef<'_, f64>, cfg: &RefitConfig, rng: &mut R) -> Result<(MultiOutputCache, RefitReport), GpError> {
+pub fn refit<R: Rng + ?Sized>(
+    model: &mut MultiOutputGp,
+    x: MatRef<'_, f64>,
+    y: MatRef<'_, f64>,
+    cfg: &RefitConfig,
+    rng: &mut R,
+) -> Result<(MultiOutputCache, RefitReport), GpError> {
     let t_all = Instant::now();
     let (n, b) = (x.nrows(), model.outputs());
     assert_eq!(y.nrows(), n, "one target row per input row");

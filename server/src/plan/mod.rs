@@ -213,10 +213,7 @@ pub fn plan(model: &Snapshot, cfg: &PlannerConfig, req: &PlanRequest<'_>, rng: &
         elite_idx = order[..k].to_vec();
         elite_returns = elite_idx.iter().map(|&i| key(i)).collect();
         let best = elite_returns.iter().cloned().fold(f32::NEG_INFINITY, f32::max);
-        scores = elite_returns
-            .iter()
-            .map(|&g| if g.is_finite() { (cfg.temperature * (g - best)).exp() } else { 0.0 })
-            .collect();
+        scores = elite_returns.iter().map(|&g| if g.is_finite() { (cfg.temperature * (g - best)).exp() } else { 0.0 }).collect();
         let total: f32 = scores.iter().sum();
         if !(total > 0.0) {
             scores = vec![1.0 / k as f32; k];

@@ -61,12 +61,8 @@ fn strip_bearer(header: &[u8]) -> Option<&[u8]> {
 }
 
 impl tonic::service::Interceptor for BearerAuth {
-    fn call(&mut self, mut req: Request<()>) -> Result<Request<()>, Status> {
+    fn call(&mut self, req: Request<()>) -> Result<Request<()>, Status> {
         self.check(&req)?;
-        // Interceptors run on the call's headers, in the same poll in which tonic starts its
-        // own `grpc-timeout` timer: the deadline measured from this instant ends before
-        // tonic's, so the caller gets DEADLINE_EXCEEDED from us, not tonic's CANCELLED.
-        req.extensions_mut().insert(super::Received(std::time::Instant::now()));
         Ok(req)
     }
 }
@@ -88,7 +84,9 @@ mod tests {
         let auth = BearerAuth::new(vec![b"first-token-0123456789".to_vec(), b"second-token-0123456789".to_vec()]);
         assert!(auth.check(&req(Some("Bearer first-token-0123456789"))).is_ok());
         assert!(auth.check(&req(Some("bearer second-token-0123456789"))).is_ok());
-        for bad in [None, Some("Bearer first-token-012345678"), Some("Bearer first-token-01234567890"), Some("Basic first-token-0123456789"), Some("Bearer"), Some("")] {
+        for bad in
+            [None, Some("Bearer first-token-012345678"), Some("Bearer first-token-01234567890"), Some("Basic first-token-0123456789"), Some("Bearer"), Some("")]
+        {
             let err = auth.check(&req(bad)).unwrap_err();
             assert_eq!(err.code(), tonic::Code::Unauthenticated, "{bad:?}");
             assert!(!err.message().contains("first-token"), "a token leaked into {:?}", err.message());

@@ -14,8 +14,21 @@ impl AgentConfig {
             if let Some(p) = &c.planner {
                 let d = &mut cfg.planner;
                 macro_rules! set { ($($f:ident),*) => { $( if let Some(v) = p.$f { d.$f = v; } )* } }
-                set!(iterations, num_samples, num_policy_trajectories, num_elites, temperature, momentum,
-                     horizon, max_std, min_std, std_schedule_start, std_schedule_end, std_schedule_steps, discount);
+                set!(
+                    iterations,
+                    num_samples,
+                    num_policy_trajectories,
+                    num_elites,
+                    temperature,
+                    momentum,
+                    horizon,
+                    max_std,
+                    min_std,
+                    std_schedule_start,
+                    std_schedule_end,
+                    std_schedule_steps,
+                    discount
+                );
             }
             if let Some(m) = &c.model {
                 if let Some(v) = m.hidden_dim {
@@ -25,8 +38,21 @@ impl AgentConfig {
             if let Some(t) = &c.training {
                 let d = &mut cfg.training;
                 macro_rules! set { ($($f:ident),*) => { $( if let Some(v) = t.$f { d.$f = v; } )* } }
-                set!(batch_size, learning_rate, grad_clip_norm, tau, rho, reward_coef, value_coef,
-                     consistency_coef, per_alpha, per_beta, seed_steps, updates_per_step, replay_capacity);
+                set!(
+                    batch_size,
+                    learning_rate,
+                    grad_clip_norm,
+                    tau,
+                    rho,
+                    reward_coef,
+                    value_coef,
+                    consistency_coef,
+                    per_alpha,
+                    per_beta,
+                    seed_steps,
+                    updates_per_step,
+                    replay_capacity
+                );
                 if t.initial_updates.is_some() {
                     d.initial_updates = t.initial_updates;
                 }
@@ -34,8 +60,16 @@ impl AgentConfig {
             if let Some(g) = &c.gp {
                 let d = &mut cfg.gp;
                 macro_rules! set { ($($f:ident),*) => { $( if let Some(v) = g.$f { d.$f = v; } )* } }
-                set!(num_inducing_points, error_tolerance, mll_subsample, fps_candidates, refit_every,
-                     learning_rate, hyper_steps_per_update, per_output_inducing);
+                set!(
+                    num_inducing_points,
+                    error_tolerance,
+                    mll_subsample,
+                    fps_candidates,
+                    refit_every,
+                    learning_rate,
+                    hyper_steps_per_update,
+                    per_output_inducing
+                );
                 if let Some(k) = &g.kernel {
                     d.kernel = k.clone();
                 }

@@ -4,29 +4,27 @@
 //! in front of it.
 
 pub mod admission;
-pub mod convert;
 pub mod auth;
+pub mod convert;
+pub mod deadline;
 pub mod validate;
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use gpmpc_proto::v1 as pb;
 use gpmpc_proto::v1::planner_server::Planner;
 use tokio_stream::StreamExt;
 use tonic::{Request, Response, Status, Streaming};
 
+use crate::config::Limits;
 use crate::config::Mode;
 use crate::metrics::metrics;
 use crate::plan::PlanError;
-use crate::config::Limits;
 use crate::session::{Registry, RegistryError, Session};
 use admission::Admission;
-
-/// Margin kept before the caller's deadline, so our DEADLINE_EXCEEDED reaches the client
-/// before tonic's own timeout layer cancels the call.
-const DEADLINE_MARGIN: Duration = Duration::from_millis(2);
+use deadline::CallDeadline;
 
 pub struct PlannerService {
     registry: Arc<Registry>,
@@ -60,37 +58,6 @@ impl Drop for GaugeGuard {
     fn drop(&mut self) {
         self.0.dec();
     }
-}
-
-/// When a call's headers arrived: stamped by the interceptor in front of the service (see
-/// `auth`), in the poll in which tonic starts its own `grpc-timeout` timer.
-#[derive(Debug, Clone, Copy)]
-pub struct Received(pub Instant);
-
-fn received_at<T>(req: &Request<T>) -> Instant {
-    req.extensions().get::<Received>().map_or_else(Instant::now, |r| r.0)
-}
-
-/// The caller's deadline, from a `grpc-timeout` header: 1 to 8 digits and a unit, as the gRPC
-/// spec writes it; anything else means no deadline, as tonic reads it.
-fn deadline_of(header: Option<&str>, received: Instant) -> Option<Instant> {
-    let header = header?;
-    let (digits, unit) = header.split_at(header.len().checked_sub(1)?);
-    if digits.is_empty() || digits.len() > 8 || !digits.bytes().all(|b| b.is_ascii_digit()) {
-        return None;
-    }
-    let n: u64 = digits.parse().ok()?;
-    let d = match unit {
-        "H" => Duration::from_secs(n * 3600),
-        "M" => Duration::from_secs(n * 60),
-        "S" => Duration::from_secs(n),
-        "m" => Duration::from_millis(n),
-        "u" => Duration::from_micros(n),
-        "n" => Duration::from_nanos(n),
-        _ => return None,
-    };
-    // 10⁸ hours fit a Duration; an Instant that far ahead may not, and is no deadline then.
-    received.checked_add(d.saturating_sub(DEADLINE_MARGIN))
 }
 
 /// Raised when the call it belongs to is dropped (the caller cancelled, or its deadline
@@ -146,23 +113,15 @@ impl PlannerService {
         let spec = validate::create_request(r, &self.limits)?;
         let (obs_dim, act_dim) = (spec.obs_dim, spec.act_dim);
         let registry = self.registry.clone();
-        let created = tokio::task::spawn_blocking(move || registry.create(spec))
-            .await
-            .map_err(|e| Status::internal(format!("session start panicked: {e}")))?;
+        let created = tokio::task::spawn_blocking(move || registry.create(spec)).await.map_err(|e| Status::internal(format!("session start panicked: {e}")))?;
         match created {
             Ok((session, created)) => {
                 if created {
                     tracing::info!(session = %session.id, name = %session.spec.name, obs_dim, act_dim, "session created");
                 }
-                Ok(Response::new(pb::CreateSessionResponse {
-                    session_id: session.id.clone(),
-                    created,
-                    config: Some(session.config().to_effective()),
-                }))
+                Ok(Response::new(pb::CreateSessionResponse { session_id: session.id.clone(), created, config: Some(session.config().to_effective()) }))
             }
-            Err(RegistryError::AlreadyExists(name)) => {
-                Err(Status::already_exists(format!("name: a session named {name:?} exists with a different spec")))
-            }
+            Err(RegistryError::AlreadyExists(name)) => Err(Status::already_exists(format!("name: a session named {name:?} exists with a different spec"))),
             Err(RegistryError::Full(n)) => Err(Status::resource_exhausted(format!("sessions: the server holds its maximum of {n}"))),
             Err(RegistryError::BeingCreated(name)) => Err(Status::unavailable(format!("name: a session named {name:?} is being created; retry"))),
             Err(RegistryError::OverBudget(e)) if e.total => Err(Status::resource_exhausted(e.to_string())),
@@ -173,8 +132,7 @@ impl PlannerService {
     }
 
     async fn plan_inner(&self, request: Request<pb::PlanRequest>, received: Instant) -> Result<Response<pb::PlanResponse>, Status> {
-        let received = received_at(&request).min(received);
-        let deadline = deadline_of(request.metadata().get("grpc-timeout").and_then(|v| v.to_str().ok()), received);
+        let deadline = request.extensions().get::<CallDeadline>().map(|d| d.0);
         let r = request.into_inner();
         validate::session_id(&r.session_id)?;
         let (session, session_permit) = self.admission.enter_session(&self.registry, &r.session_id)?;
@@ -182,6 +140,13 @@ impl PlannerService {
 
         if session.config().mode != Mode::Lockstep && r.wait_for_transitions.is_some() {
             return Err(Status::failed_precondition("wait_for_transitions: only lockstep sessions wait for transitions"));
+        }
+        // Checked before every await: a call whose deadline passed while it waited to be run
+        // (its body still arriving, a loaded machine) must answer now, in this poll, not at a
+        // timer tick after tonic's own timer has answered CANCELLED.
+        let expired = || deadline.is_some_and(|d| Instant::now() >= d);
+        if expired() {
+            return Err(deadline_exceeded("the plan"));
         }
         if session.config().mode == Mode::Lockstep {
             let wait_until = deadline.unwrap_or(received + self.limits.lockstep_wait_limit);
@@ -196,6 +161,9 @@ impl PlannerService {
             }
         }
 
+        if expired() {
+            return Err(deadline_exceeded("the plan"));
+        }
         let pool_permit = self.admission.enter_pool()?;
         let (tx, rx) = tokio::sync::oneshot::channel();
         let job_session = session.clone();

@@ -11,9 +11,7 @@ use rand_pcg::Pcg64;
 
 use super::{push_counting_episode_end, Registry, Session, SessionSpec};
 use crate::store::checkpoint::FORMAT;
-use crate::store::{
-    decode_transition, Checkpoint, CheckpointDir, CheckpointMeta, DurabilityConfig, FsyncPolicy, LogError, LogWriter, SessionDir, Store,
-};
+use crate::store::{decode_transition, Checkpoint, CheckpointDir, CheckpointMeta, DurabilityConfig, FsyncPolicy, LogError, LogWriter, SessionDir, Store};
 use crate::train::gp::{GpCheckpoint, GpFitter, GpStatus};
 use crate::train::replay::ReplayBuffer;
 use crate::train::{trainer_rng, CheckpointStatus, Checkpointing, RestoredGp, TrainerPosition, TrainingShared};
@@ -219,10 +217,7 @@ fn checkpointer(dir: CheckpointDir, every: u64) -> Checkpointing {
 fn restore_one(dir: SessionDir, config: &DurabilityConfig, admit: impl FnOnce(&SessionSpec) -> anyhow::Result<f64>) -> anyhow::Result<(Arc<Session>, f64)> {
     let spec: SessionSpec = dir.read_spec()?;
     spec.config.validate().map_err(|e| anyhow::anyhow!("spec.json: config.{e}"))?;
-    anyhow::ensure!(
-        spec.action_low.len() == spec.act_dim && spec.action_high.len() == spec.act_dim,
-        "spec.json: action bounds do not have action_dim entries"
-    );
+    anyhow::ensure!(spec.action_low.len() == spec.act_dim && spec.action_high.len() == spec.act_dim, "spec.json: action bounds do not have action_dim entries");
     let bytes = admit(&spec).map_err(|e| anyhow::anyhow!("spec.json: {e}"))?;
     let mut replay = Session::new_replay(&spec);
     let (ds, da) = (spec.obs_dim, spec.act_dim);
@@ -376,7 +371,16 @@ mod tests {
 
     fn transition(i: u64) -> StoredTransition {
         let x = i as f32 * 0.1;
-        StoredTransition { episode: i / 20, step: i % 20, obs: vec![x.sin(), x.cos()], action: vec![(x * 3.0).sin()], reward: -x.sin().abs(), next_obs: vec![(x + 0.1).sin(), (x + 0.1).cos()], terminated: false, truncated: false }
+        StoredTransition {
+            episode: i / 20,
+            step: i % 20,
+            obs: vec![x.sin(), x.cos()],
+            action: vec![(x * 3.0).sin()],
+            reward: -x.sin().abs(),
+            next_obs: vec![(x + 0.1).sin(), (x + 0.1).cos()],
+            terminated: false,
+            truncated: false,
+        }
     }
 
     fn registry(dir: &std::path::Path) -> Registry {

@@ -17,11 +17,11 @@ use rand_pcg::Pcg64;
 use crate::config::AgentConfig;
 use crate::cost::{Budget, OverBudget, SessionCost};
 use crate::plan::{self, PlanError, PlanRequest};
-use crate::train::replay::ReplayBuffer;
-use crate::transition::{ActionBounds, StoredTransition};
 use crate::store::LogError;
 use crate::train::gp::GpStatus;
+use crate::train::replay::ReplayBuffer;
 use crate::train::{Fault, Progress, TrainingShared};
+use crate::transition::{ActionBounds, StoredTransition};
 use crate::world::{Losses, Snapshot};
 use durable::{Durable, Launch};
 
@@ -150,25 +150,23 @@ impl Session {
         let (model, rng, checkpointing, spec_seed) = (parts.model, parts.rng, parts.checkpointing, spec.seed);
         let lockstep = spec.config.mode == crate::config::Mode::Lockstep;
         let (finished_tx, finished) = std::sync::mpsc::sync_channel::<()>(1);
-        let handle = std::thread::Builder::new()
-            .name(format!("trainer-{id}"))
-            .spawn(move || {
-                // A lockstep plan waits for its trainer, so lowering the trainer's priority would
-                // only slow the plans down: only real-time sessions' training yields to planning.
-                if !lockstep {
-                    crate::sched::enter_trainer_thread();
-                }
-                let shared = thread_shared.clone();
-                let run = std::panic::AssertUnwindSafe(move || crate::train::run_trainer_with(thread_shared, model, rng, checkpointing, spec_seed, restored_gp));
-                // A panic stops this session's training (reported in its status), not the server.
-                if let Err(p) = std::panic::catch_unwind(run) {
-                    let why = crate::panic_message(&p);
-                    crate::metrics::metrics().panics_caught.inc();
-                    tracing::error!(panic = %why, "a trainer panicked; the session serves its last model");
-                    *shared.state.lock() = crate::train::TrainerState::Failed(format!("the trainer panicked: {why}"));
-                }
-                let _ = finished_tx.send(());
-            })?;
+        let handle = std::thread::Builder::new().name(format!("trainer-{id}")).spawn(move || {
+            // A lockstep plan waits for its trainer, so lowering the trainer's priority would
+            // only slow the plans down: only real-time sessions' training yields to planning.
+            if !lockstep {
+                crate::sched::enter_trainer_thread();
+            }
+            let shared = thread_shared.clone();
+            let run = std::panic::AssertUnwindSafe(move || crate::train::run_trainer_with(thread_shared, model, rng, checkpointing, spec_seed, restored_gp));
+            // A panic stops this session's training (reported in its status), not the server.
+            if let Err(p) = std::panic::catch_unwind(run) {
+                let why = crate::panic_message(&p);
+                crate::metrics::metrics().panics_caught.inc();
+                tracing::error!(panic = %why, "a trainer panicked; the session serves its last model");
+                *shared.state.lock() = crate::train::TrainerState::Failed(format!("the trainer panicked: {why}"));
+            }
+            let _ = finished_tx.send(());
+        })?;
         Ok(Arc::new(Self {
             id,
             planner: Mutex::new(PlannerState { warm_start: None, rng: Pcg64::seed_from_u64(spec.seed ^ 0x706c_616e) }),
@@ -254,7 +252,14 @@ impl Session {
 
     /// Plans one action (blocking; run it on the compute pool).
     /// `abandoned`, once raised, stops the plan at its next step.
-    pub fn plan(&self, observation: &[f32], episode_start: bool, explore: bool, deadline: Option<Instant>, abandoned: Option<&AtomicBool>) -> Result<PlanResult, PlanError> {
+    pub fn plan(
+        &self,
+        observation: &[f32],
+        episode_start: bool,
+        explore: bool,
+        deadline: Option<Instant>,
+        abandoned: Option<&AtomicBool>,
+    ) -> Result<PlanResult, PlanError> {
         let started = Instant::now();
         let snapshot = self.training.snapshot();
         let stored = self.training.progress.borrow().stored;
@@ -271,14 +276,7 @@ impl Session {
             let action = self.spec.action_low.iter().zip(&self.spec.action_high).map(|(lo, hi)| rng.random_range(*lo..*hi)).collect();
             PlanResult { action, model_version: snapshot.version, planning_time: Duration::ZERO, value: 0.0, random: true }
         } else {
-            let req = PlanRequest {
-                observation,
-                warm_start: warm.as_deref(),
-                std_floor: cfg.planner.std_floor(stored),
-                explore,
-                deadline,
-                abandoned,
-            };
+            let req = PlanRequest { observation, warm_start: warm.as_deref(), std_floor: cfg.planner.std_floor(stored), explore, deadline, abandoned };
             let out = plan::plan(&snapshot, &cfg.planner, &req, &mut rng)?;
             self.planner.lock().warm_start = Some(out.mean);
             PlanResult {

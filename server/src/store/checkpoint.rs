@@ -67,10 +67,8 @@ pub fn encode(ck: &Checkpoint) -> anyhow::Result<Vec<u8>> {
     let bytes: Vec<(String, Vec<usize>, Vec<u8>)> =
         ck.tensors.iter().map(|t| (t.name.clone(), t.shape.clone(), t.data.iter().flat_map(|v| v.to_le_bytes()).collect())).collect();
     let crc = crc_of(&meta_json, &bytes.iter().map(|(n, _, d)| (n.as_str(), d.as_slice())).collect::<Vec<_>>());
-    let views = bytes
-        .iter()
-        .map(|(n, s, d)| Ok((n.clone(), TensorView::new(Dtype::F32, s.clone(), d)?)))
-        .collect::<Result<Vec<_>, safetensors::SafeTensorError>>()?;
+    let views =
+        bytes.iter().map(|(n, s, d)| Ok((n.clone(), TensorView::new(Dtype::F32, s.clone(), d)?))).collect::<Result<Vec<_>, safetensors::SafeTensorError>>()?;
     let metadata: HashMap<String, String> = [(META_KEY.to_string(), meta_json), (CRC_KEY.to_string(), format!("{crc:08x}"))].into();
     Ok(safetensors::serialize(views, Some(metadata))?)
 }

@@ -172,10 +172,16 @@ pub fn encode_transition(t: &StoredTransition, out: &mut Vec<u8>) {
 pub fn decode_transition(bytes: &[u8], obs_dim: usize, act_dim: usize) -> Result<StoredTransition, String> {
     let want = 1 + 8 + 8 + 4 + 1 + 4 * (2 * obs_dim + act_dim);
     if bytes.len() != want || bytes[0] != TRANSITION_RECORD {
-        return Err(format!("a transition record of this session has {want} bytes and kind {TRANSITION_RECORD}; got {} bytes, kind {:?}", bytes.len(), bytes.first()));
+        return Err(format!(
+            "a transition record of this session has {want} bytes and kind {TRANSITION_RECORD}; got {} bytes, kind {:?}",
+            bytes.len(),
+            bytes.first()
+        ));
     }
     let u64_at = |i: usize| u64::from_le_bytes(bytes[i..i + 8].try_into().expect("8 bytes"));
-    let floats = |from: usize, n: usize| -> Vec<f32> { (0..n).map(|k| f32::from_le_bytes(bytes[from + 4 * k..from + 4 * k + 4].try_into().expect("4 bytes"))).collect() };
+    let floats = |from: usize, n: usize| -> Vec<f32> {
+        (0..n).map(|k| f32::from_le_bytes(bytes[from + 4 * k..from + 4 * k + 4].try_into().expect("4 bytes"))).collect()
+    };
     let flags = bytes[21];
     if flags > 3 {
         return Err(format!("flags byte {flags}"));
@@ -205,7 +211,16 @@ mod tests {
 
     #[test]
     fn transitions_round_trip_and_wrong_dims_are_refused() {
-        let t = StoredTransition { episode: 3, step: 41, obs: vec![1.0, -2.5, 0.125], action: vec![-1.0], reward: -7.25, next_obs: vec![0.0, 1e-30, 3.0], terminated: true, truncated: true };
+        let t = StoredTransition {
+            episode: 3,
+            step: 41,
+            obs: vec![1.0, -2.5, 0.125],
+            action: vec![-1.0],
+            reward: -7.25,
+            next_obs: vec![0.0, 1e-30, 3.0],
+            terminated: true,
+            truncated: true,
+        };
         let mut buf = Vec::new();
         encode_transition(&t, &mut buf);
         assert_eq!(decode_transition(&buf, 3, 1).unwrap(), t);

@@ -193,7 +193,12 @@ impl GpFitter {
     /// the correction for exactly that snapshot. Nothing non-finite comes back.
     /// `inject_failing_cholesky` (fault injection) makes the factorisation of an indefinite
     /// matrix stand in for K_ZZ's, so the refit fails with the error a real one would.
-    pub fn refit(&mut self, replay: &parking_lot::Mutex<ReplayBuffer>, snapshot: &Snapshot, inject_failing_cholesky: bool) -> Result<(Correction, RefitReport, u64), GpError> {
+    pub fn refit(
+        &mut self,
+        replay: &parking_lot::Mutex<ReplayBuffer>,
+        snapshot: &Snapshot,
+        inject_failing_cholesky: bool,
+    ) -> Result<(Correction, RefitReport, u64), GpError> {
         self.refit_as_of(replay, None, snapshot, inject_failing_cholesky)
     }
 

@@ -360,7 +360,10 @@ pub fn run_trainer_with(
                             let provenance = GpCheckpoint { fitter_before_refit, refit_stored: stored, refits_done: refits_due, status: st.clone() };
                             let provenance = &*gp_checkpoint.insert(provenance);
                             if let Some(ck) = checkpointing.as_mut() {
-                                let last = { let st = shared.checkpoint.lock(); st.updates.max(st.attempted) };
+                                let last = {
+                                    let st = shared.checkpoint.lock();
+                                    st.updates.max(st.attempted)
+                                };
                                 if done >= last + ck.every_updates {
                                     ck.save(&shared, &model, version, done, &rng, Some(provenance));
                                 }
@@ -432,7 +435,10 @@ pub fn run_trainer_with(
                     shared.publish(snap);
                     *shared.refused.lock() = None;
                     if let Some(ck) = checkpointing.as_mut() {
-                        let last = { let st = shared.checkpoint.lock(); st.updates.max(st.attempted) };
+                        let last = {
+                            let st = shared.checkpoint.lock();
+                            st.updates.max(st.attempted)
+                        };
                         if done >= last + ck.every_updates {
                             ck.save(&shared, &model, version, done, &rng, None);
                         }

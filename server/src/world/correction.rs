@@ -103,9 +103,7 @@ impl Correction {
     pub fn is_finite(&self) -> bool {
         match &self.eval {
             Evaluator::Stationary { outputs, .. } => outputs.iter().all(|o| {
-                o.mean.is_finite()
-                    && o.inv_lengthscales.iter().all(|v| v.is_finite() && *v > 0.0)
-                    && o.z_scaled.iter().chain(&o.weights).all(|v| v.is_finite())
+                o.mean.is_finite() && o.inv_lengthscales.iter().all(|v| v.is_finite() && *v > 0.0) && o.z_scaled.iter().chain(&o.weights).all(|v| v.is_finite())
             }),
             Evaluator::Exact(c) => c.caches.iter().all(|c| c.a().iter().all(|v| v.is_finite()) && c.mean_constant().is_finite()),
         }

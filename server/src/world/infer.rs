@@ -17,7 +17,10 @@ pub enum Post {
     Elu,
     Tanh,
     /// LayerNorm over the features (eps 1e-5, affine) and then tanh: the Q networks' first layer.
-    LayerNormTanh { gamma: Vec<f32>, beta: Vec<f32> },
+    LayerNormTanh {
+        gamma: Vec<f32>,
+        beta: Vec<f32>,
+    },
 }
 
 #[derive(Debug, Clone)]
@@ -50,9 +53,7 @@ impl DenseLayer {
             Post::LayerNormTanh { gamma, beta } => gamma.iter().chain(beta).all(|v| v.is_finite()),
             _ => true,
         };
-        post_ok
-            && self.bias.iter().all(|v| v.is_finite())
-            && (0..self.weight_t.ncols()).all(|j| self.weight_t.col_as_slice(j).iter().all(|v| v.is_finite()))
+        post_ok && self.bias.iter().all(|v| v.is_finite()) && (0..self.weight_t.ncols()).all(|j| self.weight_t.col_as_slice(j).iter().all(|v| v.is_finite()))
     }
 
     fn forward_into(&self, x: MatRef<'_, f32>, out: &mut Mat<f32>) {
@@ -174,9 +175,8 @@ mod tests {
     fn naive(layer: &DenseLayer, x: &[Vec<f32>]) -> Vec<Vec<f32>> {
         x.iter()
             .map(|row| {
-                let mut y: Vec<f32> = (0..layer.out_dim())
-                    .map(|o| layer.bias[o] + (0..layer.in_dim()).map(|i| row[i] * layer.weight_t[(i, o)]).sum::<f32>())
-                    .collect();
+                let mut y: Vec<f32> =
+                    (0..layer.out_dim()).map(|o| layer.bias[o] + (0..layer.in_dim()).map(|i| row[i] * layer.weight_t[(i, o)]).sum::<f32>()).collect();
                 match &layer.post {
                     Post::Identity => {}
                     Post::Elu => y.iter_mut().for_each(|v| *v = if *v > 0.0 { *v } else { v.exp_m1() }),

@@ -41,7 +41,6 @@ pub struct Snapshot {
 impl Snapshot {
     /// Whether every weight is finite (a model that is not is never published).
     pub fn is_finite(&self) -> bool {
-        [&self.dynamics, &self.reward, &self.q1, &self.q2, &self.policy].iter().all(|m| m.is_finite())
-            && self.correction.as_ref().is_none_or(|c| c.is_finite())
+        [&self.dynamics, &self.reward, &self.q1, &self.q2, &self.policy].iter().all(|m| m.is_finite()) && self.correction.as_ref().is_none_or(|c| c.is_finite())
     }
 }

@@ -106,7 +106,6 @@ fn vstack(parts: &[&Mat<f32>]) -> Mat<f32> {
     out
 }
 
-
 impl WorldModel {
     pub fn new(obs_dim: usize, act_dim: usize, cfg: &AgentConfig, rng: &mut impl Rng) -> anyhow::Result<Self> {
         let h = cfg.model.hidden_dim as usize;
@@ -249,9 +248,7 @@ impl WorldModel {
         let (_, next_a, _) = self.noisy_policy(&next, rng);
         let next_sa = state_action(next.as_ref(), next_a.as_ref());
         let (t1, t2) = rayon::join(|| self.q1_target.forward(next_sa.clone()).y, || self.q2_target.forward(next_sa.clone()).y);
-        let target: Vec<f32> = (0..h * n)
-            .map(|r| b.rewards[r] + b.continues[r] * self.discount * t1[(r, 0)].min(t2[(r, 0)]))
-            .collect();
+        let target: Vec<f32> = (0..h * n).map(|r| b.rewards[r] + b.continues[r] * self.discount * t1[(r, 0)].min(t2[(r, 0)])).collect();
 
         // Latent rollout z_{t+1} = M(z_t, a_t) from z_0 = s_0, not teacher-forced.
         let mut zs = vec![obs[0].clone()];
@@ -270,10 +267,8 @@ impl WorldModel {
             dyn_tapes.push(tape);
         }
         let sa = vstack(&(0..h).map(|t| state_action(zs[t].as_ref(), act[t].as_ref())).collect::<Vec<_>>().iter().collect::<Vec<_>>());
-        let (r_tape, (q1_tape, q2_tape)) = rayon::join(
-            || self.reward.net.forward(sa.clone()),
-            || rayon::join(|| self.q1.net.forward(sa.clone()), || self.q2.net.forward(sa.clone())),
-        );
+        let (r_tape, (q1_tape, q2_tape)) =
+            rayon::join(|| self.reward.net.forward(sa.clone()), || rayon::join(|| self.q1.net.forward(sa.clone()), || self.q2.net.forward(sa.clone())));
         let mut reward_loss = vec![0.0f32; n];
         let mut value_loss = vec![0.0f32; n];
         let mut priorities = vec![0.0f32; n];

@@ -47,24 +47,14 @@ pub trait Env: Send {
 }
 
 /// The ids `make` knows.
-pub const KNOWN_IDS: &[&str] = &[
-    "Pendulum-v1",
-    "InvertedPendulum-v5",
-    "Reacher-v5",
-    "Pusher-v5",
-    "Swimmer-v5",
-    "HalfCheetah-v5",
-];
+pub const KNOWN_IDS: &[&str] = &["Pendulum-v1", "InvertedPendulum-v5", "Reacher-v5", "Pusher-v5", "Swimmer-v5", "HalfCheetah-v5"];
 
 /// `gymnasium.make(id)` with default arguments.
 pub fn make(id: &str) -> Result<Box<dyn Env>, String> {
     match id {
         "Pendulum-v1" => Ok(Box::new(Pendulum::new())),
         _ if mujoco::IDS.contains(&id) => Ok(Box::new(MujocoEnv::new(id)?)),
-        _ => Err(format!(
-            "unknown environment id {id:?}; known ids: {}",
-            KNOWN_IDS.join(", ")
-        )),
+        _ => Err(format!("unknown environment id {id:?}; known ids: {}", KNOWN_IDS.join(", "))),
     }
 }
 
@@ -77,10 +67,7 @@ mod tests {
         let mut env = make("Pendulum-v1").unwrap();
         assert_eq!(env.id(), "Pendulum-v1");
         assert_eq!((env.observation_dim(), env.action_dim()), (3, 1));
-        assert_eq!(
-            (env.action_low(), env.action_high()),
-            (vec![-2.0], vec![2.0])
-        );
+        assert_eq!((env.action_low(), env.action_high()), (vec![-2.0], vec![2.0]));
         assert_eq!(env.max_episode_steps(), 200);
         assert_eq!(env.reset(Some(0)).len(), 3);
         assert_eq!(env.step(&[0.0]).observation.len(), 3);
@@ -89,9 +76,6 @@ mod tests {
     #[test]
     fn make_rejects_unknown_ids_listing_known_ones() {
         let err = make("CartPole-v1").err().unwrap();
-        assert!(
-            err.contains("CartPole-v1") && err.contains("Pendulum-v1"),
-            "{err}"
-        );
+        assert!(err.contains("CartPole-v1") && err.contains("Pendulum-v1"), "{err}");
     }
 }

@@ -44,13 +44,7 @@ const SPECS: [Spec; 5] = [
 ];
 
 /// The MuJoCo env ids, in `make`'s order.
-pub const IDS: [&str; 5] = [
-    "InvertedPendulum-v5",
-    "Reacher-v5",
-    "Pusher-v5",
-    "Swimmer-v5",
-    "HalfCheetah-v5",
-];
+pub const IDS: [&str; 5] = ["InvertedPendulum-v5", "Reacher-v5", "Pusher-v5", "Swimmer-v5", "HalfCheetah-v5"];
 
 /// Where the gymnasium package's MJCF files are: `GPMPC_GYM_ASSETS` at run time if set, else
 /// the venv that build.rs installed (re-installed with `scripts/setup-venv.sh` if it has gone).
@@ -61,16 +55,9 @@ pub fn assets_dir() -> Result<PathBuf, String> {
     let dir = PathBuf::from(env!("GPMPC_GYM_ASSETS"));
     if !dir.is_dir() {
         let setup = Path::new(env!("GPMPC_REPO_ROOT")).join("scripts/setup-venv.sh");
-        let status = std::process::Command::new("bash")
-            .arg(&setup)
-            .status()
-            .map_err(|e| format!("cannot run {}: {e}", setup.display()))?;
+        let status = std::process::Command::new("bash").arg(&setup).status().map_err(|e| format!("cannot run {}: {e}", setup.display()))?;
         if !status.success() || !dir.is_dir() {
-            return Err(format!(
-                "gymnasium's MuJoCo assets are missing at {} and {} did not restore them",
-                dir.display(),
-                setup.display()
-            ));
+            return Err(format!("gymnasium's MuJoCo assets are missing at {} and {} did not restore them", dir.display(), setup.display()));
         }
     }
     Ok(dir)
@@ -137,14 +124,10 @@ pub struct MujocoEnv {
 impl MujocoEnv {
     /// `gymnasium.make(id)` for one of [`IDS`].
     pub fn new(id: &str) -> Result<Self, String> {
-        let spec = SPECS
-            .iter()
-            .find(|s| s.id == id)
-            .ok_or_else(|| format!("not a MuJoCo env id: {id:?}"))?;
+        let spec = SPECS.iter().find(|s| s.id == id).ok_or_else(|| format!("not a MuJoCo env id: {id:?}"))?;
         install_log_handler();
         let path = assets_dir()?.join(spec.xml);
-        let model = MjModel::from_xml(&path)
-            .map_err(|e| format!("loading {}: {e}", path.display()))?;
+        let model = MjModel::from_xml(&path).map_err(|e| format!("loading {}: {e}", path.display()))?;
         let model = Arc::new(model);
         let data = MjData::new(model.clone());
         let m = model.ffi();
@@ -155,11 +138,7 @@ impl MujocoEnv {
         let range = model.actuator_ctrlrange();
         let ctrl_low = range.iter().map(|r| r[0] as f32).collect();
         let ctrl_high = range.iter().map(|r| r[1] as f32).collect();
-        let body = |name: &str| {
-            model
-                .name_to_id(MjtObjBase::mjOBJ_BODY, name)
-                .ok_or_else(|| format!("{}: no body {name:?}", spec.xml))
-        };
+        let body = |name: &str| model.name_to_id(MjtObjBase::mjOBJ_BODY, name).ok_or_else(|| format!("{}: no body {name:?}", spec.xml));
         let bodies = match spec.kind {
             Kind::Reacher => [body("fingertip")?, body("target")?, 0],
             Kind::Pusher => [body("tips_arm")?, body("object")?, body("goal")?],
@@ -278,18 +257,7 @@ impl MujocoEnv {
             Kind::Reacher => {
                 let xpos = self.data.xpos();
                 let d = sub3(&xpos[self.bodies[0]], &xpos[self.bodies[1]]);
-                vec![
-                    qpos[0].cos(),
-                    qpos[1].cos(),
-                    qpos[0].sin(),
-                    qpos[1].sin(),
-                    qpos[2],
-                    qpos[3],
-                    qvel[0],
-                    qvel[1],
-                    d[0],
-                    d[1],
-                ]
+                vec![qpos[0].cos(), qpos[1].cos(), qpos[0].sin(), qpos[1].sin(), qpos[2], qpos[3], qvel[0], qvel[1], d[0], d[1]]
             }
             Kind::Pusher => {
                 let xpos = self.data.xpos();
@@ -354,14 +322,7 @@ impl Env for MujocoEnv {
 
     fn step(&mut self, action: &[f32]) -> StepResult {
         assert!(self.was_reset, "{}: reset() must be called before step()", self.spec.id);
-        assert_eq!(
-            action.len(),
-            self.nu,
-            "{}: action must have {} elements, got {}",
-            self.spec.id,
-            self.nu,
-            action.len()
-        );
+        assert_eq!(action.len(), self.nu, "{}: action must have {} elements, got {}", self.spec.id, self.nu, action.len());
         let x_before = self.data.qpos()[0];
         // No clipping here, as in Gymnasium: MuJoCo clamps ctrl to ctrlrange itself.
         for (c, &a) in self.data.ctrl_mut().iter_mut().zip(action) {
@@ -402,12 +363,7 @@ impl Env for MujocoEnv {
             }
         };
         self.elapsed_steps += 1;
-        StepResult {
-            observation: obs,
-            reward,
-            terminated,
-            truncated: self.elapsed_steps >= self.spec.max_episode_steps,
-        }
+        StepResult { observation: obs, reward, terminated, truncated: self.elapsed_steps >= self.spec.max_episode_steps }
     }
 }
 

@@ -63,11 +63,7 @@ impl Default for Pendulum {
 impl Pendulum {
     pub fn new() -> Self {
         // An unseeded Gymnasium env draws its seed from OS entropy; any seed serves here.
-        Pendulum {
-            rng: NumpyGenerator::new(rand::random()),
-            state: None,
-            elapsed_steps: 0,
-        }
+        Pendulum { rng: NumpyGenerator::new(rand::random()), state: None, elapsed_steps: 0 }
     }
 
     /// (th, thdot) in float64, th not wrapped.
@@ -94,9 +90,7 @@ impl Pendulum {
 
     /// One step with the float32 observation; returns (obs, reward, truncated).
     pub fn step_f32(&mut self, action: f32) -> ([f32; 3], f64, bool) {
-        let (th, thdot) = self
-            .state
-            .expect("Pendulum-v1: reset() must be called before step()");
+        let (th, thdot) = self.state.expect("Pendulum-v1: reset() must be called before step()");
         let u = action.clamp(-MAX_TORQUE, MAX_TORQUE);
         // u is np.float32, so (NEP 50) both u-terms stay float32 until they meet a float64;
         // the Python constant is rounded to float32 from its float64 value.
@@ -109,11 +103,7 @@ impl Pendulum {
         self.state = Some((newth, newthdot));
         // TimeLimit keeps counting past the limit, so truncated stays true if stepped on.
         self.elapsed_steps += 1;
-        (
-            Self::observation(newth, newthdot),
-            -costs,
-            self.elapsed_steps >= MAX_EPISODE_STEPS,
-        )
+        (Self::observation(newth, newthdot), -costs, self.elapsed_steps >= MAX_EPISODE_STEPS)
     }
 }
 
@@ -143,19 +133,9 @@ impl Env for Pendulum {
         self.reset_f32(seed).iter().map(|&x| f64::from(x)).collect()
     }
     fn step(&mut self, action: &[f32]) -> StepResult {
-        assert_eq!(
-            action.len(),
-            1,
-            "Pendulum-v1: action must have 1 element, got {}",
-            action.len()
-        );
+        assert_eq!(action.len(), 1, "Pendulum-v1: action must have 1 element, got {}", action.len());
         let (obs, reward, truncated) = self.step_f32(action[0]);
-        StepResult {
-            observation: obs.iter().map(|&x| f64::from(x)).collect(),
-            reward,
-            terminated: false,
-            truncated,
-        }
+        StepResult { observation: obs.iter().map(|&x| f64::from(x)).collect(), reward, terminated: false, truncated }
     }
 }
 

@@ -38,9 +38,7 @@ fn hashmix(value: u32, hash_const: &mut u32) -> u32 {
 }
 
 fn mix(x: u32, y: u32) -> u32 {
-    let r = MIX_MULT_L
-        .wrapping_mul(x)
-        .wrapping_sub(MIX_MULT_R.wrapping_mul(y));
+    let r = MIX_MULT_L.wrapping_mul(x).wrapping_sub(MIX_MULT_R.wrapping_mul(y));
     r ^ (r >> XSHIFT)
 }
 
@@ -97,10 +95,7 @@ impl SeedSequence {
     /// `generate_state(n_words, np.uint64)`: numpy views the uint32 state as little-endian
     /// uint64, so word 2k is the low half.
     pub fn generate_state_u64(&self, n_words: usize) -> Vec<u64> {
-        self.generate_state_u32(2 * n_words)
-            .chunks_exact(2)
-            .map(|w| u64::from(w[0]) | (u64::from(w[1]) << 32))
-            .collect()
+        self.generate_state_u32(2 * n_words).chunks_exact(2).map(|w| u64::from(w[0]) | (u64::from(w[1]) << 32)).collect()
     }
 }
 
@@ -118,9 +113,7 @@ impl NumpyGenerator {
         let initseq = (u128::from(s[2]) << 64) | u128::from(s[3]);
         // rand_pcg's new() performs numpy's pcg_setseq_128_srandom_r: inc = initseq<<1 | 1,
         // then state = (inc + initstate) stepped once.
-        NumpyGenerator {
-            pcg: Pcg64::new(initstate, initseq),
-        }
+        NumpyGenerator { pcg: Pcg64::new(initstate, initseq) }
     }
 
     /// `bit_generator.random_raw()`.
@@ -191,68 +184,16 @@ mod tests {
     #[test]
     fn seed_sequence_matches_numpy() {
         let cases: [(u64, [u64; 4]); 6] = [
-            (
-                0,
-                [
-                    15793235383387715774,
-                    12390638538380655177,
-                    2361836109651742017,
-                    3188717715514472916,
-                ],
-            ),
-            (
-                1,
-                [
-                    7434755675892716031,
-                    10007452063617845036,
-                    5266248848659119178,
-                    15045448681910192573,
-                ],
-            ),
-            (
-                42,
-                [
-                    11465652750463011511,
-                    15382171918060459190,
-                    9018504550953525431,
-                    3703499796004394495,
-                ],
-            ),
-            (
-                12345,
-                [
-                    13091511679009522556,
-                    13538552136045918767,
-                    7269824232120749972,
-                    4520223790601600371,
-                ],
-            ),
+            (0, [15793235383387715774, 12390638538380655177, 2361836109651742017, 3188717715514472916]),
+            (1, [7434755675892716031, 10007452063617845036, 5266248848659119178, 15045448681910192573]),
+            (42, [11465652750463011511, 15382171918060459190, 9018504550953525431, 3703499796004394495]),
+            (12345, [13091511679009522556, 13538552136045918767, 7269824232120749972, 4520223790601600371]),
             // two-word entropy
-            (
-                1 << 32,
-                [
-                    5836529245451711556,
-                    8811601478698894690,
-                    4323349454413245209,
-                    13668837544996263139,
-                ],
-            ),
-            (
-                u64::MAX,
-                [
-                    12591116029944179981,
-                    1268942265879420026,
-                    1998214320288580263,
-                    12063755697402456310,
-                ],
-            ),
+            (1 << 32, [5836529245451711556, 8811601478698894690, 4323349454413245209, 13668837544996263139]),
+            (u64::MAX, [12591116029944179981, 1268942265879420026, 1998214320288580263, 12063755697402456310]),
         ];
         for (seed, want) in cases {
-            assert_eq!(
-                SeedSequence::new(seed).generate_state_u64(4),
-                want,
-                "seed {seed}"
-            );
+            assert_eq!(SeedSequence::new(seed).generate_state_u64(4), want, "seed {seed}");
         }
     }
 
@@ -261,14 +202,7 @@ mod tests {
     fn pcg64_stream_matches_numpy() {
         let mut g = NumpyGenerator::new(42);
         let got: Vec<u64> = (0..3).map(|_| g.next_u64()).collect();
-        assert_eq!(
-            got,
-            [
-                14276969152011380360,
-                8095878257575067585,
-                15838336090824644132
-            ]
-        );
+        assert_eq!(got, [14276969152011380360, 8095878257575067585, 15838336090824644132]);
     }
 
     // np.random.default_rng(s).standard_normal(2000) for s in (0, 7): every value, bit for bit,
@@ -294,10 +228,7 @@ mod tests {
     #[test]
     fn float_draws_match_numpy() {
         let mut g = NumpyGenerator::new(42);
-        assert_eq!(
-            g.uniform(-std::f64::consts::PI, std::f64::consts::PI),
-            1.721316619099806
-        );
+        assert_eq!(g.uniform(-std::f64::consts::PI, std::f64::consts::PI), 1.721316619099806);
         assert_eq!(g.random(), 0.4388784397520523);
     }
 }

@@ -11,18 +11,12 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 
 fn repo_root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../..")
-        .canonicalize()
-        .unwrap()
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..").canonicalize().unwrap()
 }
 
 fn python() -> PathBuf {
     let root = repo_root();
-    let out = Command::new("bash")
-        .arg(root.join("scripts/setup-venv.sh"))
-        .output()
-        .expect("cannot run scripts/setup-venv.sh");
+    let out = Command::new("bash").arg(root.join("scripts/setup-venv.sh")).output().expect("cannot run scripts/setup-venv.sh");
     assert!(
         out.status.success(),
         "scripts/setup-venv.sh failed ({}), the parity test needs Gymnasium:\n{}{}",
@@ -44,16 +38,11 @@ fn parse_hex_float(s: &str) -> f64 {
         "inf" => f64::INFINITY,
         "nan" => f64::NAN,
         _ => {
-            let body = body
-                .strip_prefix("0x")
-                .unwrap_or_else(|| panic!("bad hex float {s:?}"));
-            let (mant, exp) = body
-                .split_once('p')
-                .unwrap_or_else(|| panic!("bad hex float {s:?}"));
+            let body = body.strip_prefix("0x").unwrap_or_else(|| panic!("bad hex float {s:?}"));
+            let (mant, exp) = body.split_once('p').unwrap_or_else(|| panic!("bad hex float {s:?}"));
             let (int_part, frac) = mant.split_once('.').unwrap_or((mant, ""));
             let digits = format!("{int_part}{frac}");
-            let m =
-                u64::from_str_radix(&digits, 16).unwrap_or_else(|_| panic!("bad hex float {s:?}"));
+            let m = u64::from_str_radix(&digits, 16).unwrap_or_else(|_| panic!("bad hex float {s:?}"));
             let mut e: i32 = exp.parse::<i32>().unwrap() - 4 * frac.len() as i32;
             // m has at most 53 significant bits, so it converts exactly; scaling by powers of
             // two in steps that stay in the normal range keeps every product exact.
@@ -79,11 +68,7 @@ fn parse_hex_float(s: &str) -> f64 {
 }
 
 fn floats(v: &serde_json::Value) -> Vec<f64> {
-    v.as_array()
-        .unwrap()
-        .iter()
-        .map(|x| parse_hex_float(x.as_str().unwrap()))
-        .collect()
+    v.as_array().unwrap().iter().map(|x| parse_hex_float(x.as_str().unwrap())).collect()
 }
 
 fn same(a: f64, b: f64) -> bool {
@@ -151,11 +136,8 @@ fn mujoco_episodes(env_id: &str, seed: u64) -> Vec<Vec<Vec<f32>>> {
     let high = env.action_high();
     let n = env.action_dim();
     let max = env.max_episode_steps() as usize;
-    let mut uniform = |scale: f32, len: usize| -> Vec<Vec<f32>> {
-        (0..len)
-            .map(|_| high.iter().map(|&h| rng.random_range(-scale * h..scale * h)).collect())
-            .collect()
-    };
+    let mut uniform =
+        |scale: f32, len: usize| -> Vec<Vec<f32>> { (0..len).map(|_| high.iter().map(|&h| rng.random_range(-scale * h..scale * h)).collect()).collect() };
     let mut eps = Vec::new();
     if env_id == "InvertedPendulum-v5" {
         let mut obs = env.reset(Some(seed));
@@ -183,24 +165,11 @@ fn mujoco_episodes(env_id: &str, seed: u64) -> Vec<Vec<Vec<f32>>> {
     eps
 }
 
-fn gym_rollout(
-    python: &Path,
-    env_id: &str,
-    seed: u64,
-    eps: &[Vec<Vec<f32>>],
-) -> Vec<serde_json::Value> {
+fn gym_rollout(python: &Path, env_id: &str, seed: u64, eps: &[Vec<Vec<f32>>]) -> Vec<serde_json::Value> {
     // Widened to f64 so the shortest decimal that serde_json writes names the f32 value exactly
     // (Python parses to f64, then numpy rounds to float32: no double rounding this way).
-    let eps: Vec<Vec<Vec<f64>>> = eps
-        .iter()
-        .map(|ep| {
-            ep.iter()
-                .map(|a| a.iter().map(|&x| f64::from(x)).collect())
-                .collect()
-        })
-        .collect();
-    let req =
-        serde_json::json!({ "env": env_id, "seed": seed, "episodes": eps, "float_format": "hex" });
+    let eps: Vec<Vec<Vec<f64>>> = eps.iter().map(|ep| ep.iter().map(|a| a.iter().map(|&x| f64::from(x)).collect()).collect()).collect();
+    let req = serde_json::json!({ "env": env_id, "seed": seed, "episodes": eps, "float_format": "hex" });
     let mut child = Command::new(python)
         .arg(repo_root().join("scripts/gym_rollout.py"))
         // MuJoCo's Python side writes warnings to MUJOCO_LOG.TXT in its working directory.
@@ -216,16 +185,8 @@ fn gym_rollout(
     let writer = std::thread::spawn(move || stdin.write_all(&body));
     let out = child.wait_with_output().unwrap();
     writer.join().unwrap().unwrap();
-    assert!(
-        out.status.success(),
-        "gym_rollout.py failed:\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8(out.stdout)
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect()
+    assert!(out.status.success(), "gym_rollout.py failed:\n{}", String::from_utf8_lossy(&out.stderr));
+    String::from_utf8(out.stdout).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect()
 }
 
 fn same_vec(a: &[f64], b: &[f64]) -> bool {
@@ -246,12 +207,7 @@ fn state_mismatch(env: &dyn gpmpc_envs::Env, want: &serde_json::Value) -> Option
     }
 }
 
-fn check_env(
-    python: &Path,
-    env_id: &str,
-    seeds: &[u64],
-    episodes: fn(&str, u64) -> Vec<Vec<Vec<f32>>>,
-) -> (usize, usize, usize) {
+fn check_env(python: &Path, env_id: &str, seeds: &[u64], episodes: fn(&str, u64) -> Vec<Vec<Vec<f32>>>) -> (usize, usize, usize) {
     let mut steps = 0usize;
     let mut resets = 0usize;
     let mut truncations = 0usize;
@@ -268,21 +224,15 @@ fn check_env(
             let got = env.reset(if i == 0 { Some(seed) } else { None });
             let want_obs = floats(&want["reset"]);
             resets += 1;
-            if got.len() != want_obs.len() || !got.iter().zip(&want_obs).all(|(a, b)| same(*a, *b))
-            {
-                mismatches.push(format!(
-                    "seed {seed} ep {i} reset: rust {got:?} gym {want_obs:?}"
-                ));
+            if got.len() != want_obs.len() || !got.iter().zip(&want_obs).all(|(a, b)| same(*a, *b)) {
+                mismatches.push(format!("seed {seed} ep {i} reset: rust {got:?} gym {want_obs:?}"));
             }
             if let Some(m) = state_mismatch(env.as_ref(), want) {
                 mismatches.push(format!("seed {seed} ep {i} reset: {m}"));
             }
             for (t, a) in ep.iter().enumerate() {
                 let want = lines.next().expect("rollout ended early");
-                assert_eq!(
-                    (want["episode"].as_u64(), want["t"].as_u64()),
-                    (Some(i as u64), Some(t as u64))
-                );
+                assert_eq!((want["episode"].as_u64(), want["t"].as_u64()), (Some(i as u64), Some(t as u64)));
                 let r = env.step(a);
                 let want_obs = floats(&want["obs"]);
                 let want_rew = parse_hex_float(want["reward"].as_str().unwrap());
@@ -294,16 +244,8 @@ fn check_env(
                 if let Some(m) = state_mismatch(env.as_ref(), want) {
                     mismatches.push(format!("seed {seed} ep {i} t {t}: {m}"));
                 }
-                let obs_ok = r.observation.len() == want_obs.len()
-                    && r.observation
-                        .iter()
-                        .zip(&want_obs)
-                        .all(|(a, b)| same(*a, *b));
-                if !obs_ok
-                    || !same(r.reward, want_rew)
-                    || r.terminated != want_term
-                    || r.truncated != want_trunc
-                {
+                let obs_ok = r.observation.len() == want_obs.len() && r.observation.iter().zip(&want_obs).all(|(a, b)| same(*a, *b));
+                if !obs_ok || !same(r.reward, want_rew) || r.terminated != want_term || r.truncated != want_trunc {
                     mismatches.push(format!(
                         "seed {seed} ep {i} t {t} action {a:?}: rust obs {:?} r {:e} term {} trunc {} | \
                          gym obs {want_obs:?} r {want_rew:e} term {want_term} trunc {want_trunc}",
@@ -323,38 +265,19 @@ fn check_env(
         mismatches.is_empty(),
         "{} of {steps} steps/resets differ from Gymnasium; first ones:\n{}",
         mismatches.len(),
-        mismatches
-            .iter()
-            .take(10)
-            .cloned()
-            .collect::<Vec<_>>()
-            .join("\n")
+        mismatches.iter().take(10).cloned().collect::<Vec<_>>().join("\n")
     );
     (steps, terminations, truncations)
 }
 
 #[test]
 fn hex_float_parser_is_exact() {
-    for x in [
-        0.0,
-        -0.0,
-        1.0,
-        -2.5,
-        0.1,
-        1e-310,
-        5e-324,
-        f64::MAX,
-        f64::MIN_POSITIVE,
-        std::f64::consts::PI,
-    ] {
+    for x in [0.0, -0.0, 1.0, -2.5, 0.1, 1e-310, 5e-324, f64::MAX, f64::MIN_POSITIVE, std::f64::consts::PI] {
         let hex = hexf(x);
         assert!(same(parse_hex_float(&hex), x), "{x:e} via {hex}");
     }
     // Pendulum's reset obs[0] for seed 42, as Python printed both forms.
-    assert!(same(
-        parse_hex_float("-0x1.331a540000000p-3"),
-        -0.14995256066322327
-    ));
+    assert!(same(parse_hex_float("-0x1.331a540000000p-3"), -0.14995256066322327));
     assert_eq!(parse_hex_float("inf"), f64::INFINITY);
     assert!(parse_hex_float("nan").is_nan());
 }

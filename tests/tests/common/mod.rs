@@ -96,15 +96,7 @@ pub fn small_config(mode: proto::Mode, seed_steps: u32) -> AgentConfig {
 
 /// Pendulum-v1's spec: 3 observations, 1 action in [-2, 2].
 pub fn pendulum_spec(name: &str, config: AgentConfig) -> SessionSpec {
-    SessionSpec {
-        name: name.into(),
-        observation_dim: 3,
-        action_dim: 1,
-        action_low: vec![-2.0],
-        action_high: vec![2.0],
-        seed: 7,
-        config: Some(config),
-    }
+    SessionSpec { name: name.into(), observation_dim: 3, action_dim: 1, action_low: vec![-2.0], action_high: vec![2.0], seed: 7, config: Some(config) }
 }
 
 /// A fresh folder under the system temp dir; removed (with its contents) on drop.
@@ -165,11 +157,9 @@ pub fn run_bounded(cmd: &mut Command, timeout: Duration) -> Output {
     let stderr = err.join().expect("stderr reader");
     match status {
         Some(status) => Output { status, stdout, stderr },
-        None => panic!(
-            "{what} ran past {timeout:?} and was killed\nstdout:\n{}\nstderr:\n{}",
-            String::from_utf8_lossy(&stdout),
-            String::from_utf8_lossy(&stderr)
-        ),
+        None => {
+            panic!("{what} ran past {timeout:?} and was killed\nstdout:\n{}\nstderr:\n{}", String::from_utf8_lossy(&stdout), String::from_utf8_lossy(&stderr))
+        }
     }
 }
 
@@ -184,10 +174,8 @@ pub fn venv_python_with(packages: &[&str], timeout: Duration) -> PathBuf {
     let root = repo_root();
     let setup = run_bounded(Command::new("bash").arg(root.join("scripts/setup-venv.sh")).current_dir(&root), timeout);
     assert!(setup.status.success(), "scripts/setup-venv.sh failed:\n{}", text(&setup));
-    let install = run_bounded(
-        Command::new(root.join(".venv/bin/pip")).args(["install", "--disable-pip-version-check"]).args(packages).current_dir(&root),
-        timeout,
-    );
+    let install =
+        run_bounded(Command::new(root.join(".venv/bin/pip")).args(["install", "--disable-pip-version-check"]).args(packages).current_dir(&root), timeout);
     assert!(install.status.success(), "pip install {packages:?} failed:\n{}", text(&install));
     root.join(".venv/bin/python")
 }
