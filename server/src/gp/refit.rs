@@ -298,6 +298,18 @@ mod tests {
     }
 
     #[test]
+    fn a_raised_cancel_flag_stops_the_refit() {
+        let (x, y) = data(200, 2, 2, 43);
+        let mut model = MultiOutputGp::new(Kernel::new(KernelKind::Rbf, 2), 2, 0.01);
+        let flag = Arc::new(AtomicBool::new(true));
+        let cfg = RefitConfig { subsample: 50, adam_steps: 3, m_max: 20, cancel: Some(flag.clone()), ..Default::default() };
+        let mut rng = Pcg64Mcg::seed_from_u64(3);
+        assert!(matches!(refit(&mut model, x.as_ref(), y.as_ref(), &cfg, &mut rng), Err(GpError::Cancelled)));
+        flag.store(false, Ordering::Relaxed);
+        assert!(refit(&mut model, x.as_ref(), y.as_ref(), &cfg, &mut rng).is_ok());
+    }
+
+    #[test]
     fn refit_with_bad_targets_is_an_error() {
         let (x, mut y) = data(50, 2, 2, 42);
         y[(7, 1)] = f64::NAN;

@@ -188,7 +188,7 @@ impl PlannerService {
             let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| job_session.plan(&obs, episode_start, explore, deadline, Some(&abandoned))))
                 .unwrap_or_else(|p| {
                     metrics().panics_caught.inc();
-                    let why = crate::panic_message(&p);
+                    let why = crate::panic_message(&*p);
                     tracing::error!(session = %job_session.id, panic = %why, "a plan panicked");
                     Err(PlanError::Panicked(why))
                 });

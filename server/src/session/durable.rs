@@ -316,7 +316,7 @@ impl Registry {
             // A panic while rebuilding one session (a bug, or files no check foresaw) skips
             // that session instead of taking the server down with it.
             let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| restore_one(dir, &d.config, admitted)))
-                .unwrap_or_else(|p| Err(anyhow::anyhow!("restoring panicked: {}", crate::panic_message(&p))));
+                .unwrap_or_else(|p| Err(anyhow::anyhow!("restoring panicked: {}", crate::panic_message(&*p))));
             match outcome {
                 Ok((session, bytes)) => {
                     let mut inner = self.inner.write();

@@ -160,7 +160,7 @@ impl Session {
             let run = std::panic::AssertUnwindSafe(move || crate::train::run_trainer_with(thread_shared, model, rng, checkpointing, spec_seed, restored_gp));
             // A panic stops this session's training (reported in its status), not the server.
             if let Err(p) = std::panic::catch_unwind(run) {
-                let why = crate::panic_message(&p);
+                let why = crate::panic_message(&*p);
                 crate::metrics::metrics().panics_caught.inc();
                 tracing::error!(panic = %why, "a trainer panicked; the session serves its last model");
                 *shared.state.lock() = crate::train::TrainerState::Failed(format!("the trainer panicked: {why}"));
@@ -613,6 +613,32 @@ mod tests {
         assert_eq!(s.current_snapshot().version, good.version);
         assert_eq!((gp.refits_done, gp.refits_failed), (2, 1), "{gp:?}");
         assert!(gp.active && gp.last_error.contains("non-finite"), "{gp:?}");
+        assert_plans_ok(&s);
+        s.shutdown();
+    }
+
+    #[test]
+    fn a_panicking_trainer_stops_its_session_training_not_the_process() {
+        let s = session("none");
+        s.inject_fault(Fault::Panic);
+        let ts = (0..25u64).map(|t| StoredTransition {
+            episode: 0,
+            step: t,
+            obs: vec![0.1 * t as f32, 0.0],
+            action: vec![0.0],
+            reward: 0.0,
+            next_obs: vec![0.1 * t as f32, 0.1],
+            terminated: false,
+            truncated: false,
+        });
+        s.store(ts).unwrap();
+        let t0 = Instant::now();
+        while !s.status().trainer_state.contains("panicked") {
+            assert!(t0.elapsed() < Duration::from_secs(30), "{}", s.status().trainer_state);
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        assert!(s.status().trainer_state.contains("injected fault"), "{}", s.status().trainer_state);
+        assert!(crate::metrics::metrics().panics_caught.get() >= 1);
         assert_plans_ok(&s);
         s.shutdown();
     }

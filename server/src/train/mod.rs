@@ -100,6 +100,8 @@ pub enum Fault {
     NonFiniteWeights,
     /// The next refit's inducing-point Cholesky fails as an indefinite K_ZZ would.
     FailingCholesky,
+    /// The next gradient update panics, as a bug in a training step would.
+    Panic,
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -407,6 +409,9 @@ pub fn run_trainer_with(
         };
         if matches!(*shared.state.lock(), TrainerState::Seeding | TrainerState::Idle) {
             *shared.state.lock() = TrainerState::Training;
+        }
+        if shared.take_fault(Fault::Panic) {
+            panic!("injected fault: a training step panicked");
         }
         let outcome = match model.update(&batch, &mut rng) {
             Ok(o) => o,
