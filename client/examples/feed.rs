@@ -40,7 +40,7 @@ async fn main() -> anyhow::Result<()> {
         let id = client.create_session(spec).await?.session_id;
         let batch: Vec<proto::Transition> = (0..args.transitions)
             .map(|n| {
-                let th: f32 = rng.random_range(-3.14..3.14);
+                let th: f32 = rng.random_range(-std::f32::consts::PI..std::f32::consts::PI);
                 let w: f32 = rng.random_range(-8.0..8.0);
                 proto::Transition {
                     session_id: id.clone(),

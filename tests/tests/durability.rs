@@ -221,7 +221,6 @@ async fn a_gp_session_killed_after_a_refit_comes_back_with_its_correction() {
             explore: true,
             episode_start: true,
             wait_for_transitions: Some(20 * (e + 1)),
-            ..Default::default()
         };
         c.plan_with(req, None).await.unwrap();
     }
@@ -255,7 +254,6 @@ async fn a_gp_session_killed_after_a_refit_comes_back_with_its_correction() {
         explore: true,
         episode_start: true,
         wait_for_transitions: Some(60),
-        ..Default::default()
     };
     let p = c.plan_with(req, None).await.unwrap();
     let s = c.status(&id).await.unwrap();

@@ -278,7 +278,6 @@ async fn gp_corrected_lockstep_session_refits_after_each_episode() {
             explore: true,
             episode_start: true,
             wait_for_transitions: Some(sent),
-            ..Default::default()
         };
         let p = c.plan_with(req, None).await.unwrap();
         assert!(p.action.iter().all(|a| a.is_finite() && (-2.0..=2.0).contains(a)), "{p:?}");
@@ -289,7 +288,7 @@ async fn gp_corrected_lockstep_session_refits_after_each_episode() {
         assert!(gp.active && gp.last_error.is_empty(), "{gp:?}");
         assert_eq!(gp.refit_transitions, sent, "the refit conditioned on every stored transition");
         assert_eq!(gp.num_inducing_points.len(), 4, "3 next-state outputs + reward");
-        assert!(gp.num_inducing_points.iter().all(|&m| m >= 1 && m <= 24), "{gp:?}");
+        assert!(gp.num_inducing_points.iter().all(|&m| (1..=24).contains(&m)), "{gp:?}");
         assert!(gp.last_refit_seconds > 0.0 && gp.last_mll.is_finite(), "{gp:?}");
         assert_eq!(s.updates_done, s.updates_due);
         assert_eq!(p.model_version, s.model_version, "the plan used the refit's snapshot");

@@ -82,7 +82,7 @@ impl VariationalCache {
         if !all_finite(z) || !all_finite(x) || y.iter().any(|v| !v.is_finite()) {
             return Err(GpError::NonFinite("variational cache inputs"));
         }
-        if !(noise.is_finite() && noise > 0.0) || !mean.is_finite() || kernel.params().iter().any(|p| !p.is_finite()) {
+        if !(noise.is_finite() && noise > 0.0 && mean.is_finite()) || kernel.params().iter().any(|p| !p.is_finite()) {
             return Err(GpError::NonFinite("variational cache hyperparameters"));
         }
         let par = opts.par;

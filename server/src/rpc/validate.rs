@@ -182,7 +182,6 @@ mod props {
             std_schedule_start: f[4],
             std_schedule_end: f[5],
             discount: f[6],
-            ..Default::default()
         });
         let training = (proptest::collection::vec(opt_u32(), 4), proptest::collection::vec(opt_f32(), 10)).prop_map(|(u, f)| pb::TrainingConfig {
             batch_size: u[0],
@@ -199,9 +198,8 @@ mod props {
             per_alpha: f[7],
             per_beta: f[8],
             updates_per_step: f[9],
-            ..Default::default()
         });
-        let model = opt_u32().prop_map(|hidden_dim| pb::ModelConfig { hidden_dim, ..Default::default() });
+        let model = opt_u32().prop_map(|hidden_dim| pb::ModelConfig { hidden_dim });
         proptest::option::of(
             (proptest::option::of(planner), proptest::option::of(model), proptest::option::of(training), prop_oneof![0i32..3, any::<i32>()])
                 .prop_map(|(planner, model, training, mode)| pb::AgentConfig { planner, model, training, mode, ..Default::default() }),

@@ -429,7 +429,7 @@ pub fn run_trainer_with(
         let done = done + 1;
         shared.updates_done.store(done, Ordering::SeqCst);
         // Once a correction is live, weights travel only with the refit fitted to them.
-        if !gp_published && (done == due || done % PUBLISH_EVERY == 0) {
+        if !gp_published && (done == due || done.is_multiple_of(PUBLISH_EVERY)) {
             let snap = model.snapshot(version + 1, done).map(|mut s| {
                 shared.maybe_poison(&mut s);
                 s

@@ -381,7 +381,7 @@ impl Net {
                 dh1
             }
         };
-        if let Some(g) = grads.as_deref_mut() {
+        if let Some(g) = grads {
             accumulate(&mut g.w[0], tape.x.as_ref().transpose(), du0.as_ref());
             add_col_sums(&mut g.b[0], &du0);
         }
