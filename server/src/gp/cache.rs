@@ -24,7 +24,7 @@ use faer::{Accum, Mat, MatMut, MatRef, Par};
 
 use super::kernel::{Kernel, Prepared};
 use super::linalg::{psd_safe_cholesky, Cholesky, GpError, JitterLadder};
-use super::vec::after_faer;
+use crate::simd::clear_upper_state;
 
 /// How to build a [`VariationalCache`].
 #[derive(Debug, Clone, Copy)]
@@ -130,7 +130,7 @@ impl VariationalCache {
                 par,
             );
             matmul(cvec.as_mut(), Accum::Add, at.as_ref(), MatRef::from_column_major_slice(&rb, b, 1), inv_noise, par);
-            after_faer();
+            clear_upper_state();
             start = end;
         }
         drop((kb, at));
@@ -202,7 +202,7 @@ impl VariationalCache {
         self.kernel.cross_prepared(&xsp, 0..t, &self.zp, &mut kxz);
         let mut out = vec![self.mean; t];
         matmul(MatMut::from_column_major_slice_mut(&mut out, t, 1), Accum::Add, kxz.as_ref(), MatRef::from_column_major_slice(&self.a, m, 1), 1.0, Par::Seq);
-        after_faer();
+        clear_upper_state();
         out
     }
 
@@ -242,7 +242,7 @@ impl VariationalCache {
         matmul(t.as_mut(), Accum::Replace, l.transpose(), MatRef::from_column_major_slice(&self.a, m, 1), 1.0, Par::Seq);
         let mut out = Mat::<f64>::zeros(m, 1);
         matmul(out.as_mut(), Accum::Replace, l, t.as_ref(), 1.0, Par::Seq);
-        after_faer();
+        clear_upper_state();
         Some(out.col_as_slice(0).to_vec())
     }
 
@@ -255,7 +255,7 @@ impl VariationalCache {
         let m = self.num_inducing();
         let mut s = Mat::<f64>::zeros(m, m);
         matmul(s.as_mut(), Accum::Replace, g.as_ref().transpose(), g.as_ref(), 1.0, Par::Seq);
-        after_faer();
+        clear_upper_state();
         Some(s)
     }
 }

@@ -17,7 +17,7 @@ use rayon::prelude::*;
 
 use super::kernel::{Kernel, Prepared};
 use super::linalg::{psd_safe_cholesky, Cholesky, GpError, JitterLadder};
-use super::vec::after_faer;
+use crate::simd::clear_upper_state;
 
 /// Lower bound of the noise variance (GPyTorch `GaussianLikelihood` default constraint).
 pub const NOISE_FLOOR: f64 = 1e-4;
@@ -211,7 +211,7 @@ impl ExactPosterior {
         self.kernel.cross_prepared(&self.x, 0..n, &xsp, &mut kxs);
         let mut mean = Mat::<f64>::zeros(t, 1);
         matmul(mean.as_mut(), Accum::Replace, kxs.as_ref().transpose(), MatRef::from_column_major_slice(&self.alpha, n, 1), 1.0, Par::Seq);
-        after_faer();
+        clear_upper_state();
         self.chol.solve_l_in_place(kxs.as_mut(), Par::Seq);
         let kss = self.kernel.diag_value();
         let means = (0..t).map(|i| self.mean + mean[(i, 0)]).collect();

@@ -13,7 +13,8 @@ use rand::Rng;
 
 use super::kernel::Kernel;
 use super::linalg::GpError;
-use super::vec::{after_faer, argmax_unmasked, min_sqdist_update, multiversion};
+use crate::simd::double::{argmax_unmasked, min_sqdist_update};
+use crate::simd::{clear_upper_state, multiversion};
 
 /// A partial pivoted Cholesky factorisation K ≈ L Lᵀ.
 #[derive(Debug, Clone)]
@@ -128,7 +129,7 @@ impl Speculation {
                 let s = self.members.len();
                 let g = Mat::<f64>::from_fn(k, s, |j, c| l[(self.members[c], j)]);
                 matmul(self.y.as_mut().subcols_mut(0, s), Accum::Replace, l.as_ref().subcols(0, k), g.as_ref(), 1.0, Par::Seq);
-                after_faer();
+                clear_upper_state();
                 self.base = k;
                 0
             }
@@ -141,7 +142,7 @@ impl Speculation {
             let lp: Vec<f64> = (self.base..k).map(|j| l[(p, j)]).collect();
             let c = MatMut::from_column_major_slice_mut(col, n, 1);
             matmul(c, Accum::Add, l.as_ref().subcols(self.base, k - self.base), MatRef::from_column_major_slice(&lp, k - self.base, 1), -1.0, Par::Seq);
-            after_faer();
+            clear_upper_state();
         }
         // p is chosen now: free its slot so a stale entry is never matched again.
         self.members[slot] = usize::MAX;

@@ -23,7 +23,8 @@ use std::ops::Range;
 
 use faer::{Mat, MatRef};
 
-use super::vec::{matern_from_r2, multiversion, scaled_exp, sqdist_to_4_points, sqdist_to_point};
+use crate::simd::double::{matern_from_r2, scaled_exp, sqdist_to_4_points, sqdist_to_point};
+use crate::simd::multiversion;
 
 /// Which covariance function.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -558,7 +559,7 @@ impl Kernel {
         }
         let mut mx = Mat::<f64>::zeros(n, self.dim);
         faer::linalg::matmul::matmul(mx.as_mut(), faer::Accum::Replace, m.as_ref(), xc.as_ref(), 1.0, faer::Par::Seq);
-        super::vec::after_faer();
+        crate::simd::clear_upper_state();
         let mut sums = vec![0.0; n];
         for b in 0..n {
             let col = m.col_as_slice(b);

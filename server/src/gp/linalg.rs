@@ -14,7 +14,7 @@ use faer::linalg::triangular_solve::{solve_lower_triangular_in_place, solve_uppe
 use faer::reborrow::ReborrowMut;
 use faer::{Mat, MatMut, MatRef, Par};
 
-use super::vec::after_faer;
+use crate::simd::clear_upper_state;
 
 /// Why a GP computation produced no result.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -99,7 +99,7 @@ pub fn psd_safe_cholesky(a: MatRef<'_, f64>, ladder: &JitterLadder, par: Par, wh
             l[(j, j)] += jitter;
         }
         let ok = cholesky_in_place(l.as_mut(), LltRegularization::default(), par, MemStack::new(&mut mem), Default::default()).is_ok();
-        after_faer();
+        clear_upper_state();
         if ok {
             // faer may use the strict upper triangle as workspace: clear it so `l` is L itself.
             let mut finite = true;
@@ -130,13 +130,13 @@ impl Cholesky {
     /// `rhs ← L⁻¹ rhs`.
     pub fn solve_l_in_place(&self, rhs: MatMut<'_, f64>, par: Par) {
         solve_lower_triangular_in_place(self.l.as_ref(), rhs, par);
-        after_faer();
+        clear_upper_state();
     }
 
     /// `rhs ← L⁻ᵀ rhs`.
     pub fn solve_lt_in_place(&self, rhs: MatMut<'_, f64>, par: Par) {
         solve_upper_triangular_in_place(self.l.as_ref().transpose(), rhs, par);
-        after_faer();
+        clear_upper_state();
     }
 
     /// `rhs ← (L Lᵀ)⁻¹ rhs`.
@@ -159,7 +159,7 @@ impl Cholesky {
         let mut inv = Mat::<f64>::zeros(n, n);
         let mut mem = MemBuffer::new(llt_inverse_scratch::<f64>(n, par));
         llt_inverse(inv.as_mut(), self.l.as_ref(), par, MemStack::new(&mut mem));
-        after_faer();
+        clear_upper_state();
         // faer writes the lower triangle.
         for j in 0..n {
             for i in j + 1..n {

@@ -18,7 +18,6 @@ pub mod inducing;
 pub mod kernel;
 pub mod linalg;
 pub mod refit;
-mod vec;
 
 pub use cache::{CacheOptions, VariationalCache};
 pub use exact::{Adam, ExactGp, ExactPosterior, MultiOutputGp, NOISE_FLOOR};

@@ -1,11 +1,7 @@
-//! Vectorised f32 math for the planning hot path: exp, ELU, tanh over slices, and the GP
-//! correction's kernel sums (Σ_j w_j k(x_i, z_j) for a stationary kernel).
-//!
-//! Hand-written because no crate offers a branch-free f32 exp that LLVM vectorises: libm's
-//! scalar calls make an ELU over 537×256 activations cost as much as the 256×256 product
-//! before it. The loops below are plain Rust that LLVM turns
-//! into AVX-512 or AVX2/FMA code inside `#[target_feature]` functions chosen at run time, so the binary
-//! still runs on any x86-64 (and on other targets through the portable path).
+//! f32 loops of the planner: exp, ELU and tanh over slices, and the GP correction's fused
+//! kernel sums (Σ_j w_j k(x_i, z_j) for a stationary kernel).
+
+use super::multiversion;
 
 /// e^x with a relative error below 2e-7 on [-87, 88]; saturates outside.
 #[inline(always)]
@@ -49,56 +45,32 @@ fn tanh_one(x: f32) -> f32 {
     1.0 - 2.0 / (exp_approx(2.0 * x) + 1.0)
 }
 
-macro_rules! dispatch {
-    ($name:ident, $portable:ident, $avx2:ident, $avx512:ident, $body:expr) => {
-        fn $portable(xs: &mut [f32], bias: f32) {
-            let f = $body;
-            for x in xs.iter_mut() {
-                *x = f(*x + bias);
-            }
+multiversion! {
+    /// Adds `bias` to every element, then applies ELU in place.
+    pub fn bias_elu(xs: &mut [f32], bias: f32) {
+        for x in xs.iter_mut() {
+            *x = elu_one(*x + bias);
         }
-
-        #[cfg(target_arch = "x86_64")]
-        #[target_feature(enable = "avx2,fma")]
-        unsafe fn $avx2(xs: &mut [f32], bias: f32) {
-            let f = $body;
-            for x in xs.iter_mut() {
-                *x = f(*x + bias);
-            }
-        }
-
-        #[cfg(target_arch = "x86_64")]
-        #[target_feature(enable = "avx512f,avx2,fma")]
-        unsafe fn $avx512(xs: &mut [f32], bias: f32) {
-            let f = $body;
-            for x in xs.iter_mut() {
-                *x = f(*x + bias);
-            }
-        }
-
-        /// Adds `bias` to every element, then applies the activation in place.
-        pub fn $name(xs: &mut [f32], bias: f32) {
-            #[cfg(target_arch = "x86_64")]
-            {
-                if has_avx512() {
-                    // SAFETY: the CPU supports the features the function was compiled for.
-                    unsafe { $avx512(xs, bias) };
-                    return;
-                }
-                if has_avx2_fma() {
-                    // SAFETY: the CPU supports the features the function was compiled for.
-                    unsafe { $avx2(xs, bias) };
-                    return;
-                }
-            }
-            $portable(xs, bias)
-        }
-    };
+    }
 }
 
-dispatch!(bias_elu, bias_elu_portable, bias_elu_avx2, bias_elu_avx512, elu_one);
-dispatch!(bias_tanh, bias_tanh_portable, bias_tanh_avx2, bias_tanh_avx512, tanh_one);
-dispatch!(bias_identity, bias_identity_portable, bias_identity_avx2, bias_identity_avx512, |x: f32| x);
+multiversion! {
+    /// Adds `bias` to every element, then applies tanh in place.
+    pub fn bias_tanh(xs: &mut [f32], bias: f32) {
+        for x in xs.iter_mut() {
+            *x = tanh_one(*x + bias);
+        }
+    }
+}
+
+multiversion! {
+    /// Adds `bias` to every element.
+    pub fn bias_identity(xs: &mut [f32], bias: f32) {
+        for x in xs.iter_mut() {
+            *x += bias;
+        }
+    }
+}
 
 /// Radial profile of a stationary kernel with unit output scale, as a function of the squared
 /// lengthscale-scaled distance r².
@@ -174,102 +146,21 @@ fn kernel_sum_body(p: Profile, x: &[f32], n: usize, z: &[f32], d: usize, w: &[f3
     }
 }
 
-fn kernel_sum_portable(p: Profile, x: &[f32], n: usize, z: &[f32], d: usize, w: &[f32], acc: &mut [f32]) {
-    kernel_sum_body(p, x, n, z, d, w, acc)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn kernel_sum_avx2(p: Profile, x: &[f32], n: usize, z: &[f32], d: usize, w: &[f32], acc: &mut [f32]) {
-    // One monomorphised loop per profile, so the profile's branch is outside the hot loop.
-    match p {
-        Profile::Rbf => kernel_sum_body(Profile::Rbf, x, n, z, d, w, acc),
-        Profile::Matern12 => kernel_sum_body(Profile::Matern12, x, n, z, d, w, acc),
-        Profile::Matern32 => kernel_sum_body(Profile::Matern32, x, n, z, d, w, acc),
-        Profile::Matern52 => kernel_sum_body(Profile::Matern52, x, n, z, d, w, acc),
-    }
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,avx2,fma")]
-unsafe fn kernel_sum_avx512(p: Profile, x: &[f32], n: usize, z: &[f32], d: usize, w: &[f32], acc: &mut [f32]) {
-    match p {
-        Profile::Rbf => kernel_sum_body(Profile::Rbf, x, n, z, d, w, acc),
-        Profile::Matern12 => kernel_sum_body(Profile::Matern12, x, n, z, d, w, acc),
-        Profile::Matern32 => kernel_sum_body(Profile::Matern32, x, n, z, d, w, acc),
-        Profile::Matern52 => kernel_sum_body(Profile::Matern52, x, n, z, d, w, acc),
-    }
-}
-
-/// `acc[i] += Σ_j w[j] · profile(‖x_i − z_j‖²)` for the `n` points whose `d` coordinates are
-/// the columns of `x` (column-major, `x[k * n + i]`) and the `m = w.len()` points of `z`
-/// (row-major, `z[j * d + k]`); both already divided by the lengthscales.
-///
-/// Fused (distance, profile, weighted sum) so no `n × m` kernel matrix is written: at the
-/// planner's 537 rows and m ≤ 1,024 the whole working set stays in L1/L2.
-pub fn kernel_sum(p: Profile, x: &[f32], n: usize, z: &[f32], d: usize, w: &[f32], acc: &mut [f32]) {
-    assert!(x.len() >= n * d && z.len() == w.len() * d && acc.len() >= n, "kernel_sum: shapes");
-    #[cfg(target_arch = "x86_64")]
-    {
-        if has_avx512() {
-            // SAFETY: the CPU supports the features the function was compiled for.
-            unsafe { kernel_sum_avx512(p, x, n, z, d, w, acc) };
-            return;
-        }
-        if has_avx2_fma() {
-            // SAFETY: the CPU supports the features the function was compiled for.
-            unsafe { kernel_sum_avx2(p, x, n, z, d, w, acc) };
-            return;
-        }
-    }
-    kernel_sum_portable(p, x, n, z, d, w, acc)
-}
-
-/// CPU feature checks, cached; shared with the GP module's f64 loops.
-#[cfg(target_arch = "x86_64")]
-pub(crate) fn has_avx512() -> bool {
-    use std::sync::OnceLock;
-    static HAS: OnceLock<bool> = OnceLock::new();
-    *HAS.get_or_init(|| is_x86_feature_detected!("avx512f") && has_avx2_fma())
-}
-
-#[cfg(target_arch = "x86_64")]
-pub(crate) fn has_avx2_fma() -> bool {
-    use std::sync::OnceLock;
-    static HAS: OnceLock<bool> = OnceLock::new();
-    *HAS.get_or_init(|| is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma"))
-}
-
-/// Clears the upper halves of the vector registers after an AVX-512 matrix product.
-///
-/// faer's AVX-512 kernels leave the upper state dirty; on this machine, legacy-SSE code that
-/// runs next on the same thread (libm, formatting, our portable fallbacks) was measured ~50×
-/// slower until `vzeroupper` ran.
-#[inline(always)]
-pub fn clear_upper_state() {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if has_avx2_fma() {
-            // SAFETY: AVX is present (implied by AVX2).
-            unsafe { std::arch::x86_64::_mm256_zeroupper() };
-        }
-    }
-}
-
-/// Sets flush-to-zero and denormals-are-zero for the calling thread's SSE/AVX unit.
-///
-/// Subnormals appear in kernel values far from the data (the Python reference lost ~20% to
-/// them); the planner's worker threads run with them flushed.
-pub fn flush_denormals() {
-    #[cfg(target_arch = "x86_64")]
-    {
-        // MXCSR bit 15 = FTZ, bit 6 = DAZ. `_mm_setcsr` is deprecated in favour of inline asm.
-        let mut csr: u32 = 0;
-        // SAFETY: stmxcsr/ldmxcsr only read and write the thread's MXCSR register.
-        unsafe {
-            std::arch::asm!("stmxcsr [{}]", in(reg) &mut csr, options(nostack));
-            csr |= (1 << 15) | (1 << 6);
-            std::arch::asm!("ldmxcsr [{}]", in(reg) &csr, options(nostack));
+multiversion! {
+    /// `acc[i] += Σ_j w[j] · profile(‖x_i − z_j‖²)` for the `n` points whose `d` coordinates are
+    /// the columns of `x` (column-major, `x[k * n + i]`) and the `m = w.len()` points of `z`
+    /// (row-major, `z[j * d + k]`); both already divided by the lengthscales.
+    ///
+    /// Fused (distance, profile, weighted sum) so no `n × m` kernel matrix is written: at the
+    /// planner's 537 rows and m ≤ 1,024 the whole working set stays in L1/L2.
+    pub fn kernel_sum(p: Profile, x: &[f32], n: usize, z: &[f32], d: usize, w: &[f32], acc: &mut [f32]) {
+        assert!(x.len() >= n * d && z.len() == w.len() * d && acc.len() >= n, "kernel_sum: shapes");
+        // One monomorphised loop per profile, so the profile's branch is outside the hot loop.
+        match p {
+            Profile::Rbf => kernel_sum_body(Profile::Rbf, x, n, z, d, w, acc),
+            Profile::Matern12 => kernel_sum_body(Profile::Matern12, x, n, z, d, w, acc),
+            Profile::Matern32 => kernel_sum_body(Profile::Matern32, x, n, z, d, w, acc),
+            Profile::Matern52 => kernel_sum_body(Profile::Matern52, x, n, z, d, w, acc),
         }
     }
 }

@@ -1,40 +1,7 @@
-//! Vectorisable f64 building blocks for the kernel loops.
-//!
-//! The loops are plain Rust; [`multiversion!`] compiles each one three times (AVX-512, AVX2+FMA,
-//! portable) and picks one at run time, as `crate::simd` does for the f32 planner path, so the
-//! binary still runs on any x86-64. LLVM only vectorises `exp` if it is written out: libm's is
-//! an opaque scalar call.
+//! f64 loops of the GP (training, refit, caches): exp, squared distances, the RBF and Matérn
+//! profiles over distance blocks, and the masked argmax of the pivoted Cholesky.
 
-/// Defines `fn name(args)` (no return value) whose body is compiled per instruction set.
-macro_rules! multiversion {
-    ($(#[$meta:meta])* $vis:vis fn $name:ident($($arg:ident : $ty:ty),* $(,)?) $body:block) => {
-        $(#[$meta])*
-        $vis fn $name($($arg: $ty),*) {
-            #[inline(always)]
-            #[allow(clippy::too_many_arguments)]
-            fn body($($arg: $ty),*) $body
-            #[cfg(target_arch = "x86_64")]
-            {
-                #[target_feature(enable = "avx512f,avx2,fma")]
-                #[allow(clippy::too_many_arguments)]
-                unsafe fn v4($($arg: $ty),*) { body($($arg),*) }
-                #[target_feature(enable = "avx2,fma")]
-                #[allow(clippy::too_many_arguments)]
-                unsafe fn v3($($arg: $ty),*) { body($($arg),*) }
-                if $crate::simd::has_avx512() {
-                    // SAFETY: the CPU supports the features `v4` was compiled for.
-                    return unsafe { v4($($arg),*) };
-                }
-                if $crate::simd::has_avx2_fma() {
-                    // SAFETY: the CPU supports the features `v3` was compiled for.
-                    return unsafe { v3($($arg),*) };
-                }
-            }
-            body($($arg),*)
-        }
-    };
-}
-pub(crate) use multiversion;
+use super::multiversion;
 
 /// Below this argument `e^x` is returned as exactly 0.
 ///
@@ -260,14 +227,6 @@ pub fn argmax_unmasked(v: &[f64], mask: &[bool]) -> Option<(usize, f64)> {
         }
     }
     best
-}
-
-/// Clears the upper halves of the vector registers after a faer product (see `crate::simd`):
-/// faer's AVX-512 kernels leave them dirty and the legacy-SSE scalar code that follows on the
-/// same thread ran ~50× slower on this machine until `vzeroupper`.
-#[inline(always)]
-pub fn after_faer() {
-    crate::simd::clear_upper_state();
 }
 
 #[cfg(test)]
