@@ -16,7 +16,7 @@
 //!
 //! Inputs are the rows of column-major `n × d` matrices. The fast paths first divide each
 //! input column by its lengthscale ([`Kernel::prepare`]) so that every kernel column is a
-//! unit-stride loop over points (see `vec.rs`).
+//! unit-stride loop over points (see `crate::simd::double`).
 
 use std::f64::consts::PI;
 use std::ops::Range;

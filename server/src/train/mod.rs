@@ -1,6 +1,7 @@
-//! Background training: the replay buffer and the trainer thread that turns stored
-//! transitions into gradient updates and GP refits, and publishes each new model as an
-//! immutable snapshot.
+//! Background training: the replay buffer ([`replay`]), the trainer thread that turns stored
+//! transitions into gradient updates and GP refits and publishes each new model as an
+//! immutable snapshot ([`trainer`]; the GP's side in [`gp`]), and the state they share with
+//! the RPC side ([`TrainingShared`]).
 //!
 //! With a GP correction, a snapshot's MLP weights and correction always belong together:
 //! once the first refit is published, new weights reach the planner only with the refit
@@ -9,10 +10,12 @@
 
 pub mod gp;
 pub mod replay;
+pub mod trainer;
+
+pub use trainer::{run_trainer, run_trainer_with};
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
-use std::time::Duration;
 
 use arc_swap::ArcSwap;
 use parking_lot::{Condvar, Mutex};
@@ -26,7 +29,7 @@ use replay::ReplayBuffer;
 
 /// Publish at least this often in updates, so real-time plans see progress during long
 /// blocks (the first block after seeding is 800 updates on Pendulum).
-const PUBLISH_EVERY: u64 = 50;
+pub(crate) const PUBLISH_EVERY: u64 = 50;
 
 /// The trainer's position when it hands a checkpoint to be saved.
 pub struct TrainerPosition<'a> {
@@ -139,10 +142,10 @@ pub struct TrainingShared {
     /// Why the latest refused publication was refused (kept until a later one succeeds).
     pub refused: Mutex<Option<String>>,
     pub checkpoint: Mutex<CheckpointStatus>,
-    wake: Condvar,
-    wake_lock: Mutex<()>,
+    pub(crate) wake: Condvar,
+    pub(crate) wake_lock: Mutex<()>,
     /// Raised by [`Self::stop`]; shared with the GP refit, which stops at its next stage.
-    shutdown: Arc<AtomicBool>,
+    pub(crate) shutdown: Arc<AtomicBool>,
 }
 
 impl TrainingShared {
@@ -199,14 +202,14 @@ impl TrainingShared {
         self.faults.lock().push(fault);
     }
 
-    fn take_fault(&self, fault: Fault) -> bool {
+    pub(crate) fn take_fault(&self, fault: Fault) -> bool {
         let mut f = self.faults.lock();
         let hit = f.iter().position(|x| *x == fault);
         hit.map(|i| f.remove(i)).is_some()
     }
 
     /// The injected NaN of [`Fault::NonFiniteWeights`], if armed.
-    fn maybe_poison(&self, snap: &mut Snapshot) {
+    pub(crate) fn maybe_poison(&self, snap: &mut Snapshot) {
         if self.take_fault(Fault::NonFiniteWeights) {
             snap.dynamics.layers[0].bias[0] = f32::NAN;
         }
@@ -224,14 +227,8 @@ pub fn trainer_rng(seed: u64) -> rand_pcg::Pcg64 {
     rand_pcg::Pcg64::seed_from_u64(seed ^ 0x7261_696e_6572)
 }
 
-/// The trainer loop: one gradient update at a time while updates are due, and a GP refit
-/// whenever one is due and the updates owed at its trigger are done.
-pub fn run_trainer(shared: Arc<TrainingShared>, model: WorldModel, seed: u64) {
-    run_trainer_with(shared, model, trainer_rng(seed), None, seed, None)
-}
-
 impl Checkpointing {
-    fn save(&mut self, shared: &TrainingShared, model: &WorldModel, version: u64, done: u64, rng: &rand_pcg::Pcg64, gp: Option<&GpCheckpoint>) {
+    pub(crate) fn save(&mut self, shared: &TrainingShared, model: &WorldModel, version: u64, done: u64, rng: &rand_pcg::Pcg64, gp: Option<&GpCheckpoint>) {
         let pos = TrainerPosition { version, updates_done: done, stored: shared.progress.borrow().stored, losses: *shared.losses.lock(), rng, gp };
         let started = std::time::Instant::now();
         let result = (self.save)(model, &pos);
@@ -247,219 +244,5 @@ impl Checkpointing {
                 st.attempted = done;
             }
         }
-    }
-}
-
-/// [`run_trainer`] from a given RNG state, checkpointing when `checkpointing` is given.
-/// The starting version and update count are the shared snapshot's and `updates_done`;
-/// `seed` (the session's) seeds the GP's own random stream unless `restored` brings a fitter.
-pub fn run_trainer_with(
-    shared: Arc<TrainingShared>,
-    mut model: WorldModel,
-    mut rng: rand_pcg::Pcg64,
-    mut checkpointing: Option<Checkpointing>,
-    seed: u64,
-    restored: Option<RestoredGp>,
-) {
-    crate::simd::flush_denormals();
-    let mut version = shared.snapshot().version;
-    let batch_size = shared.config.training.batch_size as usize;
-    let cfg = shared.config.clone();
-    let (restored_fitter, mut gp_checkpoint) = match restored {
-        Some(r) => (Some(r.fitter), r.published),
-        None => (None, None),
-    };
-    // The refit's parallel work runs on the session's own threads, so it never queues in front
-    // of plans on the planning pool; the OS shares the cores.
-    let mut gp = match cfg.gp.kernel_kind() {
-        None => None,
-        Some(kind) => {
-            let pool = rayon::ThreadPoolBuilder::new()
-                .num_threads(std::thread::available_parallelism().map_or(2, |n| n.get()))
-                .thread_name(|i| format!("gp-refit-{i}"))
-                .start_handler(|_| crate::simd::flush_denormals())
-                .build();
-            match pool {
-                Ok(pool) => {
-                    let mut fitter = restored_fitter.unwrap_or_else(|| GpFitter::new(kind, model.obs_dim(), model.act_dim(), &cfg.gp, seed));
-                    fitter.cancel_on(shared.shutdown.clone());
-                    Some((fitter, pool))
-                }
-                Err(e) => {
-                    *shared.state.lock() = TrainerState::Failed(format!("could not start the refit threads: {e}"));
-                    return;
-                }
-            }
-        }
-    };
-    let mut gp_published = gp_checkpoint.is_some();
-    // Stored transitions when the pending refit fell due: it runs once the updates owed for
-    // them are done, even if a real-time stream keeps more updates owed meanwhile.
-    let mut refit_trigger: Option<u64> = None;
-    loop {
-        if shared.shutdown.load(Ordering::SeqCst) {
-            if let Some(ck) = checkpointing.as_mut() {
-                let done = shared.updates_done.load(Ordering::SeqCst);
-                if done > shared.checkpoint.lock().updates {
-                    // Publish what the updates since the last publication made, so that the
-                    // checkpoint is of a served model.
-                    let current = shared.snapshot();
-                    if current.updates < done && gp_published {
-                        // Weights travel only with their refit: checkpoint the served model's
-                        // position instead of publishing unfitted weights.
-                        return;
-                    }
-                    if current.updates < done {
-                        match model.snapshot(version + 1, done) {
-                            Ok(snap) if snap.is_finite() => {
-                                version += 1;
-                                shared.publish(snap);
-                            }
-                            _ => return,
-                        }
-                    }
-                    ck.save(&shared, &model, version, done, &rng, gp_checkpoint.as_ref());
-                }
-            }
-            return;
-        }
-        let done = shared.updates_done.load(Ordering::SeqCst);
-        let due = shared.updates_due();
-        let p = *shared.progress.borrow();
-        let refits_due = p.refits_due(&cfg);
-        if let Some((fitter, pool)) = gp.as_mut() {
-            let trigger = *refit_trigger.get_or_insert(p.stored);
-            if p.refits_done >= refits_due {
-                refit_trigger = None;
-            } else if done >= cfg.training.updates_due(trigger) || p.starved {
-                refit_trigger = None;
-                let snap = model.snapshot(version + 1, done);
-                let failing = shared.take_fault(Fault::FailingCholesky);
-                let fitter_before_refit = fitter.state();
-                let outcome = snap
-                    .map_err(|e| e.to_string())
-                    .and_then(|snap| pool.install(|| fitter.refit(&shared.replay, &snap, failing)).map(|r| (snap, r)).map_err(|e| e.to_string()));
-                let mut status = shared.gp_status.lock();
-                let st = status.get_or_insert_with(GpStatus::default);
-                st.refits_done += 1;
-                st.last_mll = fitter.last_mll.unwrap_or(f64::NAN);
-                st.hyper_steps_failed = fitter.failed_steps;
-                match outcome {
-                    Ok((mut snap, (correction, report, stored))) => {
-                        snap.correction = Some(Arc::new(correction));
-                        shared.maybe_poison(&mut snap);
-                        if snap.is_finite() {
-                            version += 1;
-                            st.active = true;
-                            st.num_inducing = report.num_inducing.iter().map(|&m| m as u32).collect();
-                            st.last_refit_s = report.total_s;
-                            crate::metrics::observe_gp_refit(std::time::Duration::from_secs_f64(report.total_s));
-                            st.refit_transitions = stored;
-                            st.last_error.clear();
-                            tracing::info!(version, transitions = stored, seconds = report.total_s, inducing = ?st.num_inducing, "GP refit published");
-                            shared.publish(snap);
-                            gp_published = true;
-                            let provenance = GpCheckpoint { fitter_before_refit, refit_stored: stored, refits_done: refits_due, status: st.clone() };
-                            let provenance = &*gp_checkpoint.insert(provenance);
-                            if let Some(ck) = checkpointing.as_mut() {
-                                let last = {
-                                    let st = shared.checkpoint.lock();
-                                    st.updates.max(st.attempted)
-                                };
-                                if done >= last + ck.every_updates {
-                                    ck.save(&shared, &model, version, done, &rng, Some(provenance));
-                                }
-                            }
-                        } else {
-                            st.refits_failed += 1;
-                            st.last_error = "non-finite weights with the refit; last good snapshot kept".into();
-                            tracing::warn!("refit produced a non-finite model; not published");
-                        }
-                    }
-                    Err(e) => {
-                        st.refits_failed += 1;
-                        st.last_error = format!("refit failed: {e}; {}", if gp_published { "last good snapshot kept" } else { "planning with the MLP alone" });
-                        tracing::warn!(error = %e, "GP refit failed; not published");
-                    }
-                }
-                drop(status);
-                shared.progress.send_modify(|p| p.refits_done = refits_due);
-                continue;
-            }
-        }
-        if done >= due {
-            let stored = p.stored;
-            *shared.state.lock() = if stored < shared.config.training.seed_steps as u64 { TrainerState::Seeding } else { TrainerState::Idle };
-            let mut guard = shared.wake_lock.lock();
-            let owed = |s: &TrainingShared| {
-                let p = *s.progress.borrow();
-                s.updates_due() > done || (gp.is_some() && p.refits_done < p.refits_due(&cfg))
-            };
-            if !owed(&shared) && !shared.shutdown.load(Ordering::SeqCst) {
-                shared.wake.wait_for(&mut guard, Duration::from_millis(200));
-            }
-            continue;
-        }
-        let sampled = shared.replay.lock().sample(batch_size, &mut rng);
-        let Some((batch, slots)) = sampled else {
-            shared.progress.send_modify(|p| p.starved = true);
-            let mut guard = shared.wake_lock.lock();
-            shared.wake.wait_for(&mut guard, Duration::from_millis(200));
-            continue;
-        };
-        if matches!(*shared.state.lock(), TrainerState::Seeding | TrainerState::Idle) {
-            *shared.state.lock() = TrainerState::Training;
-        }
-        if shared.take_fault(Fault::Panic) {
-            panic!("injected fault: a training step panicked");
-        }
-        let outcome = match model.update(&batch, &mut rng) {
-            Ok(o) => o,
-            Err(e) => {
-                tracing::error!(error = %e, "training step failed; the trainer stops");
-                *shared.state.lock() = TrainerState::Failed(format!("training step: {e}"));
-                return;
-            }
-        };
-        shared.replay.lock().update_priorities(&slots, &outcome.priorities);
-        *shared.losses.lock() = outcome.losses;
-        if let Some((fitter, pool)) = gp.as_mut() {
-            pool.install(|| fitter.hyper_steps(&shared.replay, &model));
-        }
-        let done = done + 1;
-        shared.updates_done.store(done, Ordering::SeqCst);
-        // Once a correction is live, weights travel only with the refit fitted to them.
-        if !gp_published && (done == due || done.is_multiple_of(PUBLISH_EVERY)) {
-            let snap = model.snapshot(version + 1, done).map(|mut s| {
-                shared.maybe_poison(&mut s);
-                s
-            });
-            match snap {
-                Ok(snap) if snap.is_finite() && outcome.losses.is_finite() => {
-                    version += 1;
-                    shared.publish(snap);
-                    *shared.refused.lock() = None;
-                    if let Some(ck) = checkpointing.as_mut() {
-                        let last = {
-                            let st = shared.checkpoint.lock();
-                            st.updates.max(st.attempted)
-                        };
-                        if done >= last + ck.every_updates {
-                            ck.save(&shared, &model, version, done, &rng, None);
-                        }
-                    }
-                }
-                Ok(_) => {
-                    tracing::warn!(updates = done, "model has non-finite weights or losses; not published");
-                    *shared.refused.lock() = Some(format!("model after {done} updates was non-finite; last good snapshot kept"));
-                }
-                Err(e) => tracing::error!(error = %e, "snapshot export failed"),
-            }
-        }
-        // After publication, so a lockstep waiter released here plans with the new model.
-        shared.progress.send_modify(|p| {
-            p.updates_done = done;
-            p.starved = false;
-        });
     }
 }
