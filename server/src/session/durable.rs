@@ -2,7 +2,6 @@
 //! checkpoints, and restoring every session of the data directory at start (its replay from
 //! the log, its model and trainer position from the newest good checkpoint).
 
-use std::sync::atomic::Ordering;
 use std::sync::Arc;
 
 use parking_lot::Mutex;
@@ -140,9 +139,7 @@ pub(super) fn restore_gp(spec: &SessionSpec, training: &TrainingShared, saved: O
         return (None, None);
     };
     let failed = |note: String| {
-        if let Some(st) = training.gp_status.lock().as_mut() {
-            st.last_error = note.clone();
-        }
+        training.record_gp_error(&note);
         Some(note)
     };
     let mut fitter = GpFitter::new(kind, spec.obs_dim, spec.act_dim, &spec.config.gp, spec.seed);
@@ -150,13 +147,12 @@ pub(super) fn restore_gp(spec: &SessionSpec, training: &TrainingShared, saved: O
         return (None, failed(format!("GP state not restored ({e}); the GP starts again")));
     }
     let snapshot = training.snapshot();
-    match fitter.refit_as_of(&training.replay, Some(saved.refit_stored), &snapshot, false) {
+    match fitter.refit_as_of(training.replay(), Some(saved.refit_stored), &snapshot, false) {
         Ok((correction, report, _)) => {
             let mut corrected = (*snapshot).clone();
             corrected.correction = Some(Arc::new(correction));
             training.publish(corrected);
-            *training.gp_status.lock() = Some(GpStatus { last_mll: fitter.last_mll.unwrap_or(f64::NAN), ..saved.status.clone() });
-            training.progress.send_modify(|p| p.refits_done = saved.refits_done);
+            training.restore_gp(GpStatus { last_mll: fitter.last_mll.unwrap_or(f64::NAN), ..saved.status.clone() }, saved.refits_done);
             let note = format!("GP correction rebuilt from {} transitions in {:.2} s", saved.refit_stored, report.total_s);
             (Some(RestoredGp { fitter, published: Some(saved) }), Some(note))
         }
@@ -172,17 +168,7 @@ pub(super) fn restore_gp(spec: &SessionSpec, training: &TrainingShared, saved: O
 
 /// Sets the trainer's shared counters to where the restored session stood.
 pub(super) fn restore_position(training: &TrainingShared, p: &Position) {
-    training.updates_done.store(p.updates, Ordering::SeqCst);
-    *training.losses.lock() = p.losses;
-    if let Some(c) = &p.checkpoint {
-        *training.checkpoint.lock() = c.clone();
-    }
-    let stored = training.replay.lock().stored();
-    training.progress.send_modify(|pr| {
-        pr.stored = stored;
-        pr.updates_done = p.updates;
-        pr.episodes_ended = p.episodes_ended;
-    });
+    training.restore_position(p.updates, p.losses, p.checkpoint.clone(), p.episodes_ended);
 }
 
 fn checkpointer(dir: CheckpointDir, every: u64) -> Checkpointing {

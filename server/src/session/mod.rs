@@ -156,15 +156,7 @@ impl Session {
             if !lockstep {
                 crate::sched::enter_trainer_thread();
             }
-            let shared = thread_shared.clone();
-            let run = std::panic::AssertUnwindSafe(move || crate::train::run_trainer_with(thread_shared, model, rng, checkpointing, spec_seed, restored_gp));
-            // A panic stops this session's training (reported in its status), not the server.
-            if let Err(p) = std::panic::catch_unwind(run) {
-                let why = crate::panic_message(&*p);
-                crate::metrics::metrics().panics_caught.inc();
-                tracing::error!(panic = %why, "a trainer panicked; the session serves its last model");
-                *shared.state.lock() = crate::train::TrainerState::Failed(format!("the trainer panicked: {why}"));
-            }
+            crate::train::run_trainer_with(thread_shared, model, rng, checkpointing, spec_seed, restored_gp);
             let _ = finished_tx.send(());
         })?;
         Ok(Arc::new(Self {
@@ -191,7 +183,7 @@ impl Session {
     }
 
     pub fn progress(&self) -> tokio::sync::watch::Receiver<Progress> {
-        self.training.progress.subscribe()
+        self.training.subscribe()
     }
 
     /// Resolves once `want` transitions are stored and the trainer owes no update for them
@@ -220,7 +212,7 @@ impl Session {
         let mut record = Vec::new();
         let mut failed = None;
         let (stored, ended) = {
-            let mut replay = self.training.replay.lock();
+            let mut replay = self.training.replay().lock();
             let mut ended = 0;
             for t in transitions {
                 if let Some(log) = log.as_mut() {
@@ -262,7 +254,7 @@ impl Session {
     ) -> Result<PlanResult, PlanError> {
         let started = Instant::now();
         let snapshot = self.training.snapshot();
-        let stored = self.training.progress.borrow().stored;
+        let stored = self.training.progress().stored;
         let cfg = &self.spec.config;
         // Take what this plan needs and release the lock: plans of one session may overlap.
         let (warm, mut rng) = {
@@ -294,23 +286,20 @@ impl Session {
     }
 
     pub fn status(&self) -> StatusReport {
-        let p = *self.training.progress.borrow();
+        let p = self.training.progress();
         let [plan_p50_us, plan_p99_us] = self.latencies.lock().percentiles([0.5, 0.99]);
-        let ck = self.training.checkpoint.lock().clone();
+        let ck = self.training.checkpoint_status();
         StatusReport {
             model_version: self.training.snapshot().version,
             transitions_stored: p.stored,
-            updates_done: self.training.updates_done.load(Ordering::SeqCst),
+            updates_done: self.training.updates_done(),
             updates_due: self.updates_due_for(p.stored),
-            losses: *self.training.losses.lock(),
+            losses: self.training.losses(),
             plan_p50_us,
             plan_p99_us,
             plans_served: self.plans_served.load(Ordering::Relaxed),
-            trainer_state: match &*self.training.refused.lock() {
-                None => self.training.state.lock().to_string(),
-                Some(why) => format!("{} (publication refused: {why})", self.training.state.lock()),
-            },
-            gp: self.training.gp_status.lock().clone(),
+            trainer_state: self.training.state_line(),
+            gp: self.training.gp_status(),
             checkpoint_version: ck.version,
             checkpoint_updates: ck.updates,
             durability: match (&self.durable, &ck.error) {
@@ -328,7 +317,7 @@ impl Session {
 
     /// Whether the trainer owes nothing for what is stored (the lockstep condition).
     pub fn caught_up(&self) -> bool {
-        self.training.progress.borrow().caught_up(&self.spec.config)
+        self.training.progress().caught_up(&self.spec.config)
     }
 
     /// Marks the session deleted (its waiters are answered) and stops its trainer.

@@ -126,22 +126,26 @@ impl std::fmt::Display for TrainerState {
     }
 }
 
-/// State shared by the RPC side and the session's trainer thread. No lock here is held by
-/// the trainer during a gradient step, so neither plans nor ingestion ever wait for one.
+/// State shared by the RPC side and the session's trainer thread. The trainer ([`trainer`])
+/// is its one writer, but for a restore setting where a restored session stood
+/// ([`Self::restore_position`], [`Self::restore_gp`]) and ingestion adding to the replay
+/// ([`Self::replay`], [`Self::notify_stored`]); everything else reads it through the methods
+/// below. No lock here is held by the trainer during a gradient step, so neither plans nor
+/// ingestion ever wait for one.
 pub struct TrainingShared {
-    pub config: AgentConfig,
-    pub replay: Mutex<ReplayBuffer>,
+    config: AgentConfig,
+    replay: Mutex<ReplayBuffer>,
     /// The model plans use: swapped whole, only through [`Self::publish`].
     snapshot: ArcSwap<Snapshot>,
-    pub progress: watch::Sender<Progress>,
-    pub losses: Mutex<Losses>,
-    pub state: Mutex<TrainerState>,
-    pub updates_done: AtomicU64,
-    pub gp_status: Mutex<Option<GpStatus>>,
+    progress: watch::Sender<Progress>,
+    losses: Mutex<Losses>,
+    state: Mutex<TrainerState>,
+    updates_done: AtomicU64,
+    gp_status: Mutex<Option<GpStatus>>,
     faults: Mutex<Vec<Fault>>,
     /// Why the latest refused publication was refused (kept until a later one succeeds).
-    pub refused: Mutex<Option<String>>,
-    pub checkpoint: Mutex<CheckpointStatus>,
+    refused: Mutex<Option<String>>,
+    checkpoint: Mutex<CheckpointStatus>,
     pub(crate) wake: Condvar,
     pub(crate) wake_lock: Mutex<()>,
     /// Raised by [`Self::stop`]; shared with the GP refit, which stops at its next stage.
@@ -172,6 +176,76 @@ impl TrainingShared {
 
     pub fn updates_due(&self) -> u64 {
         self.config.training.updates_due(self.progress.borrow().stored)
+    }
+
+    pub fn config(&self) -> &AgentConfig {
+        &self.config
+    }
+
+    /// The replay, which ingestion appends to (then [`Self::notify_stored`]) and refits read.
+    pub fn replay(&self) -> &Mutex<ReplayBuffer> {
+        &self.replay
+    }
+
+    pub fn progress(&self) -> Progress {
+        *self.progress.borrow()
+    }
+
+    pub fn subscribe(&self) -> watch::Receiver<Progress> {
+        self.progress.subscribe()
+    }
+
+    pub fn updates_done(&self) -> u64 {
+        self.updates_done.load(Ordering::SeqCst)
+    }
+
+    pub fn losses(&self) -> Losses {
+        *self.losses.lock()
+    }
+
+    pub fn gp_status(&self) -> Option<GpStatus> {
+        self.gp_status.lock().clone()
+    }
+
+    pub fn checkpoint_status(&self) -> CheckpointStatus {
+        self.checkpoint.lock().clone()
+    }
+
+    /// The trainer's state as status reports it, with why the latest publication was refused.
+    pub fn state_line(&self) -> String {
+        match &*self.refused.lock() {
+            None => self.state.lock().to_string(),
+            Some(why) => format!("{} (publication refused: {why})", self.state.lock()),
+        }
+    }
+
+    /// Where a restored session stood: its updates, latest losses and checkpoint, and the
+    /// episodes its log closed (the replay already holds the log's transitions).
+    pub fn restore_position(&self, updates: u64, losses: Losses, checkpoint: Option<CheckpointStatus>, episodes_ended: u64) {
+        self.updates_done.store(updates, Ordering::SeqCst);
+        *self.losses.lock() = losses;
+        if let Some(c) = checkpoint {
+            *self.checkpoint.lock() = c;
+        }
+        let stored = self.replay.lock().stored();
+        self.progress.send_modify(|pr| {
+            pr.stored = stored;
+            pr.updates_done = updates;
+            pr.episodes_ended = episodes_ended;
+        });
+    }
+
+    /// A restored correction: its status and the refits behind it.
+    pub fn restore_gp(&self, status: GpStatus, refits_done: u64) {
+        *self.gp_status.lock() = Some(status);
+        self.progress.send_modify(|p| p.refits_done = refits_done);
+    }
+
+    /// Why a saved correction could not be rebuilt (status shows it as the GP's last error).
+    pub fn record_gp_error(&self, note: &str) {
+        if let Some(st) = self.gp_status.lock().as_mut() {
+            st.last_error = note.to_owned();
+        }
     }
 
     /// The model plans use now.

@@ -32,8 +32,19 @@ pub fn run_trainer_with(
     restored: Option<RestoredGp>,
 ) {
     crate::simd::flush_denormals();
-    if let Some(trainer) = Trainer::new(shared, model, rng, checkpointing, seed, restored) {
-        trainer.run();
+    let watched = shared.clone();
+    let run = std::panic::AssertUnwindSafe(move || {
+        if let Some(trainer) = Trainer::new(shared, model, rng, checkpointing, seed, restored) {
+            trainer.run();
+        }
+    });
+    // A panic stops this session's training (reported in its status), not the server: the
+    // session keeps serving its last published model.
+    if let Err(p) = std::panic::catch_unwind(run) {
+        let why = crate::panic_message(&*p);
+        crate::metrics::metrics().panics_caught.inc();
+        tracing::error!(panic = %why, "a trainer panicked; the session serves its last model");
+        *watched.state.lock() = TrainerState::Failed(format!("the trainer panicked: {why}"));
     }
 }
 
