@@ -226,11 +226,17 @@ const PALETTE: [RGBColor; 10] = [
 
 const FONT: &str = "sans-serif";
 
-/// Whether plotters can load a font to draw text with. With the `ttf` feature it asks the
-/// system (font-kit -> fontconfig), so this needs fontconfig and at least one font installed
-/// (Debian: fonts-dejavu-core).
+/// DejaVu Sans, shipped with the binary (its licence beside it in `sim-bridge/assets/`), so
+/// plots have text on any machine, with no font or font library installed.
+const FONT_BYTES: &[u8] = include_bytes!("../assets/DejaVuSans.ttf");
+
+/// Registers the shipped font as [`FONT`] (once); whether text can be drawn with it.
 pub fn fonts_available() -> bool {
-    FontDesc::new(FontFamily::Name(FONT), 12.0, FontStyle::Normal).box_size("Ag").is_ok()
+    static REGISTERED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *REGISTERED.get_or_init(|| {
+        plotters::style::register_font(FONT, FontStyle::Normal, FONT_BYTES).is_ok()
+            && FontDesc::new(FontFamily::Name(FONT), 12.0, FontStyle::Normal).box_size("Ag").is_ok()
+    })
 }
 
 /// Plots episode reward against `step`: each of our runs as a line with its best-so-far dashed;
@@ -240,11 +246,7 @@ pub fn fonts_available() -> bool {
 pub fn plot(path: &Path, title: &str, ours: &[(String, Vec<EpisodeRow>)], reference: &[(String, Vec<Vec<EpisodeRow>>)]) -> Result<()> {
     let text = fonts_available();
     if !text {
-        errln!(
-            "warning: no font for plot text (install fontconfig and fonts-dejavu-core); \
-             {} gets curves only",
-            path.display()
-        );
+        errln!("warning: the shipped font could not be loaded; {} gets curves only", path.display());
     }
     draw(path, title, ours, reference, text).map_err(|e| anyhow!("plotting {}: {e}", path.display()))
 }
