@@ -5,6 +5,7 @@ mod bench;
 mod bench_envs;
 mod output;
 mod report;
+mod results_table;
 mod rollout;
 
 use std::io::IsTerminal;
@@ -57,6 +58,17 @@ enum Command {
         methods: Vec<String>,
         /// Folder of the reference curves, one subfolder per env [default: reference/curves
         /// in the current directory if there is one, else the repository's it was built from].
+        #[arg(long, value_name = "DIR")]
+        reference_dir: Option<PathBuf>,
+    },
+    /// Sets the table of every run under --results (mean ± sd over seeds beside the
+    /// reference's cells) into --readme between its markers; prints it without --readme.
+    ResultsTable {
+        #[arg(long, default_value = "results")]
+        results: PathBuf,
+        #[arg(long)]
+        readme: Option<PathBuf>,
+        /// Folder of the reference curves [default: as for `plot`].
         #[arg(long, value_name = "DIR")]
         reference_dir: Option<PathBuf>,
     },
@@ -224,6 +236,16 @@ fn main() -> anyhow::Result<()> {
         Command::Run(args) => runtime.block_on(run(args)),
         Command::Plot { env, runs, out, methods, reference_dir } => {
             plot_runs(&env, &runs, &out, &methods, &reference_dir.unwrap_or_else(default_reference_dir))
+        }
+        Command::ResultsTable { results, readme, reference_dir } => {
+            let table = results_table::table(&results, &reference_dir.unwrap_or_else(default_reference_dir))?;
+            match readme {
+                Some(path) => results_table::write_into(&path, &table),
+                None => {
+                    outln!("{table}");
+                    Ok(())
+                }
+            }
         }
         Command::Bench { iters, json, gp_only } => runtime.block_on(bench::run(iters, json, gp_only)),
         Command::Rollout { env, seed, actions, out } => rollout::run(&env, seed, &actions, &out),

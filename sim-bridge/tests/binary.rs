@@ -73,3 +73,27 @@ fn rollout_refuses_a_bad_action_line_naming_it() {
     assert!(err.contains("line 2") && err.contains("takes 2"), "{err}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// The table in results/README.md is what `sim-bridge results-table` computes from the
+/// committed CSVs: regenerating it into a copy changes nothing.
+#[test]
+fn the_results_table_in_the_readme_is_generated_from_the_csvs() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let readme = root.join("results/README.md");
+    let copy = std::env::temp_dir().join(format!("results-readme-{}.md", std::process::id()));
+    std::fs::copy(&readme, &copy).unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_sim-bridge"))
+        .args(["results-table", "--results"])
+        .arg(root.join("results"))
+        .arg("--reference-dir")
+        .arg(root.join("reference/curves"))
+        .arg("--readme")
+        .arg(&copy)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let regenerated = std::fs::read_to_string(&copy).unwrap();
+    let _ = std::fs::remove_file(&copy);
+    assert!(regenerated.contains("| Pendulum-v1 | NA | same-seed | 1, 2, 3, 4, 5 |"), "{regenerated}");
+    assert_eq!(regenerated, std::fs::read_to_string(&readme).unwrap(), "results/README.md is stale: run `sim-bridge results-table --readme results/README.md`");
+}

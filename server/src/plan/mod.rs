@@ -10,7 +10,9 @@
 //! step of the returns' rollouts (report eq. 3.2.3); the policy-prior trajectories use the
 //! MLP alone, as the reference does.
 
+use std::cell::RefCell;
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::thread::LocalKey;
 use std::time::Instant;
 
 use faer::{Mat, MatRef};
@@ -19,7 +21,7 @@ use rand_distr::StandardNormal;
 
 use crate::config::PlannerConfig;
 use crate::world::correction::CorrectionScratch;
-use crate::world::infer::{state_action, InferenceMlp, MlpScratch};
+use crate::world::infer::{state_action_into, InferenceMlp, MlpScratch};
 use crate::world::Snapshot;
 
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -75,8 +77,109 @@ pub struct PlanOutcome {
 /// on any machine; two blocks match the two cores this service is sized for.
 const ROW_BLOCKS: usize = 2;
 
-fn policy_actions(model: &Snapshot, z: MatRef<'_, f32>, noise_std: f32, scratch: &mut MlpScratch, rng: &mut impl Rng) -> Mat<f32> {
-    let mut a = model.policy.forward(z, scratch);
+/// Buffers of one row block's rollout, kept per planning thread across steps, iterations
+/// and plans, so that a rollout step allocates nothing once their shapes are known.
+struct BlockWorkspace {
+    scratch: MlpScratch,
+    correction: CorrectionScratch,
+    z: Mat<f32>,
+    z_next: Mat<f32>,
+    x: Mat<f32>,
+    r: Mat<f32>,
+    a_h: Mat<f32>,
+    q1: Mat<f32>,
+    q2: Mat<f32>,
+}
+
+/// Buffers of one plan: the population's action sequences, the policy prior's, the prior's
+/// rollout state, the returns and the elite bookkeeping.
+struct PlanWorkspace {
+    scratch: MlpScratch,
+    actions: Vec<Mat<f32>>,
+    pi_actions: Vec<Mat<f32>>,
+    z: Mat<f32>,
+    z_next: Mat<f32>,
+    x: Mat<f32>,
+    returns: Vec<f32>,
+    order: Vec<usize>,
+    elite_idx: Vec<usize>,
+    elite_returns: Vec<f32>,
+    scores: Vec<f32>,
+}
+
+fn empty() -> Mat<f32> {
+    Mat::zeros(0, 0)
+}
+
+impl Default for BlockWorkspace {
+    fn default() -> Self {
+        Self {
+            scratch: MlpScratch::default(),
+            correction: CorrectionScratch::default(),
+            z: empty(),
+            z_next: empty(),
+            x: empty(),
+            r: empty(),
+            a_h: empty(),
+            q1: empty(),
+            q2: empty(),
+        }
+    }
+}
+
+impl Default for PlanWorkspace {
+    fn default() -> Self {
+        Self {
+            scratch: MlpScratch::default(),
+            actions: Vec::new(),
+            pi_actions: Vec::new(),
+            z: empty(),
+            z_next: empty(),
+            x: empty(),
+            returns: Vec::new(),
+            order: Vec::new(),
+            elite_idx: Vec::new(),
+            elite_returns: Vec::new(),
+            scores: Vec::new(),
+        }
+    }
+}
+
+thread_local! {
+    static PLAN_WORKSPACE: RefCell<PlanWorkspace> = RefCell::default();
+    static BLOCK_WORKSPACE: RefCell<BlockWorkspace> = RefCell::default();
+}
+
+/// Runs `f` with this thread's workspace, or with a fresh one while that is in use (a pool
+/// thread waiting inside one plan may run a row block, or another plan, meanwhile).
+fn with_workspace<W: Default, R>(key: &'static LocalKey<RefCell<W>>, f: impl FnOnce(&mut W) -> R) -> R {
+    key.with(|cell| {
+        if let Ok(mut w) = cell.try_borrow_mut() {
+            return f(&mut w);
+        }
+        f(&mut W::default())
+    })
+}
+
+/// `m` as a `rows × cols` matrix, keeping its buffer when the shape already fits (callers
+/// overwrite every entry).
+fn shape(m: &mut Mat<f32>, rows: usize, cols: usize) {
+    if m.nrows() != rows || m.ncols() != cols {
+        *m = Mat::zeros(rows, cols);
+    }
+}
+
+/// Every row of `z` set to the observation.
+fn broadcast(z: &mut Mat<f32>, rows: usize, observation: &[f32]) {
+    shape(z, rows, observation.len());
+    for (j, &v) in observation.iter().enumerate() {
+        z.col_as_slice_mut(j).fill(v);
+    }
+}
+
+/// The policy's actions for `z` into `a`, plus clamped Gaussian noise of `noise_std`.
+fn policy_actions(model: &Snapshot, z: MatRef<'_, f32>, noise_std: f32, scratch: &mut MlpScratch, a: &mut Mat<f32>, rng: &mut impl Rng) {
+    model.policy.forward_into(z, scratch, a);
     if noise_std > 0.0 {
         for j in 0..a.ncols() {
             for v in a.col_as_slice_mut(j) {
@@ -84,95 +187,95 @@ fn policy_actions(model: &Snapshot, z: MatRef<'_, f32>, noise_std: f32, scratch:
             }
         }
     }
-    a
 }
 
 /// Discounted return of each row's action sequence from the observation:
-/// `Σ_t γ^t R(z_t, a_t) + γ^H min(Q1, Q2)(z_H, π(z_H))`, for rows `rows` of the population.
+/// `Σ_t γ^t R(z_t, a_t) + γ^H min(Q1, Q2)(z_H, π(z_H))`, for rows `rows` of the population,
+/// written into `returns` (one per row).
 fn estimate_returns_block(
     model: &Snapshot,
     cfg: &PlannerConfig,
-    observation: &[f32],
+    req: &PlanRequest<'_>,
     actions: &[Mat<f32>],
     rows: std::ops::Range<usize>,
+    returns: &mut [f32],
     rng: &mut impl Rng,
-    req: &PlanRequest<'_>,
-) -> Result<Vec<f32>, PlanError> {
+    ws: &mut BlockWorkspace,
+) -> Result<(), PlanError> {
     let n = rows.len();
-    let mut scratch = MlpScratch::default();
-    let mut corr_scratch = CorrectionScratch::default();
-    let mut returns = vec![0.0f32; n];
-    let mut z = Mat::from_fn(n, model.obs_dim, |_, j| observation[j]);
+    returns.fill(0.0);
+    broadcast(&mut ws.z, n, req.observation);
     let mut discount = 1.0f32;
     for a in actions {
         req.check()?;
-        let x = state_action(z.as_ref(), a.as_ref().subrows(rows.start, n));
-        let mut r = model.reward.forward(x.as_ref(), &mut scratch);
-        z = model.dynamics.forward(x.as_ref(), &mut scratch);
+        state_action_into(ws.z.as_ref(), a.as_ref().subrows(rows.start, n), &mut ws.x);
+        model.reward.forward_into(ws.x.as_ref(), &mut ws.scratch, &mut ws.r);
+        model.dynamics.forward_into(ws.x.as_ref(), &mut ws.scratch, &mut ws.z_next);
         if let Some(c) = &model.correction {
-            c.apply(x.as_ref(), &mut z, &mut r, &mut corr_scratch);
+            c.apply(ws.x.as_ref(), &mut ws.z_next, &mut ws.r, &mut ws.correction);
         }
-        for (g, r) in returns.iter_mut().zip(r.col_as_slice(0)) {
+        std::mem::swap(&mut ws.z, &mut ws.z_next);
+        for (g, r) in returns.iter_mut().zip(ws.r.col_as_slice(0)) {
             *g += discount * r;
         }
         discount *= cfg.discount;
     }
-    let a_h = policy_actions(model, z.as_ref(), cfg.min_std, &mut scratch, rng);
-    let x = state_action(z.as_ref(), a_h.as_ref());
-    let q1 = model.q1.forward(x.as_ref(), &mut scratch);
-    let q2 = model.q2.forward(x.as_ref(), &mut scratch);
-    for ((g, a), b) in returns.iter_mut().zip(q1.col_as_slice(0)).zip(q2.col_as_slice(0)) {
+    policy_actions(model, ws.z.as_ref(), cfg.min_std, &mut ws.scratch, &mut ws.a_h, rng);
+    state_action_into(ws.z.as_ref(), ws.a_h.as_ref(), &mut ws.x);
+    model.q1.forward_into(ws.x.as_ref(), &mut ws.scratch, &mut ws.q1);
+    model.q2.forward_into(ws.x.as_ref(), &mut ws.scratch, &mut ws.q2);
+    for ((g, a), b) in returns.iter_mut().zip(ws.q1.col_as_slice(0)).zip(ws.q2.col_as_slice(0)) {
         *g += discount * a.min(*b);
     }
-    Ok(returns)
+    Ok(())
 }
 
-/// Returns of the whole population, its row blocks evaluated in parallel.
+/// Returns of the whole population into `returns`, its row blocks evaluated in parallel,
+/// each with its own random stream drawn from `rng` in block order.
 fn estimate_returns(
     model: &Snapshot,
     cfg: &PlannerConfig,
-    observation: &[f32],
-    actions: &[Mat<f32>],
-    rng: &mut impl Rng,
     req: &PlanRequest<'_>,
-) -> Result<Vec<f32>, PlanError> {
+    actions: &[Mat<f32>],
+    returns: &mut Vec<f32>,
+    rng: &mut impl Rng,
+) -> Result<(), PlanError> {
     use rayon::prelude::*;
     let pop = actions[0].nrows();
     let per = pop.div_ceil(ROW_BLOCKS);
-    let blocks: Vec<(std::ops::Range<usize>, u64)> =
-        (0..ROW_BLOCKS).map(|b| (b * per..((b + 1) * per).min(pop), rng.next_u64())).filter(|(r, _)| !r.is_empty()).collect();
-    let parts: Vec<Result<Vec<f32>, PlanError>> = blocks
-        .into_par_iter()
-        .map(|(rows, seed)| {
-            let mut block_rng = rand_pcg::Pcg64::seed_from_u64(seed);
-            estimate_returns_block(model, cfg, observation, actions, rows, &mut block_rng, req)
-        })
-        .collect();
-    let mut returns = Vec::with_capacity(pop);
-    for p in parts {
-        returns.extend(p?);
-    }
-    Ok(returns)
+    let seeds: [u64; ROW_BLOCKS] = std::array::from_fn(|_| rng.next_u64());
+    returns.clear();
+    returns.resize(pop, 0.0);
+    returns.par_chunks_mut(per).zip(seeds).enumerate().try_for_each(|(b, (out, seed))| {
+        let mut block_rng = rand_pcg::Pcg64::seed_from_u64(seed);
+        let rows = b * per..b * per + out.len();
+        with_workspace(&BLOCK_WORKSPACE, |ws| estimate_returns_block(model, cfg, req, actions, rows, out, &mut block_rng, ws))
+    })
 }
 
 /// Runs MPPI for one observation.
 pub fn plan(model: &Snapshot, cfg: &PlannerConfig, req: &PlanRequest<'_>, rng: &mut impl Rng) -> Result<PlanOutcome, PlanError> {
-    let (ds, da, h) = (model.obs_dim, model.act_dim, cfg.horizon as usize);
+    with_workspace(&PLAN_WORKSPACE, |ws| plan_in(model, cfg, req, rng, ws))
+}
+
+fn plan_in(model: &Snapshot, cfg: &PlannerConfig, req: &PlanRequest<'_>, rng: &mut impl Rng, ws: &mut PlanWorkspace) -> Result<PlanOutcome, PlanError> {
+    let (da, h) = (model.act_dim, cfg.horizon as usize);
     let (n_gauss, n_pi) = (cfg.num_samples as usize, cfg.num_policy_trajectories as usize);
     let pop = n_gauss + n_pi;
-    let mut scratch = MlpScratch::default();
+    ws.actions.resize_with(h, empty);
+    ws.pi_actions.resize_with(h, empty);
 
     // Policy-prior trajectories: rolled once with the policy plus small noise.
-    let mut pi_actions: Vec<Mat<f32>> = Vec::with_capacity(h);
     if n_pi > 0 {
-        let mut z = Mat::from_fn(n_pi, ds, |_, j| req.observation[j]);
+        broadcast(&mut ws.z, n_pi, req.observation);
         for t in 0..h {
             req.check()?;
-            let a = policy_actions(model, z.as_ref(), cfg.min_std, &mut scratch, rng);
+            policy_actions(model, ws.z.as_ref(), cfg.min_std, &mut ws.scratch, &mut ws.pi_actions[t], rng);
             if t + 1 < h {
-                z = model.dynamics.forward(state_action(z.as_ref(), a.as_ref()).as_ref(), &mut scratch);
+                state_action_into(ws.z.as_ref(), ws.pi_actions[t].as_ref(), &mut ws.x);
+                model.dynamics.forward_into(ws.x.as_ref(), &mut ws.scratch, &mut ws.z_next);
+                std::mem::swap(&mut ws.z, &mut ws.z_next);
             }
-            pi_actions.push(a);
         }
     }
 
@@ -185,14 +288,16 @@ pub fn plan(model: &Snapshot, cfg: &PlannerConfig, req: &PlanRequest<'_>, rng: &
     }
     let mut std = vec![cfg.max_std; h * da];
     let k = (cfg.num_elites as usize).min(pop);
-    let mut actions: Vec<Mat<f32>> = (0..h).map(|_| Mat::zeros(pop, da)).collect();
-    let mut elite_idx: Vec<usize> = Vec::new();
-    let mut scores: Vec<f32> = Vec::new();
-    let mut elite_returns: Vec<f32> = Vec::new();
+    for a in ws.actions.iter_mut() {
+        shape(a, pop, da);
+    }
+    ws.elite_idx.clear();
+    ws.scores.clear();
+    ws.elite_returns.clear();
 
     for _ in 0..cfg.iterations {
         req.check()?;
-        for (t, a) in actions.iter_mut().enumerate() {
+        for (t, a) in ws.actions.iter_mut().enumerate() {
             for j in 0..da {
                 let (m, s) = (mean[t * da + j], std[t * da + j]);
                 let col = a.col_as_slice_mut(j);
@@ -200,32 +305,37 @@ pub fn plan(model: &Snapshot, cfg: &PlannerConfig, req: &PlanRequest<'_>, rng: &
                     *v = (m + s * rng.sample::<f32, _>(StandardNormal)).clamp(-1.0, 1.0);
                 }
                 if n_pi > 0 {
-                    col[n_gauss..].copy_from_slice(pi_actions[t].col_as_slice(j));
+                    col[n_gauss..].copy_from_slice(ws.pi_actions[t].col_as_slice(j));
                 }
             }
         }
-        let returns = estimate_returns(model, cfg, req.observation, &actions, rng, req)?;
+        estimate_returns(model, cfg, req, &ws.actions, &mut ws.returns, rng)?;
+        let returns = &ws.returns;
 
         // Elites: the k best returns; a non-finite return never becomes one.
         let key = |i: usize| if returns[i].is_finite() { returns[i] } else { f32::NEG_INFINITY };
-        let mut order: Vec<usize> = (0..pop).collect();
-        order.select_nth_unstable_by(k - 1, |&a, &b| key(b).total_cmp(&key(a)));
-        elite_idx = order[..k].to_vec();
-        elite_returns = elite_idx.iter().map(|&i| key(i)).collect();
-        let best = elite_returns.iter().cloned().fold(f32::NEG_INFINITY, f32::max);
-        scores = elite_returns.iter().map(|&g| if g.is_finite() { (cfg.temperature * (g - best)).exp() } else { 0.0 }).collect();
-        let total: f32 = scores.iter().sum();
+        ws.order.clear();
+        ws.order.extend(0..pop);
+        ws.order.select_nth_unstable_by(k - 1, |&a, &b| key(b).total_cmp(&key(a)));
+        ws.elite_idx.clear();
+        ws.elite_idx.extend_from_slice(&ws.order[..k]);
+        ws.elite_returns.clear();
+        ws.elite_returns.extend(ws.elite_idx.iter().map(|&i| key(i)));
+        let best = ws.elite_returns.iter().cloned().fold(f32::NEG_INFINITY, f32::max);
+        ws.scores.clear();
+        ws.scores.extend(ws.elite_returns.iter().map(|&g| if g.is_finite() { (cfg.temperature * (g - best)).exp() } else { 0.0 }));
+        let total: f32 = ws.scores.iter().sum();
         if !(total > 0.0) {
-            scores = vec![1.0 / k as f32; k];
+            ws.scores.fill(1.0 / k as f32);
         } else {
-            scores.iter_mut().for_each(|s| *s /= total);
+            ws.scores.iter_mut().for_each(|s| *s /= total);
         }
 
-        for (t, a) in actions.iter().enumerate() {
+        for (t, a) in ws.actions.iter().enumerate() {
             for j in 0..da {
                 let col = a.col_as_slice(j);
-                let m: f32 = elite_idx.iter().zip(&scores).map(|(&i, &w)| w * col[i]).sum();
-                let var: f32 = elite_idx.iter().zip(&scores).map(|(&i, &w)| w * (col[i] - m) * (col[i] - m)).sum();
+                let m: f32 = ws.elite_idx.iter().zip(&ws.scores).map(|(&i, &w)| w * col[i]).sum();
+                let var: f32 = ws.elite_idx.iter().zip(&ws.scores).map(|(&i, &w)| w * (col[i] - m) * (col[i] - m)).sum();
                 let idx = t * da + j;
                 std[idx] = var.sqrt().clamp(req.std_floor, cfg.max_std);
                 mean[idx] = cfg.momentum * mean[idx] + (1.0 - cfg.momentum) * m;
@@ -237,7 +347,7 @@ pub fn plan(model: &Snapshot, cfg: &PlannerConfig, req: &PlanRequest<'_>, rng: &
     let pick = if req.explore {
         let mut u: f32 = rng.random();
         let mut chosen = k - 1;
-        for (e, s) in scores.iter().enumerate() {
+        for (e, s) in ws.scores.iter().enumerate() {
             if u < *s {
                 chosen = e;
                 break;
@@ -246,17 +356,17 @@ pub fn plan(model: &Snapshot, cfg: &PlannerConfig, req: &PlanRequest<'_>, rng: &
         }
         chosen
     } else {
-        (0..k).max_by(|&a, &b| elite_returns[a].total_cmp(&elite_returns[b])).unwrap_or(0)
+        (0..k).max_by(|&a, &b| ws.elite_returns[a].total_cmp(&ws.elite_returns[b])).unwrap_or(0)
     };
-    let row = elite_idx[pick];
+    let row = ws.elite_idx[pick];
     let action: Vec<f32> = (0..da)
         .map(|j| {
-            let a = actions[0][(row, j)];
+            let a = ws.actions[0][(row, j)];
             let noise = if req.explore { std[j] * rng.sample::<f32, _>(StandardNormal) } else { 0.0 };
             (a + noise).clamp(-1.0, 1.0)
         })
         .collect();
-    Ok(PlanOutcome { action, mean, value: elite_returns[pick] })
+    Ok(PlanOutcome { action, mean, value: ws.elite_returns[pick] })
 }
 
 /// Floating-point operations of the matrix products one plan performs (the machine's limit

@@ -56,7 +56,7 @@ impl DenseLayer {
         post_ok && self.bias.iter().all(|v| v.is_finite()) && (0..self.weight_t.ncols()).all(|j| self.weight_t.col_as_slice(j).iter().all(|v| v.is_finite()))
     }
 
-    fn forward_into(&self, x: MatRef<'_, f32>, out: &mut Mat<f32>) {
+    fn forward_into(&self, x: MatRef<'_, f32>, out: &mut Mat<f32>, norm: &mut NormScratch) {
         let rows = x.nrows();
         if out.nrows() != rows || out.ncols() != self.out_dim() {
             *out = Mat::zeros(rows, self.out_dim());
@@ -67,15 +67,26 @@ impl DenseLayer {
             Post::Identity => (0..out.ncols()).for_each(|j| simd::bias_identity(out.col_as_slice_mut(j), self.bias[j])),
             Post::Elu => (0..out.ncols()).for_each(|j| simd::bias_elu(out.col_as_slice_mut(j), self.bias[j])),
             Post::Tanh => (0..out.ncols()).for_each(|j| simd::bias_tanh(out.col_as_slice_mut(j), self.bias[j])),
-            Post::LayerNormTanh { gamma, beta } => layer_norm_tanh(out, &self.bias, gamma, beta),
+            Post::LayerNormTanh { gamma, beta } => layer_norm_tanh(out, &self.bias, gamma, beta, norm),
         }
     }
 }
 
-fn layer_norm_tanh(out: &mut Mat<f32>, bias: &[f32], gamma: &[f32], beta: &[f32]) {
+/// Per-row statistics of a LayerNorm, kept between calls.
+#[derive(Default)]
+struct NormScratch {
+    mean: Vec<f32>,
+    sq: Vec<f32>,
+    inv_std: Vec<f32>,
+}
+
+fn layer_norm_tanh(out: &mut Mat<f32>, bias: &[f32], gamma: &[f32], beta: &[f32], norm: &mut NormScratch) {
     let (rows, cols) = (out.nrows(), out.ncols());
-    let mut mean = vec![0.0f32; rows];
-    let mut sq = vec![0.0f32; rows];
+    let NormScratch { mean, sq, inv_std } = norm;
+    mean.clear();
+    mean.resize(rows, 0.0);
+    sq.clear();
+    sq.resize(rows, 0.0);
     for j in 0..cols {
         let b = bias[j];
         for (i, v) in out.col_as_slice_mut(j).iter_mut().enumerate() {
@@ -92,7 +103,8 @@ fn layer_norm_tanh(out: &mut Mat<f32>, bias: &[f32], gamma: &[f32], beta: &[f32]
         }
     }
     // Biased variance and eps 1e-5, as torch.nn.LayerNorm.
-    let inv_std: Vec<f32> = sq.iter().map(|s| 1.0 / (s * inv_n + 1e-5).sqrt()).collect();
+    inv_std.clear();
+    inv_std.extend(sq.iter().map(|s| 1.0 / (s * inv_n + 1e-5).sqrt()));
     for j in 0..cols {
         let (g, be) = (gamma[j], beta[j]);
         let col = out.col_as_slice_mut(j);
@@ -105,15 +117,23 @@ fn layer_norm_tanh(out: &mut Mat<f32>, bias: &[f32], gamma: &[f32], beta: &[f32]
 
 /// `[z, a]`: the state-action input of the dynamics, reward and Q networks, one row per sample.
 pub fn state_action(z: MatRef<'_, f32>, actions: MatRef<'_, f32>) -> Mat<f32> {
+    let mut x = Mat::zeros(0, 0);
+    state_action_into(z, actions, &mut x);
+    x
+}
+
+/// [`state_action`] into `x`, which keeps its buffer when its shape already fits.
+pub fn state_action_into(z: MatRef<'_, f32>, actions: MatRef<'_, f32>, x: &mut Mat<f32>) {
     let (rows, ds, da) = (z.nrows(), z.ncols(), actions.ncols());
-    let mut x = Mat::zeros(rows, ds + da);
+    if x.nrows() != rows || x.ncols() != ds + da {
+        *x = Mat::zeros(rows, ds + da);
+    }
     for j in 0..ds {
         x.as_mut().col_mut(j).copy_from(z.col(j));
     }
     for j in 0..da {
         x.as_mut().col_mut(ds + j).copy_from(actions.col(j));
     }
-    x
 }
 
 /// A feed-forward network as a list of dense layers.
@@ -137,23 +157,29 @@ impl InferenceMlp {
 
     /// Evaluates the network on `x` (`batch × in`), reusing `scratch` between calls.
     pub fn forward(&self, x: MatRef<'_, f32>, scratch: &mut MlpScratch) -> Mat<f32> {
+        let mut out = Mat::zeros(0, 0);
+        self.forward_into(x, scratch, &mut out);
+        out
+    }
+
+    /// [`Self::forward`] into `out`, which keeps its buffer when its shape already fits: with
+    /// a scratch and outputs kept across calls, a forward pass allocates nothing.
+    pub fn forward_into(&self, x: MatRef<'_, f32>, scratch: &mut MlpScratch, out: &mut Mat<f32>) {
         debug_assert_eq!(x.ncols(), self.in_dim());
         let n = self.layers.len();
         if scratch.buffers.len() < 2 {
             scratch.buffers.resize_with(2, || Mat::zeros(0, 0));
         }
-        let mut out = Mat::zeros(0, 0);
         for (l, layer) in self.layers.iter().enumerate() {
             let (a, b) = scratch.buffers.split_at_mut(1);
             let (src, dst) = if l % 2 == 0 { (&a[0], &mut b[0]) } else { (&b[0], &mut a[0]) };
             let input = if l == 0 { x } else { src.as_ref() };
             if l + 1 == n {
-                layer.forward_into(input, &mut out);
+                layer.forward_into(input, out, &mut scratch.norm);
             } else {
-                layer.forward_into(input, dst);
+                layer.forward_into(input, dst, &mut scratch.norm);
             }
         }
-        out
     }
 
     /// Multiply-adds of one forward pass per batch row.
@@ -166,6 +192,7 @@ impl InferenceMlp {
 #[derive(Default)]
 pub struct MlpScratch {
     buffers: Vec<Mat<f32>>,
+    norm: NormScratch,
 }
 
 #[cfg(test)]
