@@ -119,10 +119,15 @@ pub async fn start(config: ServerConfig) -> anyhow::Result<RunningServer> {
 
     let (health_reporter, health_service) = tonic_health::server::health_reporter();
     health_reporter.set_serving::<PlannerServer<PlannerService>>().await;
-    let reflection = tonic_reflection::server::Builder::configure()
-        .register_encoded_file_descriptor_set(gpmpc_proto::v1::FILE_DESCRIPTOR_SET)
-        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
-        .build_v1()?;
+    let reflection = || {
+        tonic_reflection::server::Builder::configure()
+            .register_encoded_file_descriptor_set(gpmpc_proto::v1::FILE_DESCRIPTOR_SET)
+            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+    };
+    // v1alpha beside v1: Python's grpcio-reflection, grpcui, Postman and older grpcurl speak
+    // only v1alpha.
+    let reflection_v1 = reflection().build_v1()?;
+    let reflection_v1alpha = reflection().build_v1alpha()?;
 
     let (metrics_addr, metrics_task) = match config.metrics_listen {
         Some(at) => {
@@ -152,7 +157,8 @@ pub async fn start(config: ServerConfig) -> anyhow::Result<RunningServer> {
     let router = builder
         // Health stays open: load balancers and kubelet probes carry no token.
         .add_service(health_service)
-        .add_service(InterceptedService::new(reflection, auth.clone()))
+        .add_service(InterceptedService::new(reflection_v1, auth.clone()))
+        .add_service(InterceptedService::new(reflection_v1alpha, auth.clone()))
         .add_service(InterceptedService::new(planner, auth.clone()));
     let task = tokio::spawn(async move {
         router

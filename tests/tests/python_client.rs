@@ -226,3 +226,38 @@ fn python_client_sends_the_token_over_tls() {
         assert!(printed.lines().any(|l| l == want), "no {want:?} line in:\n{printed}");
     }
 }
+
+/// Python's own reflection client (grpcio-reflection speaks only v1alpha) lists the services
+/// and fetches the Planner's file descriptor.
+const REFLECTION: &str = r#"
+import sys
+import grpc
+from grpc_reflection.v1alpha.proto_reflection_descriptor_database import ProtoReflectionDescriptorDatabase
+from google.protobuf.descriptor_pool import DescriptorPool
+
+db = ProtoReflectionDescriptorDatabase(grpc.insecure_channel(sys.argv[1]))
+print("services", " ".join(sorted(db.get_services())))
+pool = DescriptorPool(db)
+planner = pool.FindServiceByName("gpmpc.v1.Planner")
+print("file", planner.file.name)
+print("methods", " ".join(m.name for m in planner.methods))
+"#;
+
+#[test]
+fn python_grpcio_reflection_lists_the_services_and_fetches_the_planner() {
+    let py = venv_python_with(&["./client/python", "grpcio-reflection"], SETUP_TIMEOUT);
+    let server = ServerProcess::start(&[]);
+    let addr = server.url.trim_start_matches("http://").to_string();
+    let out = run_bounded(Command::new(&py).args(["-c", REFLECTION, &addr]).current_dir(std::env::temp_dir()), SNIPPET_TIMEOUT);
+    assert!(out.status.success(), "grpcio-reflection failed:\n{}", text(&out));
+    let printed = stdout(&out);
+    let services = printed.lines().find(|l| l.starts_with("services ")).unwrap_or_else(|| panic!("{printed}"));
+    for s in ["gpmpc.v1.Planner", "grpc.health.v1.Health", "grpc.reflection.v1alpha.ServerReflection"] {
+        assert!(services.split_whitespace().any(|w| w == s), "{s} not listed: {services}");
+    }
+    let methods = printed.lines().find(|l| l.starts_with("methods ")).unwrap_or_else(|| panic!("{printed}"));
+    for m in ["CreateSession", "Plan", "StreamTransitions", "GetStatus", "ListSessions", "DeleteSession"] {
+        assert!(methods.split_whitespace().any(|w| w == m), "{m} missing: {methods}");
+    }
+    assert!(printed.lines().any(|l| l.starts_with("file ") && l.contains("planner.proto")), "{printed}");
+}
