@@ -153,6 +153,30 @@ async fn cli_sessions_status_plan_and_errors() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn cli_creates_and_deletes_sessions() {
+    let server = ServerProcess::start(&[]);
+    let create = ["create", "--name", "cli-made", "--obs-dim", "3", "--low", "-2", "--high", "2", "--seed", "4", "--mode", "lockstep"];
+    let o = gpmpc(&server.url, &create).await;
+    assert!(o.status.success(), "{}", text(&o));
+    let line = stdout(&o);
+    let id = line.split_whitespace().nth(1).unwrap_or_else(|| panic!("no id in {line:?}")).to_string();
+    assert!(line.trim_end().ends_with("created"), "{line}");
+    let again = gpmpc(&server.url, &create).await;
+    assert!(stdout(&again).contains(&id) && stdout(&again).trim_end().ends_with("exists"), "{}", text(&again));
+    let mut c = server.client().await;
+    let st = c.status(&id).await.unwrap();
+    assert_eq!((st.observation_dim, st.action_dim, st.mode), (3, 1, proto::Mode::Lockstep as i32));
+    let bad = gpmpc(&server.url, &["create", "--name", "bad", "--obs-dim", "3", "--low", "2", "--high", "2"]).await;
+    assert_fails_with(&bad, &["INVALID_ARGUMENT", "action_low[0]"]);
+    let bad = gpmpc(&server.url, &["create", "--name", "bad", "--obs-dim", "3", "--low", "-1", "--high", "1", "--kernel", "sm99"]).await;
+    assert_fails_with(&bad, &["INVALID_ARGUMENT", "config.gp.kernel"]);
+    let o = gpmpc(&server.url, &["delete", "--session", &id]).await;
+    assert!(o.status.success(), "{}", text(&o));
+    assert_eq!(c.status(&id).await.unwrap_err().code(), Code::NotFound);
+    assert_fails_with(&gpmpc(&server.url, &["delete", "--session", &id]).await, &["NOT_FOUND"]);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn cli_load_reports_latency_and_throughput() {
     let server = ServerProcess::start(&[]);
     let url = server.url.as_str();

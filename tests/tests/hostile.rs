@@ -262,7 +262,7 @@ async fn an_overflowing_grpc_timeout_is_no_deadline_and_no_panic() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn idle_streams_and_connections_are_closed_and_connections_are_capped() {
     let dir = TempDir::new("hostile-idle");
-    let server = server_with("[limits]\nstream_idle_timeout = 1\nhandshake_timeout = 1\nmax_connections_per_ip = 4\n", &dir, &[]);
+    let server = server_with("[limits]\nstream_idle_timeout = 1\nlockstep_wait_limit = 1\nhandshake_timeout = 1\nmax_connections_per_ip = 4\n", &dir, &[]);
     let addr = server.url.trim_start_matches("http://").to_string();
     let mut c = server.client().await;
     let id = c.create_session(pendulum_spec("p", small_config(proto::Mode::Realtime, 10))).await.unwrap().session_id;

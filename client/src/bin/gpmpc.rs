@@ -5,8 +5,8 @@ use std::time::Duration;
 
 use clap::{Parser, Subcommand};
 use gpmpc_client::load::{self, LoadConfig, LoadReport};
-use gpmpc_client::proto::{Mode, PlanRequest, PlanResponse, SessionStatus, SessionSummary};
-use gpmpc_client::{code_name, read_ca, ClientError, ConnectOptions, GpmpcClient};
+use gpmpc_client::proto::{AgentConfig, GpConfig, Mode, PlanRequest, PlanResponse, SessionStatus, SessionSummary};
+use gpmpc_client::{code_name, read_ca, ClientError, ConnectOptions, GpmpcClient, SessionSpec};
 
 #[derive(Debug, Parser)]
 #[command(name = "gpmpc", version, about = "Client of the gpmpc GP-TD-MPC planning service")]
@@ -34,6 +34,33 @@ struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
+    /// Create a session (or, same name and spec, find the existing one) and print its id.
+    Create {
+        /// 1-128 characters of [A-Za-z0-9._-]; sessions are idempotent by name.
+        #[arg(long)]
+        name: String,
+        #[arg(long, value_name = "N")]
+        obs_dim: u32,
+        /// Lower action bounds, comma-separated (one per action dimension).
+        #[arg(long, value_name = "X,Y,...", allow_hyphen_values = true, value_parser = parse_observation)]
+        low: Observation,
+        /// Upper action bounds, comma-separated.
+        #[arg(long, value_name = "X,Y,...", allow_hyphen_values = true, value_parser = parse_observation)]
+        high: Observation,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// realtime (training runs freely) or lockstep (plans wait for the trainer).
+        #[arg(long, default_value = "realtime", value_parser = ["realtime", "lockstep"])]
+        mode: String,
+        /// GP correction: none (TD-MPC), rbf, matern12, matern32, matern52, sm, smQ.
+        #[arg(long, default_value = "none")]
+        kernel: String,
+    },
+    /// Delete a session (its trainer stops; with a data directory its files are removed).
+    Delete {
+        #[arg(long, value_name = "ID")]
+        session: String,
+    },
     /// List the server's sessions.
     Sessions,
     /// Show the status of one session.
@@ -122,6 +149,18 @@ async fn run(cli: Cli) -> Result<(), ClientError> {
         Err(e) => return Err(e),
     };
     match cli.command {
+        Command::Create { name, obs_dim, low, high, seed, mode, kernel } => {
+            let mode = if mode == "lockstep" { Mode::Lockstep } else { Mode::Realtime };
+            let config = AgentConfig { mode: mode as i32, gp: Some(GpConfig { kernel: Some(kernel), ..Default::default() }), ..Default::default() };
+            let action_dim = low.0.len() as u32;
+            let spec = SessionSpec { name, observation_dim: obs_dim, action_dim, action_low: low.0, action_high: high.0, seed, config: Some(config) };
+            let created = client.create_session(spec).await?;
+            println!("session {} {}", created.session_id, if created.created { "created" } else { "exists" });
+        }
+        Command::Delete { session } => {
+            client.delete_session(&session).await?;
+            println!("session {session} deleted");
+        }
         Command::Sessions => {
             let sessions = client.list_sessions().await?;
             print!("{}", sessions_table(&sessions));

@@ -45,7 +45,8 @@ pub struct Limits {
     /// Floating-point operations initialising a session's networks may take.
     pub max_init_flops: f64,
     /// A StreamTransitions call with no message for this long is ended (what came before
-    /// is stored and made durable).
+    /// is stored and made durable). At least `lockstep_wait_limit`: a lockstep controller's
+    /// stream is idle while it waits for a plan.
     #[serde(with = "secs")]
     pub stream_idle_timeout: Duration,
     /// A connection that sends nothing (no HTTP/2 preface, no TLS hello) for this long is
@@ -108,7 +109,7 @@ impl Default for Limits {
             max_update_flops: 1e11,
             max_refit_flops: 4e12,
             max_init_flops: 2e10,
-            stream_idle_timeout: Duration::from_secs(60),
+            stream_idle_timeout: Duration::from_secs(900),
             handshake_timeout: Duration::from_secs(10),
             http2_keepalive_interval: Duration::from_secs(30),
             http2_keepalive_timeout: Duration::from_secs(10),
@@ -251,6 +252,10 @@ impl ServerConfig {
         ] {
             anyhow::ensure!(v.is_finite() && v >= 1e6, "limits.{key}: must be a finite number of at least 1e6");
         }
+        anyhow::ensure!(
+            l.stream_idle_timeout >= l.lockstep_wait_limit,
+            "limits.stream_idle_timeout: must be at least limits.lockstep_wait_limit (a lockstep controller's stream is idle while it waits for a plan)"
+        );
         anyhow::ensure!(l.max_connections >= 1, "limits.max_connections: must be at least 1");
         anyhow::ensure!(l.max_connections_per_ip >= 1, "limits.max_connections_per_ip: must be at least 1");
         anyhow::ensure!(self.durability.checkpoint_every_updates >= 1, "durability.checkpoint_every_updates: must be at least 1");
@@ -343,6 +348,8 @@ mod tests {
         assert!(err.contains("listen"), "{err}");
         let err = ServerConfig::from_toml("[durability]\nfsync = \"sometimes\"").unwrap_err().to_string();
         assert!(err.contains("fsync") || err.contains("sometimes"), "{err}");
+        let err = ServerConfig::from_toml("[limits]\nstream_idle_timeout = 60").unwrap_err().to_string();
+        assert!(err.contains("stream_idle_timeout") && err.contains("lockstep_wait_limit"), "{err}");
         let err = ServerConfig::from_toml("[durability]\ncheckpoint_every_updates = 0").unwrap_err().to_string();
         assert!(err.contains("checkpoint_every_updates"), "{err}");
         let cfg = ServerConfig::from_toml("data_dir = \"/var/lib/gpmpc\"\n[durability]\nfsync = \"never\"").unwrap();
