@@ -281,8 +281,10 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
             config.auth.tokens_env = "GPMPC_SIM_BRIDGE_EMBEDDED_NO_TOKENS".into();
             // This process is the only client and waits for training on purpose: the initial
             // update block (2,000 updates for Swimmer/HalfCheetah) can outlast the server's
-            // default 600 s lockstep wait on a busy machine.
+            // default 600 s lockstep wait on a busy machine; its transition stream stays open
+            // and silent for as long.
             config.limits.lockstep_wait_limit = std::time::Duration::from_secs(7 * 24 * 3600);
+            config.limits.stream_idle_timeout = config.limits.lockstep_wait_limit;
             Some(server::start(config).await?)
         }
     };

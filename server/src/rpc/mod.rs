@@ -141,9 +141,8 @@ impl PlannerService {
         if session.config().mode != Mode::Lockstep && r.wait_for_transitions.is_some() {
             return Err(Status::failed_precondition("wait_for_transitions: only lockstep sessions wait for transitions"));
         }
-        // Checked before every await: a call whose deadline passed while it waited to be run
-        // (its body still arriving, a loaded machine) must answer now, in this poll, not at a
-        // timer tick after tonic's own timer has answered CANCELLED.
+        // Checked before each stage: a call whose deadline has passed (its body arrived late,
+        // its lockstep wait ended just in time) starts no work that nobody would wait for.
         let expired = || deadline.is_some_and(|d| Instant::now() >= d);
         if expired() {
             return Err(deadline_exceeded("the plan"));
