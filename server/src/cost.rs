@@ -167,12 +167,6 @@ pub struct Budget {
     pub max_init_flops: f64,
 }
 
-impl Default for Budget {
-    fn default() -> Self {
-        Self::unlimited()
-    }
-}
-
 impl Budget {
     /// No limit at all (library use and tests that size nothing).
     pub fn unlimited() -> Self {
@@ -275,7 +269,7 @@ impl OverBudget {
 }
 
 /// Bytes in binary units, for messages.
-pub fn human(bytes: f64) -> String {
+fn human(bytes: f64) -> String {
     const UNITS: [&str; 5] = ["B", "KiB", "MiB", "GiB", "TiB"];
     let mut v = bytes;
     let mut u = 0;

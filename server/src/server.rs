@@ -17,7 +17,7 @@ use crate::rpc::PlannerService;
 use crate::session::durable::Durability;
 use crate::session::Registry;
 
-pub use crate::config::{AuthConfig, Limits, Secret, ServerConfig, TlsConfig};
+pub use crate::config::ServerConfig;
 use crate::store::Store;
 
 /// How long a shutdown lets calls in flight finish (a plan, a stream's last messages) before

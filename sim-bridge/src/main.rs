@@ -56,10 +56,10 @@ enum Command {
         /// Reference methods to draw (e.g. NA RBF Matern).
         #[arg(long, num_args = 1.., default_values = ["NA"])]
         methods: Vec<String>,
-        /// Folder of the reference curves, one subfolder per env [default: reference/curves
-        /// in the current directory if there is one, else the repository's it was built from].
-        #[arg(long, value_name = "DIR")]
-        reference_dir: Option<PathBuf>,
+        /// Folder of the reference curves, one subfolder per env (default: reference/curves
+        /// in the current directory if there is one, else the repository's it was built from).
+        #[arg(long, value_name = "DIR", default_value_os_t = default_reference_dir())]
+        reference_dir: PathBuf,
     },
     /// Sets the table of every run under --results (mean ± sd over seeds beside the
     /// reference's cells) into --readme between its markers; prints it without --readme.
@@ -68,9 +68,9 @@ enum Command {
         results: PathBuf,
         #[arg(long)]
         readme: Option<PathBuf>,
-        /// Folder of the reference curves [default: as for `plot`].
-        #[arg(long, value_name = "DIR")]
-        reference_dir: Option<PathBuf>,
+        /// Folder of the reference curves (default: as for `plot`).
+        #[arg(long, value_name = "DIR", default_value_os_t = default_reference_dir())]
+        reference_dir: PathBuf,
     },
     /// Replay actions in one env without a server: JSON lines in (one action array per line),
     /// JSON lines out (obs, reward, terminated, truncated, and qpos/qvel for MuJoCo envs).
@@ -149,10 +149,10 @@ struct RunArgs {
     /// PNG of episode reward against steps beside the reference curves.
     #[arg(long)]
     plot: Option<PathBuf>,
-    /// Folder of the reference curves, one subfolder per env [default: reference/curves in
-    /// the current directory if there is one, else the repository's it was built from].
-    #[arg(long, value_name = "DIR")]
-    reference_dir: Option<PathBuf>,
+    /// Folder of the reference curves, one subfolder per env (default: reference/curves in
+    /// the current directory if there is one, else the repository's it was built from).
+    #[arg(long, value_name = "DIR", default_value_os_t = default_reference_dir())]
+    reference_dir: PathBuf,
     /// Session name (default: <env>-seed<S>-<protocol>).
     #[arg(long)]
     name: Option<String>,
@@ -234,11 +234,9 @@ fn main() -> anyhow::Result<()> {
     let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     match cli.command {
         Command::Run(args) => runtime.block_on(run(args)),
-        Command::Plot { env, runs, out, methods, reference_dir } => {
-            plot_runs(&env, &runs, &out, &methods, &reference_dir.unwrap_or_else(default_reference_dir))
-        }
+        Command::Plot { env, runs, out, methods, reference_dir } => plot_runs(&env, &runs, &out, &methods, &reference_dir),
         Command::ResultsTable { results, readme, reference_dir } => {
-            let table = results_table::table(&results, &reference_dir.unwrap_or_else(default_reference_dir))?;
+            let table = results_table::table(&results, &reference_dir)?;
             match readme {
                 Some(path) => results_table::write_into(&path, &table),
                 None => {
@@ -470,8 +468,7 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
     outln!("CSV: {}", csv_path.display());
     if let Some(plot_path) = &args.plot {
         let label = format!("gpmpc seed {}", args.seed);
-        let reference_dir = args.reference_dir.clone().unwrap_or_else(default_reference_dir);
-        draw(&args.env, &[(label, rows)], plot_path, &[reference_method(&file.agent.gp.kernel).to_string()], &reference_dir)?;
+        draw(&args.env, &[(label, rows)], plot_path, &[reference_method(&file.agent.gp.kernel).to_string()], &args.reference_dir)?;
         outln!("plot: {}", plot_path.display());
     }
     if let Some(s) = embedded {

@@ -9,7 +9,6 @@
 //! caller gave up (deadline, cancel) still counts until the pool has dropped it (a job nobody
 //! waits for any more is skipped when its turn comes). The session permit belongs to the call:
 //! a session's calls in flight, released when the call is answered or abandoned.
-//!
 
 use std::sync::atomic::Ordering;
 use std::sync::Arc;

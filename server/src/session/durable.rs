@@ -284,9 +284,8 @@ impl Registry {
 
     /// Restores every session of the data directory; returns how many. A session that cannot
     /// be read, whose spec this server would refuse (invalid, or over the budget), or whose
-    /// start fails is skipped, logged, counted in `gpmpc_sessions_restore_failed_total` and
-    /// kept in [`Registry::restore_failures`]; its files are left as they are, and the others
-    /// are restored.
+    /// start fails is skipped, logged and counted in `gpmpc_sessions_restore_failed_total`;
+    /// its files are left as they are, and the others are restored.
     pub fn restore_all(&self) -> anyhow::Result<usize> {
         let Some(d) = &self.durability else {
             return Ok(0);
@@ -310,7 +309,7 @@ impl Registry {
                         tracing::error!(session = %id, name = %session.spec.name, "two stored sessions have this name; this one is not restored");
                         drop(inner);
                         session.shutdown();
-                        self.restore_failed(&id, format!("another stored session is named {:?}", session.spec.name));
+                        crate::metrics::metrics().sessions_restore_failed.inc();
                         continue;
                     }
                     inner.by_name.insert(session.spec.name.clone(), id.clone());
@@ -319,7 +318,7 @@ impl Registry {
                 }
                 Err(e) => {
                     tracing::error!(session = %id, error = %format!("{e:#}"), "session not restored; its files are left as they are");
-                    self.restore_failed(&id, format!("{e:#}"));
+                    crate::metrics::metrics().sessions_restore_failed.inc();
                 }
             }
         }
@@ -327,11 +326,6 @@ impl Registry {
             tracing::warn!(restored, max_sessions = self.max_sessions, "more sessions restored than limits.max_sessions; no new ones can be created");
         }
         Ok(restored)
-    }
-
-    fn restore_failed(&self, id: &str, why: String) {
-        crate::metrics::metrics().sessions_restore_failed.inc();
-        self.restore_failures.lock().push((id.to_owned(), why));
     }
 }
 

@@ -387,8 +387,6 @@ pub struct Registry {
     durability: Option<durable::Durability>,
     /// Set by [`Self::shutdown_all`]: creations still building are dropped, not inserted.
     closed: AtomicBool,
-    /// Sessions of the data directory that the last start could not restore, with why.
-    restore_failures: Mutex<Vec<(String, String)>>,
 }
 
 #[derive(Default)]
@@ -419,7 +417,6 @@ impl Registry {
             inner: RwLock::new(RegistryInner::default()),
             durability,
             closed: AtomicBool::new(false),
-            restore_failures: Mutex::new(Vec::new()),
         }
     }
 
@@ -491,11 +488,6 @@ impl Registry {
     /// Estimated bytes of every session held or being created.
     pub fn committed_bytes(&self) -> f64 {
         self.inner.read().committed_bytes()
-    }
-
-    /// Sessions of the data directory that the last start skipped, with why.
-    pub fn restore_failures(&self) -> Vec<(String, String)> {
-        self.restore_failures.lock().clone()
     }
 
     pub fn remove(&self, id: &str) -> Option<Arc<Session>> {
