@@ -15,13 +15,13 @@ use std::time::Instant;
 use anyhow::{bail, Context};
 use clap::{Parser, Subcommand, ValueEnum};
 use gpmpc_client::{proto, GpmpcClient, SessionSpec};
-use gpmpc_server::config::{AgentConfig, Mode};
+use gpmpc_server::config::{AgentConfig, Mode, UpdateSchedule};
 use gpmpc_server::server::{self, ServerConfig};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::Deserialize;
 
 use output::{errln, outln};
-use report::{CsvWriter, EpisodeRow};
+use report::{CsvWriter, EpisodeRow, ErrorFigures, HeldOut};
 
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
@@ -39,6 +39,25 @@ enum ResetProtocol {
     SameSeed,
     /// The first reset is seeded, later ones continue the stream: a fresh state each episode.
     Fresh,
+}
+
+#[derive(Clone, Copy, ValueEnum, PartialEq, Debug)]
+enum Protocol {
+    /// The env's own action bounds and an update per transition as it arrives.
+    Gpmpc,
+    /// The GP-TD-MPC report's: actions clamped to [-1, 1] whatever the env's box (the session
+    /// is created with those bounds), updates only between episodes in the reference's blocks
+    /// (the first planned episode runs untrained), every episode reset with the run's seed.
+    Reference,
+}
+
+impl Protocol {
+    fn as_str(self) -> &'static str {
+        match self {
+            Protocol::Gpmpc => "gpmpc",
+            Protocol::Reference => "reference",
+        }
+    }
 }
 
 #[derive(Subcommand)]
@@ -141,6 +160,8 @@ struct RunArgs {
     /// Override the config's GP kernel: none (TD-MPC), rbf, matern12, matern32, matern52, sm.
     #[arg(long)]
     kernel: Option<String>,
+    #[arg(long, value_enum, default_value_t = Protocol::Gpmpc)]
+    protocol: Protocol,
     #[arg(long, value_enum, default_value_t = ResetProtocol::SameSeed)]
     reset: ResetProtocol,
     /// CSV with the reference's columns (default: results/<env>/run_seed<S>.csv).
@@ -266,6 +287,12 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
     if args.realtime && file.agent.mode == Mode::Lockstep {
         bail!("--realtime paces the simulator, but a lockstep plan waits for training: use --mode realtime");
     }
+    if args.protocol == Protocol::Reference {
+        if args.reset != ResetProtocol::SameSeed {
+            bail!("--protocol reference resets every episode with the run's seed; it cannot be combined with --reset fresh");
+        }
+        file.agent.training.update_schedule = UpdateSchedule::BetweenEpisodes;
+    }
     let episodes = args.episodes.unwrap_or(file.run.episodes);
     let repeat = file.run.action_repeat as u64;
     // Wall time per decision under --realtime: the env's control period.
@@ -297,18 +324,32 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
         ..Default::default()
     };
     let mut client = GpmpcClient::connect_with(url.clone(), options).await.with_context(|| format!("connecting to {url}"))?;
-    let protocol = match args.reset {
+    let reset = match args.reset {
         ResetProtocol::SameSeed => "same-seed",
         ResetProtocol::Fresh => "fresh",
     };
-    let name = args.name.clone().unwrap_or_else(|| format!("{}-seed{}-{}", args.env, args.seed, protocol));
+    let protocol = args.protocol.as_str();
+    let name = args.name.clone().unwrap_or_else(|| format!("{}-seed{}-{protocol}-{reset}", args.env, args.seed));
+    let (action_low, action_high) = match args.protocol {
+        Protocol::Gpmpc => (env.action_low(), env.action_high()),
+        Protocol::Reference => (vec![-1.0; env.action_dim()], vec![1.0; env.action_dim()]),
+    };
+    errln!(
+        "{} seed {}: protocol {protocol} (action bounds low {:?} high {:?}, updates {}, {reset} resets), kernel {}",
+        args.env,
+        args.seed,
+        action_low,
+        action_high,
+        file.agent.training.update_schedule.as_str(),
+        file.agent.gp.kernel
+    );
     let created = client
         .create_session(SessionSpec {
             name,
             observation_dim: env.observation_dim() as u32,
             action_dim: env.action_dim() as u32,
-            action_low: env.action_low(),
-            action_high: env.action_high(),
+            action_low,
+            action_high,
             seed: args.seed,
             config: Some(file.agent.to_proto()),
         })
@@ -335,7 +376,7 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
     let mut held_action = vec![0.0f32; env.action_dim()];
     let mut rows = Vec::new();
     let mut best = f64::NEG_INFINITY;
-    let mut refits_due = 0u64;
+    let mut counted = 0u64;
     for episode in 0..episodes {
         let seed = match (args.reset, episode) {
             (ResetProtocol::SameSeed, _) | (ResetProtocol::Fresh, 0) => Some(args.seed),
@@ -413,12 +454,14 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
         if ack.rejected > 0 {
             bail!("the server rejected {} transitions: {}", ack.rejected, ack.first_rejection);
         }
-        // As the reference logs it: the inducing points of the refit that follows this episode
-        // (the ones the next episode plans with), and the time once that refit is done.
-        if sent >= file.agent.training.seed_steps as u64 {
-            refits_due += 1;
-        }
-        let num_inducing_points = inducing_after_episode(&mut client, &session, &file.agent, sent, refits_due).await?;
+        // Counted as the server's schedule counts it: what the episode's refit and held-out
+        // error are numbered by.
+        let seed_steps = file.agent.training.seed_steps as u64;
+        counted += u64::from(match file.agent.training.update_schedule {
+            UpdateSchedule::PerStep => sent >= seed_steps,
+            UpdateSchedule::BetweenEpisodes => steps_before >= seed_steps,
+        });
+        let (num_inducing_points, held_out) = after_episode(&mut client, &session, &file.agent, sent, counted).await?;
         best = best.max(episode_reward);
         let row = EpisodeRow {
             episode: episode + 1,
@@ -429,6 +472,8 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
             total_time: started.elapsed().as_secs_f64(),
             episode_reward,
             num_inducing_points,
+            protocol: Some(protocol.to_string()),
+            held_out,
         };
         csv.write_row(&row)?;
         rows.push(row);
@@ -487,27 +532,45 @@ fn reference_method(kernel: &str) -> &'static str {
     }
 }
 
-/// In lockstep with the per-episode cadence: waits for the refit due at the end of the episode
-/// that just brought the session to `sent` transitions (`refits_due` since seeding), and
-/// returns its largest per-output inducing-point count (0 if it failed, while seeding, or
-/// without a GP).
-async fn inducing_after_episode(client: &mut GpmpcClient, session: &str, agent: &AgentConfig, sent: u64, refits_due: u64) -> anyhow::Result<u64> {
-    let largest = |gp: &proto::GpStatus| gp.num_inducing_points.iter().copied().max().unwrap_or(0) as u64;
-    let Some(mut gp) = client.status(session).await?.gp else { return Ok(0) };
-    if agent.mode != Mode::Lockstep || agent.gp.refit_every != 0 {
-        return Ok(largest(&gp));
-    }
+/// What the session says about the episode that just brought it to `sent` transitions (the
+/// `counted`-th after seeding, as the schedule counts): the largest per-output inducing-point
+/// count of the refit that follows it (the one the next episode plans with; 0 if it failed,
+/// while seeding, or without a GP) and the held-out error of the model that planned it. In
+/// lockstep it first waits, as the next plan would, for the episode's updates, refit and
+/// measurement, so the row's time includes them (as the reference's `total_time` does).
+async fn after_episode(client: &mut GpmpcClient, session: &str, agent: &AgentConfig, sent: u64, counted: u64) -> anyhow::Result<(u64, Option<HeldOut>)> {
+    let lockstep = agent.mode == Mode::Lockstep;
     let waited = Instant::now();
-    while gp.refits_done < refits_due {
+    let status = loop {
+        let st = client.status(session).await?;
+        let refit_done = st.gp.as_ref().is_none_or(|gp| agent.gp.refit_every != 0 || gp.refits_done >= counted);
+        let measured = st.held_out.as_ref().map_or(0, |h| h.episodes) >= counted;
+        if !lockstep || (st.updates_done >= st.updates_due && refit_done && measured) {
+            break st;
+        }
         // As long as a lockstep plan would wait for it: an hour covers the largest config on a
         // loaded machine; longer means the trainer is stuck.
         if waited.elapsed().as_secs() > 3600 {
-            bail!("the refit after {sent} transitions did not finish within an hour");
+            bail!("the training after {sent} transitions did not finish within an hour");
         }
         tokio::time::sleep(std::time::Duration::from_millis(5)).await;
-        gp = client.status(session).await?.gp.unwrap_or_default();
-    }
-    Ok(if gp.refit_transitions >= sent { largest(&gp) } else { 0 })
+    };
+    let inducing = status.gp.as_ref().map_or(0, |gp| {
+        let largest = gp.num_inducing_points.iter().copied().max().unwrap_or(0) as u64;
+        let fitted_to_this_episode = !lockstep || agent.gp.refit_every != 0 || gp.refit_transitions >= sent;
+        if fitted_to_this_episode {
+            largest
+        } else {
+            0
+        }
+    });
+    let figures =
+        |e: &proto::PredictionError| ErrorFigures { state_1: e.state_mse_1, reward_1: e.reward_mse_1, state_h: e.state_mse_h, reward_h: e.reward_mse_h };
+    let held_out = status
+        .held_out
+        .filter(|h| counted > 0 && h.episodes == counted)
+        .and_then(|h| Some(HeldOut { mlp: figures(h.mlp.as_ref()?), corrected: h.corrected.as_ref().map(figures) }));
+    Ok((inducing, held_out))
 }
 
 fn draw(env: &str, ours: &[(String, Vec<EpisodeRow>)], out: &Path, methods: &[String], reference_dir: &Path) -> anyhow::Result<()> {

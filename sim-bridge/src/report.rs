@@ -10,8 +10,40 @@ use std::path::{Path, PathBuf};
 
 use crate::output::errln;
 
-/// The exact header of the metrics CSV.
-pub const CSV_HEADER: &str = "episode,step,env_step,total_time,episode_reward,num_inducing_points";
+/// The reference's columns, which every metrics CSV starts with.
+pub const REFERENCE_COLUMNS: &str = "episode,step,env_step,total_time,episode_reward,num_inducing_points";
+
+/// Our columns after the reference's: the protocol, then the held-out model error of the
+/// model that planned the episode (empty for seed episodes; the `corrected_*` ones without a
+/// correction).
+pub const OUR_COLUMNS: [&str; 9] = [
+    "protocol",
+    "mlp_state_mse_1",
+    "mlp_reward_mse_1",
+    "mlp_state_mse_h",
+    "mlp_reward_mse_h",
+    "corrected_state_mse_1",
+    "corrected_reward_mse_1",
+    "corrected_state_mse_h",
+    "corrected_reward_mse_h",
+];
+
+/// Mean squared errors of one model on one episode: state and reward one step ahead, state
+/// and reward at the planning horizon.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ErrorFigures {
+    pub state_1: f64,
+    pub reward_1: f64,
+    pub state_h: f64,
+    pub reward_h: f64,
+}
+
+/// The held-out error of the model that planned an episode, on that episode.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct HeldOut {
+    pub mlp: ErrorFigures,
+    pub corrected: Option<ErrorFigures>,
+}
 
 /// One line of the metrics CSV: one finished episode.
 #[derive(Clone, Debug, PartialEq)]
@@ -27,6 +59,17 @@ pub struct EpisodeRow {
     pub episode_reward: f64,
     /// After the episode's GP refit; 0 without a GP.
     pub num_inducing_points: u64,
+    /// "reference" or "gpmpc" in our CSVs; `None` in the reference's.
+    pub protocol: Option<String>,
+    pub held_out: Option<HeldOut>,
+}
+
+/// A figure's CSV cell: the shortest repr that parses back to the same f64 (as Python's).
+fn cells(f: Option<&ErrorFigures>) -> String {
+    match f {
+        Some(e) => format!("{:?},{:?},{:?},{:?}", e.state_1, e.reward_1, e.state_h, e.reward_h),
+        None => ",,,".into(),
+    }
 }
 
 /// Writes the metrics CSV one episode at a time.
@@ -43,7 +86,7 @@ impl CsvWriter {
         }
         let file = File::create(path).with_context(|| format!("creating {}", path.display()))?;
         let mut w = CsvWriter { out: BufWriter::new(file), path: path.to_owned() };
-        writeln!(w.out, "{CSV_HEADER}")?;
+        writeln!(w.out, "{REFERENCE_COLUMNS},{}", OUR_COLUMNS.join(","))?;
         w.out.flush().with_context(|| format!("writing {}", w.path.display()))?;
         Ok(w)
     }
@@ -51,9 +94,22 @@ impl CsvWriter {
     /// Appends one row and flushes it, so a run that dies later keeps its finished episodes.
     pub fn write_row(&mut self, row: &EpisodeRow) -> Result<()> {
         // `{:?}` is the shortest repr that parses back to the same f64, as Python's repr.
-        writeln!(self.out, "{},{},{},{:?},{:?},{}", row.episode, row.step, row.env_step, row.total_time, row.episode_reward, row.num_inducing_points)
-            .and_then(|_| self.out.flush())
-            .with_context(|| format!("writing {}", self.path.display()))
+        let h = row.held_out.as_ref();
+        writeln!(
+            self.out,
+            "{},{},{},{:?},{:?},{},{},{},{}",
+            row.episode,
+            row.step,
+            row.env_step,
+            row.total_time,
+            row.episode_reward,
+            row.num_inducing_points,
+            row.protocol.as_deref().unwrap_or(""),
+            cells(h.map(|h| &h.mlp)),
+            cells(h.and_then(|h| h.corrected.as_ref()))
+        )
+        .and_then(|_| self.out.flush())
+        .with_context(|| format!("writing {}", self.path.display()))
     }
 }
 
@@ -78,6 +134,8 @@ pub fn read_metrics_csv(path: &Path) -> Result<Vec<EpisodeRow>> {
     let names: Vec<&str> = header.trim().split(',').map(str::trim).collect();
     let col = |name: &str| names.iter().position(|n| *n == name).ok_or_else(|| anyhow!("{}: no column {name:?}", path.display()));
     let idx = [col("episode")?, col("step")?, col("env_step")?, col("total_time")?, col("episode_reward")?, col("num_inducing_points")?];
+    // Our columns, where the file has them (the reference's files and older runs do not).
+    let ours: Option<Vec<usize>> = OUR_COLUMNS.iter().map(|c| names.iter().position(|n| n == c)).collect();
     let mut rows = Vec::new();
     for (n, line) in lines.enumerate() {
         let line = line?;
@@ -89,8 +147,24 @@ pub fn read_metrics_csv(path: &Path) -> Result<Vec<EpisodeRow>> {
         if f.len() != names.len() {
             bail!("{}:{}: {} fields, header has {}", path.display(), n + 2, f.len(), names.len());
         }
+        let figures = |at: &[usize]| -> Result<Option<ErrorFigures>> {
+            if at.iter().all(|&i| f[i].is_empty()) {
+                return Ok(None);
+            }
+            Ok(Some(ErrorFigures { state_1: f[at[0]].parse()?, reward_1: f[at[1]].parse()?, state_h: f[at[2]].parse()?, reward_h: f[at[3]].parse()? }))
+        };
         let parse = || -> Result<EpisodeRow> {
+            let (protocol, held_out) = match &ours {
+                Some(c) => {
+                    let protocol = Some(f[c[0]].to_string()).filter(|p| !p.is_empty());
+                    let held_out = figures(&c[1..5])?.map(|mlp| Ok::<_, anyhow::Error>(HeldOut { mlp, corrected: figures(&c[5..9])? })).transpose()?;
+                    (protocol, held_out)
+                }
+                None => (None, None),
+            };
             Ok(EpisodeRow {
+                protocol,
+                held_out,
                 episode: parse_u64(f[idx[0]])?,
                 step: parse_u64(f[idx[1]])?,
                 env_step: parse_u64(f[idx[2]])?,
@@ -285,9 +359,11 @@ fn draw(
     };
     let legend_at = quietest_corner(ours, &refs, (x0, x1), (y0, y1));
 
-    let root = BitMapBackend::new(path, (1000, 600)).into_drawing_area();
+    let with_errors = ours.iter().any(|(_, rows)| rows.iter().any(|r| r.held_out.is_some()));
+    let root = BitMapBackend::new(path, (1000, if with_errors { 950 } else { 600 })).into_drawing_area();
     root.fill(&WHITE)?;
-    let mut builder = ChartBuilder::on(&root);
+    let (top, bottom) = root.split_vertically(600);
+    let mut builder = ChartBuilder::on(&top);
     builder.margin(15);
     if text {
         builder.caption(title, (FONT, 24)).x_label_area_size(45).y_label_area_size(75);
@@ -348,7 +424,56 @@ fn draw(
     if text && !(ours.is_empty() && refs.is_empty()) {
         chart.configure_series_labels().position(legend_at).background_style(WHITE.mix(0.85)).border_style(BLACK.mix(0.4)).label_font((FONT, 14)).draw()?;
     }
+    if with_errors {
+        draw_model_error(&bottom, ours, (x0, x1), text)?;
+    }
     root.present()?;
+    Ok(())
+}
+
+/// The second panel: per run, the held-out H-step state error of the model that planned each
+/// episode, the MLPs alone (solid) and with the correction (dashed), on a log axis.
+fn draw_model_error<DB: DrawingBackend>(
+    area: &DrawingArea<DB, plotters::coord::Shift>,
+    ours: &[(String, Vec<EpisodeRow>)],
+    (x0, x1): (f64, f64),
+    text: bool,
+) -> std::result::Result<(), Box<dyn std::error::Error>>
+where
+    DB::ErrorType: 'static,
+{
+    let points = |rows: &[EpisodeRow], pick: fn(&HeldOut) -> Option<f64>| -> Vec<(f64, f64)> {
+        rows.iter().filter_map(|r| Some((r.step as f64, pick(r.held_out.as_ref()?)?))).filter(|(_, v)| v.is_finite() && *v > 0.0).collect()
+    };
+    let mlp = |h: &HeldOut| Some(h.mlp.state_h);
+    let corrected = |h: &HeldOut| h.corrected.map(|c| c.state_h);
+    let all: Vec<f64> = ours.iter().flat_map(|(_, rows)| points(rows, mlp).into_iter().chain(points(rows, corrected))).map(|(_, v)| v).collect();
+    let lo = all.iter().copied().fold(f64::INFINITY, f64::min);
+    let hi = all.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    let (lo, hi) = if lo <= hi { (lo / 1.5, hi * 1.5) } else { (1e-3, 1.0) };
+    let mut builder = ChartBuilder::on(area);
+    builder.margin(15);
+    if text {
+        builder.caption("held-out model error, H-step state MSE (solid: MLP, dashed: MLP + GP)", (FONT, 16)).x_label_area_size(40).y_label_area_size(75);
+    }
+    let mut chart = builder.build_cartesian_2d(x0..x1, (lo..hi).log_scale())?;
+    let mut mesh = chart.configure_mesh();
+    mesh.light_line_style(BLACK.mix(0.06)).bold_line_style(BLACK.mix(0.15));
+    let fmt_x = |x: &f64| format!("{x:.0}");
+    let fmt_y = |y: &f64| format!("{y:.1e}");
+    if text {
+        mesh.x_desc("environment steps").x_label_formatter(&fmt_x).y_label_formatter(&fmt_y).label_style((FONT, 12)).axis_desc_style((FONT, 14));
+    } else {
+        mesh.x_labels(0).y_labels(0);
+    }
+    mesh.draw()?;
+    for (k, (_, rows)) in ours.iter().enumerate() {
+        let c = PALETTE[k % PALETTE.len()];
+        let m = points(rows, mlp);
+        chart.draw_series(LineSeries::new(m.iter().copied(), c.stroke_width(2)))?;
+        chart.draw_series(m.iter().map(|&p| Circle::new(p, 3, c.filled())))?;
+        chart.draw_series(DashedLineSeries::new(points(rows, corrected), 8, 5, c.stroke_width(2)))?;
+    }
     Ok(())
 }
 
@@ -370,6 +495,8 @@ mod tests {
             total_time: 0.1 * episode as f64 + 1e-9,
             episode_reward: reward,
             num_inducing_points: 256,
+            protocol: Some("reference".into()),
+            held_out: None,
         }
     }
 
@@ -377,7 +504,13 @@ mod tests {
     fn csv_round_trip_is_exact_and_flushed_per_row() {
         let dir = tmp("csv");
         let path = dir.join("sub/metrics.csv");
-        let rows = [row(1, -909.6811093647008), row(2, -0.1), row(3, -120.0), row(4, 1e-300)];
+        let figures = ErrorFigures { state_1: 0.25, reward_1: 1e-7, state_h: 3.5, reward_h: 0.1 };
+        let rows = [
+            row(1, -909.6811093647008),
+            row(2, -0.1),
+            EpisodeRow { held_out: Some(HeldOut { mlp: figures, corrected: None }), ..row(3, -120.0) },
+            EpisodeRow { held_out: Some(HeldOut { mlp: figures, corrected: Some(ErrorFigures { state_h: 0.5, ..figures }) }), ..row(4, 1e-300) },
+        ];
         let mut w = CsvWriter::create(&path).unwrap();
         for (i, r) in rows.iter().enumerate() {
             w.write_row(r).unwrap();
@@ -386,8 +519,13 @@ mod tests {
         }
         drop(w);
         let text = std::fs::read_to_string(&path).unwrap();
-        assert_eq!(text.lines().next(), Some(CSV_HEADER));
-        assert_eq!(text.lines().nth(3), Some("3,400,400,0.30000000100000007,-120.0,256"));
+        assert!(text.lines().next().unwrap().starts_with(&format!("{REFERENCE_COLUMNS},protocol,mlp_state_mse_1,")));
+        assert_eq!(text.lines().nth(2).unwrap(), format!("2,200,200,{:?},-0.1,256,reference,,,,,,,,", 0.1 * 2.0 + 1e-9));
+        assert_eq!(text.lines().nth(3), Some("3,400,400,0.30000000100000007,-120.0,256,reference,0.25,1e-7,3.5,0.1,,,,"));
+        // The reference's own files (six columns) still read.
+        std::fs::write(&path, format!("{REFERENCE_COLUMNS}\n1,0,0,1.5,-3.0,0\n")).unwrap();
+        let reference = read_metrics_csv(&path).unwrap();
+        assert_eq!((reference[0].protocol.as_ref(), reference[0].held_out), (None, None));
         std::fs::remove_dir_all(dir).unwrap();
     }
 
@@ -430,10 +568,10 @@ mod tests {
     fn reads_pandas_style_numbers_and_rejects_bad_rows() {
         let dir = tmp("parse");
         let p = dir.join("m.csv");
-        std::fs::write(&p, format!("{CSV_HEADER}\n1,0.0,0,1.5e-3,-1e+2,0\n\n")).unwrap();
+        std::fs::write(&p, format!("{REFERENCE_COLUMNS}\n1,0.0,0,1.5e-3,-1e+2,0\n\n")).unwrap();
         let rows = read_metrics_csv(&p).unwrap();
         assert_eq!((rows[0].total_time, rows[0].episode_reward), (0.0015, -100.0));
-        std::fs::write(&p, format!("{CSV_HEADER}\n1,0,0,1.0,-1.0\n")).unwrap();
+        std::fs::write(&p, format!("{REFERENCE_COLUMNS}\n1,0,0,1.0,-1.0\n")).unwrap();
         assert!(read_metrics_csv(&p).unwrap_err().to_string().contains(":2:"));
         std::fs::remove_dir_all(dir).unwrap();
     }
@@ -447,6 +585,16 @@ mod tests {
         plot(&path, "test", &ours, &reference).unwrap();
         let bytes = std::fs::read(&path).unwrap();
         assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n");
+        let height = |b: &[u8]| u32::from_be_bytes([b[20], b[21], b[22], b[23]]);
+        assert_eq!(height(&bytes), 600);
+        // Runs with held-out model errors get the second panel.
+        let e = ErrorFigures { state_1: 0.01, reward_1: 0.1, state_h: 0.2, reward_h: 0.3 };
+        let with = vec![(
+            "ours".to_string(),
+            vec![row(1, -900.0), EpisodeRow { held_out: Some(HeldOut { mlp: e, corrected: Some(ErrorFigures { state_h: 0.05, ..e }) }), ..row(2, -300.0) }],
+        )];
+        plot(&path, "test", &with, &reference).unwrap();
+        assert_eq!(height(&std::fs::read(&path).unwrap()), 950);
         plot(&dir.join("empty.png"), "empty", &[], &[]).unwrap();
         std::fs::remove_dir_all(dir).unwrap();
     }

@@ -1,8 +1,10 @@
 //! The table of every learning run under `results/`, computed from the run CSVs and set into
 //! `results/README.md` between two markers, so that the figures there are never typed: per
 //! task, method and protocol, the seeds, the mean ± sd over seeds of the best-so-far reward at
-//! the last episode and of the mean of the last 10 episodes, and the mean wall time, beside
-//! the reference's same cells (its published runs in `reference/curves/`).
+//! the last episode and of the mean of the last 10 episodes, the held-out H-step state error
+//! of the model that planned the last episode (MLPs alone and with the correction), and the
+//! mean wall time and its ratio to our TD-MPC's under the same protocol, beside the
+//! reference's same cells (its published runs in `reference/curves/`).
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -19,6 +21,9 @@ struct RunStats {
     best: f64,
     last10: f64,
     wall: f64,
+    /// H-step state MSE on the last episode: MLPs alone, and with the correction.
+    error_mlp: Option<f64>,
+    error_corrected: Option<f64>,
 }
 
 fn stats(rows: &[EpisodeRow]) -> Option<RunStats> {
@@ -26,7 +31,17 @@ fn stats(rows: &[EpisodeRow]) -> Option<RunStats> {
     let best = rows.iter().map(|r| r.episode_reward).fold(f64::NEG_INFINITY, f64::max);
     let tail = &rows[rows.len().saturating_sub(10)..];
     let last10 = tail.iter().map(|r| r.episode_reward).sum::<f64>() / tail.len() as f64;
-    Some(RunStats { best, last10, wall: last.total_time })
+    let h = last.held_out.as_ref();
+    Some(RunStats { best, last10, wall: last.total_time, error_mlp: h.map(|h| h.mlp.state_h), error_corrected: h.and_then(|h| h.corrected.map(|c| c.state_h)) })
+}
+
+/// Mean of a figure every run has, in the short scientific form the errors span decades in.
+fn mean_error(runs: &[RunStats], pick: fn(&RunStats) -> Option<f64>) -> String {
+    let v: Option<Vec<f64>> = runs.iter().map(pick).collect();
+    match v {
+        Some(v) if !v.is_empty() => format!("{:.2e}", v.iter().sum::<f64>() / v.len() as f64),
+        _ => "—".into(),
+    }
 }
 
 /// "mean ± sd" over the values (sample sd; none for one value).
@@ -70,18 +85,30 @@ pub fn table(results: &Path, reference: &Path) -> Result<String> {
             }
         }
     }
+    // Our TD-MPC's mean wall time per task and protocol: the yardstick of the time ratios.
+    let baseline: BTreeMap<(String, String), f64> = groups
+        .iter()
+        .filter(|((_, method, _), _)| method == "NA")
+        .map(|((env, _, protocol), runs)| ((env.clone(), protocol.clone()), runs.iter().map(|(_, s)| s.wall).sum::<f64>() / runs.len() as f64))
+        .collect();
     let mut out = String::new();
-    out.push_str("| task | method | protocol | seeds | best-so-far at the last episode | mean of the last 10 episodes | wall s | reference seeds | reference best-so-far | reference last 10 | reference wall s |\n");
-    out.push_str("|---|---|---|---|---|---|---|---|---|---|---|\n");
+    out.push_str("| task | method | protocol | seeds | best-so-far at the last episode | mean of the last 10 episodes | held-out H-step state MSE, MLP | the same, MLP + GP | wall s | wall / our TD-MPC | reference seeds | reference best-so-far | reference last 10 | reference wall s |\n");
+    out.push_str("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n");
     for ((env, method, protocol), mut runs) in groups {
         runs.sort_by_key(|(seed, _)| *seed);
         let seeds: Vec<String> = runs.iter().map(|(s, _)| s.to_string()).collect();
         let ours: Vec<RunStats> = runs.into_iter().map(|(_, s)| s).collect();
         let [best, last10, wall] = cells(&ours);
+        let (error_mlp, error_corrected) = (mean_error(&ours, |r| r.error_mlp), mean_error(&ours, |r| r.error_corrected));
+        let mean_wall = ours.iter().map(|r| r.wall).sum::<f64>() / ours.len() as f64;
+        let ratio = baseline.get(&(env.clone(), protocol.clone())).map_or("—".into(), |b| format!("{:.2}", mean_wall / b));
         let reference_runs: Vec<RunStats> = load_reference_curves(&reference.join(&env), &method).unwrap_or_default().iter().filter_map(|c| stats(c)).collect();
         let [rb, rl, rw] = if reference_runs.is_empty() { [String::from("—"), String::from("—"), String::from("—")] } else { cells(&reference_runs) };
         let rn = if reference_runs.is_empty() { "—".to_string() } else { reference_runs.len().to_string() };
-        out.push_str(&format!("| {env} | {method} | {protocol} | {} | {best} | {last10} | {wall} | {rn} | {rb} | {rl} | {rw} |\n", seeds.join(", ")));
+        out.push_str(&format!(
+            "| {env} | {method} | {protocol} | {} | {best} | {last10} | {error_mlp} | {error_corrected} | {wall} | {ratio} | {rn} | {rb} | {rl} | {rw} |\n",
+            seeds.join(", ")
+        ));
     }
     Ok(out)
 }
@@ -106,7 +133,16 @@ mod tests {
         assert_eq!(parse_name("gpmpc_NA_same-seed_3.csv"), Some(("NA".into(), "same-seed".into(), 3)));
         assert_eq!(parse_name("run_seed1.csv"), None);
         let rows: Vec<EpisodeRow> = (0..12)
-            .map(|i| EpisodeRow { episode: i + 1, step: 0, env_step: 0, total_time: i as f64, episode_reward: -(i as f64), num_inducing_points: 0 })
+            .map(|i| EpisodeRow {
+                episode: i + 1,
+                step: 0,
+                env_step: 0,
+                total_time: i as f64,
+                episode_reward: -(i as f64),
+                num_inducing_points: 0,
+                protocol: None,
+                held_out: None,
+            })
             .collect();
         let s = stats(&rows).unwrap();
         assert_eq!((s.best, s.wall), (0.0, 11.0));

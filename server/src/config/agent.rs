@@ -29,6 +29,37 @@ pub enum Mode {
     Lockstep,
 }
 
+/// When gradient updates are owed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum UpdateSchedule {
+    /// The initial block when seeding ends, then `updates_per_step` as each transition
+    /// arrives: the next plan sees every update its data allows.
+    #[default]
+    PerStep,
+    /// The reference's: nothing while an episode runs; when an episode that began after
+    /// seeding ends, the initial block the first time, then `updates_per_step` × its length.
+    /// The episode that begins as seeding ends is planned with the untrained model.
+    BetweenEpisodes,
+}
+
+impl UpdateSchedule {
+    pub fn parse(s: &str) -> Option<Self> {
+        match s {
+            "per_step" => Some(Self::PerStep),
+            "between_episodes" => Some(Self::BetweenEpisodes),
+            _ => None,
+        }
+    }
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::PerStep => "per_step",
+            Self::BetweenEpisodes => "between_episodes",
+        }
+    }
+}
+
 /// MPPI settings. Std values are in half-ranges of the action bounds: the planner works in
 /// actions normalised to [-1, 1] and maps to the true bounds only at its edge.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -107,6 +138,7 @@ pub struct TrainingConfig {
     pub initial_updates: Option<u32>,
     pub updates_per_step: f32,
     pub replay_capacity: u32,
+    pub update_schedule: UpdateSchedule,
 }
 
 impl Default for TrainingConfig {
@@ -126,6 +158,7 @@ impl Default for TrainingConfig {
             initial_updates: None,
             updates_per_step: 1.0,
             replay_capacity: 1_000_000,
+            update_schedule: UpdateSchedule::PerStep,
         }
     }
 }
@@ -135,10 +168,10 @@ impl TrainingConfig {
         self.initial_updates.unwrap_or(self.seed_steps)
     }
 
-    /// Gradient updates due once `stored` transitions have arrived: none while seeding, the
-    /// initial block when seeding ends, then `updates_per_step` per further step (the
-    /// reference's schedule, counted per step instead of per episode block).
-    pub fn updates_due(&self, stored: u64) -> u64 {
+    /// Gradient updates the per-step schedule owes once `stored` transitions have arrived:
+    /// none while seeding, the initial block when seeding ends, then `updates_per_step` per
+    /// further step (the reference's counts, owed per step instead of per episode block).
+    pub fn updates_due_per_step(&self, stored: u64) -> u64 {
         let seed = self.seed_steps as u64;
         if stored < seed.max(1) {
             return 0;
@@ -327,12 +360,12 @@ mod tests {
     #[test]
     fn update_schedule_matches_the_reference_block_counts() {
         let t = TrainingConfig::default();
-        assert_eq!(t.updates_due(799), 0);
-        assert_eq!(t.updates_due(800), 800);
+        assert_eq!(t.updates_due_per_step(799), 0);
+        assert_eq!(t.updates_due_per_step(800), 800);
         // Pendulum: 16 episodes of 200 steps -> 3000 updates by the last episode's start.
-        assert_eq!(t.updates_due(3000), 3000);
+        assert_eq!(t.updates_due_per_step(3000), 3000);
         let reacher = TrainingConfig { seed_steps: 100, initial_updates: Some(400), updates_per_step: 2.0, ..t };
-        assert_eq!(reacher.updates_due(150), 500);
+        assert_eq!(reacher.updates_due_per_step(150), 500);
     }
 
     #[test]

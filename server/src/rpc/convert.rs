@@ -4,7 +4,7 @@
 
 use gpmpc_proto::v1 as pb;
 
-use crate::config::{AgentConfig, ConfigError, Mode};
+use crate::config::{AgentConfig, ConfigError, Mode, UpdateSchedule};
 
 impl AgentConfig {
     /// Applies the fields set in a request over the defaults.
@@ -55,6 +55,10 @@ impl AgentConfig {
                 );
                 if t.initial_updates.is_some() {
                     d.initial_updates = t.initial_updates;
+                }
+                if let Some(s) = &t.update_schedule {
+                    d.update_schedule = UpdateSchedule::parse(s)
+                        .ok_or_else(|| ConfigError::new("training.update_schedule", format!("must be per_step or between_episodes, got {s:?}")))?;
                 }
             }
             if let Some(g) = &c.gp {
@@ -120,6 +124,7 @@ impl AgentConfig {
                 initial_updates: Some(t.initial_updates()),
                 updates_per_step: Some(t.updates_per_step),
                 replay_capacity: Some(t.replay_capacity),
+                update_schedule: Some(t.update_schedule.as_str().to_string()),
             }),
             mode: self.mode_proto() as i32,
             gp: Some(pb::GpConfig {
@@ -175,6 +180,7 @@ impl AgentConfig {
             initial_updates: t.initial_updates(),
             updates_per_step: t.updates_per_step,
             replay_capacity: t.replay_capacity,
+            update_schedule: t.update_schedule.as_str().to_string(),
             mode: self.mode_proto() as i32,
             gp_kernel: self.gp.kernel.clone(),
             gp_num_inducing_points: self.gp.num_inducing_points,

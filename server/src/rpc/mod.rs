@@ -332,6 +332,14 @@ impl PlannerService {
                 hyper_steps_failed: g.hyper_steps_failed,
             }),
             checkpoint_model_version: s.checkpoint_version,
+            held_out: s.held_out.map(|h| pb::HeldOutError {
+                episodes: h.episodes,
+                transitions: h.transitions,
+                horizon: h.horizon as u32,
+                model_version: h.model_version,
+                mlp: Some(prediction_error_proto(&h.mlp)),
+                corrected: h.corrected.as_ref().map(prediction_error_proto),
+            }),
             checkpoint_updates: s.checkpoint_updates,
             durability: s.durability,
         }))
@@ -372,4 +380,8 @@ impl PlannerService {
             None => Err(Status::not_found("session_id: no such session")),
         }
     }
+}
+
+fn prediction_error_proto(e: &crate::world::model_error::PredictionError) -> pb::PredictionError {
+    pb::PredictionError { state_mse_1: e.state_1, reward_mse_1: e.reward_1, state_mse_h: e.state_h, reward_mse_h: e.reward_h }
 }

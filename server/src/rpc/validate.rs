@@ -198,6 +198,7 @@ mod props {
             per_alpha: f[7],
             per_beta: f[8],
             updates_per_step: f[9],
+            update_schedule: None,
         });
         let model = opt_u32().prop_map(|hidden_dim| pb::ModelConfig { hidden_dim });
         proptest::option::of(

@@ -8,11 +8,12 @@ use parking_lot::Mutex;
 use rand::SeedableRng;
 use rand_pcg::Pcg64;
 
-use super::{push_counting_episode_end, Registry, Session, SessionSpec};
+use super::{push_counting_episodes, Registry, Session, SessionSpec};
 use crate::store::checkpoint::FORMAT;
 use crate::store::{decode_transition, Checkpoint, CheckpointDir, CheckpointMeta, DurabilityConfig, FsyncPolicy, LogError, LogWriter, SessionDir, Store};
 use crate::train::gp::{GpCheckpoint, GpFitter, GpStatus};
 use crate::train::replay::ReplayBuffer;
+use crate::train::schedule::Episodes;
 use crate::train::{trainer_rng, CheckpointStatus, Checkpointing, RestoredGp, TrainerPosition, TrainingShared};
 use crate::world::{Losses, ModelState, WorldModel};
 
@@ -63,8 +64,8 @@ pub(super) struct Launch {
     replay: Option<ReplayBuffer>,
     checkpoint: Option<CheckpointMeta>,
     disk: Option<OnDisk>,
-    /// Episodes the log closed after seeding (the refit cadence counts them).
-    episodes_ended: u64,
+    /// The episode ends of the log, as the schedules count them.
+    episodes: Episodes,
     /// The checkpoint's record of the correction it was served with.
     gp: Option<GpCheckpoint>,
 }
@@ -73,7 +74,7 @@ pub(super) struct Position {
     updates: u64,
     losses: Losses,
     checkpoint: Option<CheckpointStatus>,
-    episodes_ended: u64,
+    episodes: Episodes,
 }
 
 /// The checkpoint section of the GP correction: a JSON string, not a JSON value, because a
@@ -126,7 +127,7 @@ pub(super) fn prepare(_id: &str, spec: &SessionSpec, launch: Launch) -> anyhow::
     };
     let checkpointing = launch.disk.as_ref().map(|d| checkpointer(d.dir.checkpoints(d.config.keep_checkpoints), d.config.checkpoint_every_updates));
     let durable = launch.disk.map(|d| Durable { log: Mutex::new(d.log), fsync: d.config.fsync, recovery: d.recovery });
-    let position = Position { updates, losses, checkpoint, episodes_ended: launch.episodes_ended };
+    let position = Position { updates, losses, checkpoint, episodes: launch.episodes };
     Ok(Parts { model, replay, version, updates, position, rng, checkpointing, durable, gp: launch.gp })
 }
 
@@ -168,7 +169,7 @@ pub(super) fn restore_gp(spec: &SessionSpec, training: &TrainingShared, saved: O
 
 /// Sets the trainer's shared counters to where the restored session stood.
 pub(super) fn restore_position(training: &TrainingShared, p: &Position) {
-    training.restore_position(p.updates, p.losses, p.checkpoint.clone(), p.episodes_ended);
+    training.restore_position(p.updates, p.losses, p.checkpoint.clone(), p.episodes);
 }
 
 fn checkpointer(dir: CheckpointDir, every: u64) -> Checkpointing {
@@ -207,10 +208,9 @@ fn restore_one(dir: SessionDir, config: &DurabilityConfig, admit: impl FnOnce(&S
     let bytes = admit(&spec).map_err(|e| anyhow::anyhow!("spec.json: {e}"))?;
     let mut replay = Session::new_replay(&spec);
     let (ds, da) = (spec.obs_dim, spec.act_dim);
-    let seed_steps = spec.config.training.seed_steps as u64;
-    let mut episodes_ended = 0;
+    let mut episodes = Episodes::default();
     let opened = dir.open_log(|record| {
-        episodes_ended += u64::from(push_counting_episode_end(&mut replay, decode_transition(record, ds, da)?, seed_steps));
+        push_counting_episodes(&mut replay, &mut episodes, decode_transition(record, ds, da)?, &spec.config.training);
         Ok(())
     })?;
     let mut notes = vec![format!("restored {} transitions", opened.records)];
@@ -253,7 +253,7 @@ fn restore_one(dir: SessionDir, config: &DurabilityConfig, admit: impl FnOnce(&S
         replay: Some(replay),
         checkpoint,
         disk: Some(OnDisk { dir, log: opened.writer, config: config.clone(), recovery }),
-        episodes_ended,
+        episodes,
         gp,
     };
     Ok((Session::launch(id, spec, launch)?, bytes))

@@ -14,14 +14,16 @@ use parking_lot::{Mutex, RwLock};
 use rand::{Rng, RngCore, SeedableRng};
 use rand_pcg::Pcg64;
 
-use crate::config::AgentConfig;
+use crate::config::{AgentConfig, TrainingConfig};
 use crate::cost::{Budget, OverBudget, SessionCost};
 use crate::plan::{self, PlanError, PlanRequest};
 use crate::store::LogError;
 use crate::train::gp::GpStatus;
 use crate::train::replay::ReplayBuffer;
+use crate::train::schedule::Episodes;
 use crate::train::{Fault, Progress, TrainingShared};
 use crate::transition::{ActionBounds, StoredTransition};
+use crate::world::model_error::HeldOutError;
 use crate::world::{Losses, Snapshot};
 use durable::{Durable, Launch};
 
@@ -66,6 +68,8 @@ pub struct StatusReport {
     pub trainer_state: String,
     /// `None` for a session without a GP correction.
     pub gp: Option<GpStatus>,
+    /// The served model's error on the newest counted episode (`None` before one ends).
+    pub held_out: Option<HeldOutError>,
     /// Version and updates of the latest checkpoint (0 without a data directory).
     pub checkpoint_version: u64,
     pub checkpoint_updates: u64,
@@ -198,22 +202,18 @@ impl Session {
         }
     }
 
-    pub fn updates_due_for(&self, stored: u64) -> u64 {
-        self.spec.config.training.updates_due(stored)
-    }
-
     /// Appends validated transitions to the log (with a data directory) and the replay;
     /// returns the number now stored. A transition the log refuses enters neither.
     pub fn store(&self, transitions: impl IntoIterator<Item = StoredTransition>) -> Result<u64, LogError> {
-        let seed_steps = self.spec.config.training.seed_steps as u64;
+        let training = &self.spec.config.training;
         // The log's lock is taken first and held across the replay push, so that the log's
         // order is the replay's (sequences are sampled across neighbouring transitions).
         let mut log = self.durable.as_ref().map(|d| d.log.lock());
         let mut record = Vec::new();
         let mut failed = None;
-        let (stored, ended) = {
+        let stored = {
             let mut replay = self.training.replay().lock();
-            let mut ended = 0;
+            let mut episodes = self.training.progress().episodes;
             for t in transitions {
                 if let Some(log) = log.as_mut() {
                     crate::store::encode_transition(&t, &mut record);
@@ -222,12 +222,13 @@ impl Session {
                         break;
                     }
                 }
-                ended += u64::from(push_counting_episode_end(&mut replay, t, seed_steps));
+                push_counting_episodes(&mut replay, &mut episodes, t, training);
             }
-            (replay.stored(), ended)
+            // Under the replay's lock: concurrent streams publish their counts in order.
+            self.training.notify_stored(replay.stored(), episodes);
+            replay.stored()
         };
         drop(log);
-        self.training.notify_stored(stored, ended);
         match failed {
             Some(e) => Err(e),
             None => Ok(stored),
@@ -293,13 +294,14 @@ impl Session {
             model_version: self.training.snapshot().version,
             transitions_stored: p.stored,
             updates_done: self.training.updates_done(),
-            updates_due: self.updates_due_for(p.stored),
+            updates_due: p.updates_due(&self.spec.config),
             losses: self.training.losses(),
             plan_p50_us,
             plan_p99_us,
             plans_served: self.plans_served.load(Ordering::Relaxed),
             trainer_state: self.training.state_line(),
             gp: self.training.gp_status(),
+            held_out: self.training.held_out(),
             checkpoint_version: ck.version,
             checkpoint_updates: ck.updates,
             durability: match (&self.durable, &ck.error) {
@@ -369,12 +371,12 @@ pub enum RegistryError {
     Start(#[from] anyhow::Error),
 }
 
-/// Pushes `t` into `replay`; whether it closed an episode after seeding, which is what the
-/// refit cadence counts (as transitions arrive, and again when a restore replays the log).
-fn push_counting_episode_end(replay: &mut ReplayBuffer, t: StoredTransition, seed_steps: u64) -> bool {
+/// Pushes `t` into `replay` and counts it in `episodes`, which the update and refit schedules
+/// read (as transitions arrive, and again when a restore replays the log).
+fn push_counting_episodes(replay: &mut ReplayBuffer, episodes: &mut Episodes, t: StoredTransition, training: &TrainingConfig) {
     let ends = t.terminated || t.truncated;
     replay.push(t);
-    ends && replay.stored() >= seed_steps
+    episodes.record(ends, replay.stored(), training);
 }
 
 /// Every live session, by id and by name, and what they cost together.
@@ -522,6 +524,10 @@ mod tests {
 
     /// A small lockstep agent on a toy 2-d system; `kernel` "none" for the MLP alone.
     fn session(kernel: &str) -> Arc<Session> {
+        Session::start("t".into(), small_spec(kernel)).unwrap()
+    }
+
+    fn small_spec(kernel: &str) -> SessionSpec {
         let mut config = AgentConfig::default();
         config.mode = Mode::Lockstep;
         config.model.hidden_dim = 16;
@@ -533,33 +539,79 @@ mod tests {
         config.gp.kernel = kernel.into();
         config.gp.num_inducing_points = 16;
         config.gp.mll_subsample = 16;
-        let spec = SessionSpec { name: "t".into(), obs_dim: 2, act_dim: 1, action_low: vec![-2.0], action_high: vec![2.0], seed: 3, config };
-        Session::start("t".into(), spec).unwrap()
+        SessionSpec { name: "t".into(), obs_dim: 2, act_dim: 1, action_low: vec![-2.0], action_high: vec![2.0], seed: 3, config }
     }
 
     /// One 20-step episode of s' = 0.9 s + 0.1 a, r = −|s|², truncated at its end; then waits
     /// until the trainer owes nothing.
     fn episode(s: &Session, e: u64) {
-        let ts = (0..20u64).map(|t| {
-            let x = [(t as f32 * 0.3 + e as f32).sin(), (t as f32 * 0.2).cos()];
-            let a = (t as f32 * 0.7).sin();
-            StoredTransition {
-                episode: e,
-                step: t,
-                obs: x.to_vec(),
-                action: vec![a * 0.5],
-                reward: -(x[0] * x[0] + x[1] * x[1]),
-                next_obs: vec![0.9 * x[0] + 0.1 * a, 0.9 * x[1]],
-                terminated: false,
-                truncated: t == 19,
-            }
-        });
-        s.store(ts).expect("in memory, nothing can refuse");
+        s.store(transitions(e)).expect("in memory, nothing can refuse");
+        wait_caught_up(s);
+    }
+
+    fn wait_caught_up(s: &Session) {
         let t0 = Instant::now();
         while !s.caught_up() {
             assert!(t0.elapsed() < Duration::from_secs(60), "trainer did not catch up");
             std::thread::sleep(Duration::from_millis(2));
         }
+    }
+
+    fn transitions(e: u64) -> Vec<StoredTransition> {
+        (0..20u64)
+            .map(|t| {
+                let x = [(t as f32 * 0.3 + e as f32).sin(), (t as f32 * 0.2).cos()];
+                let a = (t as f32 * 0.7).sin();
+                StoredTransition {
+                    episode: e,
+                    step: t,
+                    obs: x.to_vec(),
+                    action: vec![a * 0.5],
+                    reward: -(x[0] * x[0] + x[1] * x[1]),
+                    next_obs: vec![0.9 * x[0] + 0.1 * a, 0.9 * x[1]],
+                    terminated: false,
+                    truncated: t == 19,
+                }
+            })
+            .collect()
+    }
+
+    /// The reference's schedule: nothing owed while an episode runs; the initial block after
+    /// the first episode that began once seeding was over, then one update per step of each
+    /// later episode. Each counted episode's held-out error is measured on the model that
+    /// planned it: the MLPs alone first, then with the correction of the previous refit.
+    #[test]
+    fn between_episodes_trains_only_at_episode_ends_and_measures_each_episode_held_out() {
+        let mut spec = small_spec("rbf");
+        spec.config.training.update_schedule = crate::config::UpdateSchedule::BetweenEpisodes;
+        spec.config.training.initial_updates = Some(30);
+        let s = Session::start("b".into(), spec).unwrap();
+        episode(&s, 0);
+        let st = s.status();
+        assert_eq!((st.updates_due, st.updates_done), (0, 0), "a seed episode owes nothing");
+        assert!(st.held_out.is_none());
+        episode(&s, 1);
+        let st = s.status();
+        assert_eq!((st.updates_due, st.updates_done), (30, 30));
+        let h = st.held_out.expect("measured");
+        assert_eq!((h.episodes, h.transitions, h.horizon, h.model_version), (1, 20, 5, 0), "{h:?}");
+        assert!(h.mlp.state_1.is_finite() && h.mlp.state_h.is_finite() && h.corrected.is_none(), "{h:?}");
+        assert_eq!(st.gp.as_ref().map(|g| g.refits_done), Some(1));
+        // Half an episode owes nothing more.
+        let rest = transitions(2);
+        s.store(rest[..10].to_vec()).unwrap();
+        wait_caught_up(&s);
+        assert_eq!(s.status().updates_due, 30);
+        s.store(rest[10..].to_vec()).unwrap();
+        wait_caught_up(&s);
+        let st = s.status();
+        assert_eq!((st.updates_due, st.updates_done), (50, 50));
+        let h = st.held_out.expect("measured");
+        assert_eq!(h.episodes, 2);
+        let c = h.corrected.expect("the model that planned episode 2 carried the first refit's correction");
+        assert!(c.state_1.is_finite() && c.reward_h.is_finite(), "{c:?}");
+        assert_eq!(st.gp.map(|g| g.refits_done), Some(2));
+        s.shutdown();
     }
 
     fn assert_plans_ok(s: &Session) {

@@ -10,6 +10,7 @@
 
 pub mod gp;
 pub mod replay;
+pub mod schedule;
 pub mod trainer;
 
 pub use trainer::{run_trainer, run_trainer_with};
@@ -23,9 +24,11 @@ use rand::SeedableRng;
 use tokio::sync::watch;
 
 use crate::config::AgentConfig;
+use crate::world::model_error::HeldOutError;
 use crate::world::{Losses, Snapshot, WorldModel};
 use gp::{GpCheckpoint, GpFitter, GpStatus};
 use replay::ReplayBuffer;
+use schedule::Episodes;
 
 /// Publish at least this often in updates, so real-time plans see progress during long
 /// blocks (the first block after seeding is 800 updates on Pendulum).
@@ -79,20 +82,27 @@ pub struct Progress {
     pub updates_done: u64,
     /// The trainer owes updates but the replay holds no complete sequence to sample yet.
     pub starved: bool,
-    /// Episodes that ended once seeding was over (the default refit cadence counts them).
-    pub episodes_ended: u64,
+    /// The episode ends stored so far, as the schedules count them.
+    pub episodes: Episodes,
     /// GP refits attempted (successful or not).
     pub refits_done: u64,
+    /// Counted episodes whose held-out model error has been measured.
+    pub episodes_diagnosed: u64,
 }
 
 impl Progress {
     /// Whether the trainer owes nothing for what has been stored: the lockstep condition.
     pub fn caught_up(&self, cfg: &AgentConfig) -> bool {
-        self.starved || (self.updates_done >= cfg.training.updates_due(self.stored) && self.refits_done >= self.refits_due(cfg))
+        self.starved
+            || (self.updates_done >= self.updates_due(cfg) && self.refits_done >= self.refits_due(cfg) && self.episodes_diagnosed >= self.episodes.ended)
+    }
+
+    pub fn updates_due(&self, cfg: &AgentConfig) -> u64 {
+        schedule::updates_due(&cfg.training, self.stored, &self.episodes)
     }
 
     pub fn refits_due(&self, cfg: &AgentConfig) -> u64 {
-        cfg.gp.refits_due(self.stored, self.episodes_ended, cfg.training.seed_steps as u64)
+        schedule::refits_due(cfg, self.stored, &self.episodes)
     }
 }
 
@@ -142,6 +152,7 @@ pub struct TrainingShared {
     state: Mutex<TrainerState>,
     updates_done: AtomicU64,
     gp_status: Mutex<Option<GpStatus>>,
+    held_out: Mutex<Option<HeldOutError>>,
     faults: Mutex<Vec<Fault>>,
     /// Why the latest refused publication was refused (kept until a later one succeeds).
     refused: Mutex<Option<String>>,
@@ -165,6 +176,7 @@ impl TrainingShared {
             state: Mutex::new(TrainerState::Seeding),
             updates_done: AtomicU64::new(0),
             gp_status: Mutex::new(gp_status),
+            held_out: Mutex::new(None),
             faults: Mutex::new(Vec::new()),
             refused: Mutex::new(None),
             checkpoint: Mutex::new(CheckpointStatus::default()),
@@ -175,7 +187,7 @@ impl TrainingShared {
     }
 
     pub fn updates_due(&self) -> u64 {
-        self.config.training.updates_due(self.progress.borrow().stored)
+        self.progress.borrow().updates_due(&self.config)
     }
 
     pub fn config(&self) -> &AgentConfig {
@@ -207,6 +219,11 @@ impl TrainingShared {
         self.gp_status.lock().clone()
     }
 
+    /// The latest held-out model error (none before the first counted episode ends).
+    pub fn held_out(&self) -> Option<HeldOutError> {
+        self.held_out.lock().clone()
+    }
+
     pub fn checkpoint_status(&self) -> CheckpointStatus {
         self.checkpoint.lock().clone()
     }
@@ -220,8 +237,9 @@ impl TrainingShared {
     }
 
     /// Where a restored session stood: its updates, latest losses and checkpoint, and the
-    /// episodes its log closed (the replay already holds the log's transitions).
-    pub fn restore_position(&self, updates: u64, losses: Losses, checkpoint: Option<CheckpointStatus>, episodes_ended: u64) {
+    /// episode ends of its log (the replay already holds the log's transitions; their
+    /// held-out errors are not measured again).
+    pub fn restore_position(&self, updates: u64, losses: Losses, checkpoint: Option<CheckpointStatus>, episodes: Episodes) {
         self.updates_done.store(updates, Ordering::SeqCst);
         *self.losses.lock() = losses;
         if let Some(c) = checkpoint {
@@ -231,7 +249,8 @@ impl TrainingShared {
         self.progress.send_modify(|pr| {
             pr.stored = stored;
             pr.updates_done = updates;
-            pr.episodes_ended = episodes_ended;
+            pr.episodes = episodes;
+            pr.episodes_diagnosed = episodes.ended;
         });
     }
 
@@ -260,12 +279,12 @@ impl TrainingShared {
         self.snapshot.store(Arc::new(snap));
     }
 
-    /// Records newly stored transitions (`episodes_ended` more of which closed an episode after
-    /// seeding) and wakes the trainer.
-    pub fn notify_stored(&self, stored: u64, episodes_ended: u64) {
+    /// Records the transitions stored so far and their episode ends, and wakes the trainer.
+    /// Ingestion calls it under the replay's lock, so the counts only grow.
+    pub fn notify_stored(&self, stored: u64, episodes: Episodes) {
         self.progress.send_modify(|p| {
             p.stored = stored;
-            p.episodes_ended += episodes_ended;
+            p.episodes = episodes;
         });
         let _guard = self.wake_lock.lock();
         self.wake.notify_one();

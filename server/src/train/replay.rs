@@ -124,6 +124,12 @@ impl ReplayBuffer {
         (stored_then == self.stored).then(|| (0..self.capacity).collect())
     }
 
+    /// The slots of transitions `first..end` (counted in storing order), if all are still held.
+    pub fn slots_of(&self, first: u64, end: u64) -> Option<Vec<usize>> {
+        let held_from = self.stored.saturating_sub(self.capacity as u64);
+        (first >= held_from && first <= end && end <= self.stored).then(|| (first..end).map(|g| (g % self.capacity as u64) as usize).collect())
+    }
+
     /// Whether some sequence can be sampled.
     pub fn can_sample(&self) -> bool {
         self.tree.total() > 0.0

@@ -12,6 +12,7 @@ use std::time::Duration;
 use super::gp::{GpCheckpoint, GpFitter, GpStatus};
 use super::{trainer_rng, Checkpointing, Fault, Progress, RestoredGp, TrainerState, TrainingShared, PUBLISH_EVERY};
 use crate::config::AgentConfig;
+use crate::world::model_error::{prediction_error, HeldOutError};
 use crate::world::WorldModel;
 
 /// The trainer loop: one gradient update at a time while updates are due, and a GP refit
@@ -73,8 +74,8 @@ struct Trainer {
     gp_published: bool,
     /// The live correction's provenance, saved with checkpoints.
     gp_checkpoint: Option<GpCheckpoint>,
-    /// Stored transitions when the pending refit fell due: it runs once the updates owed for
-    /// them are done, even if a real-time stream keeps more updates owed meanwhile.
+    /// Updates owed when the pending refit fell due: it runs once they are done, even if a
+    /// real-time stream keeps more updates owed meanwhile.
     refit_trigger: Option<u64>,
 }
 
@@ -128,6 +129,10 @@ impl Trainer {
             let done = self.shared.updates_done.load(Ordering::SeqCst);
             let due = self.shared.updates_due();
             let p = *self.shared.progress.borrow();
+            if p.episodes_diagnosed < p.episodes.ended {
+                self.measure_held_out(&p);
+                continue;
+            }
             let refits_due = p.refits_due(&self.cfg);
             if self.refit_is_due(&p, refits_due, done) {
                 self.refit_and_publish(done, refits_due);
@@ -143,18 +148,47 @@ impl Trainer {
         }
     }
 
+    /// Measures the served model on the newest counted episode, before any update learns from
+    /// it (under the between-episodes schedule; per step, the MLPs have trained on all but its
+    /// last transitions, the correction on none). Reads the model and the replay only: a
+    /// seeded run trains exactly as without it.
+    fn measure_held_out(&mut self, p: &Progress) {
+        let model = self.shared.snapshot();
+        let rows = p.episodes.last.and_then(|(first, end)| {
+            let replay = self.shared.replay.lock();
+            replay.slots_of(first, end).map(|slots| replay.gp_rows(&slots))
+        });
+        if let Some((x, y)) = rows {
+            let horizon = self.cfg.planner.horizon as usize;
+            let mlp = prediction_error(&model, x.as_ref(), y.as_ref(), horizon, false);
+            let corrected = model.correction.as_ref().and_then(|_| prediction_error(&model, x.as_ref(), y.as_ref(), horizon, true));
+            if let Some(mlp) = mlp {
+                *self.shared.held_out.lock() = Some(HeldOutError {
+                    episodes: p.episodes.ended,
+                    transitions: x.nrows() as u64,
+                    horizon: horizon.min(x.nrows()),
+                    model_version: model.version,
+                    mlp,
+                    corrected,
+                });
+            }
+        }
+        let ended = p.episodes.ended;
+        self.shared.progress.send_modify(|q| q.episodes_diagnosed = ended);
+    }
+
     /// Whether a refit is owed and the updates owed at its trigger are done (or the replay
     /// cannot supply them).
     fn refit_is_due(&mut self, p: &Progress, refits_due: u64, done: u64) -> bool {
         if self.gp.is_none() {
             return false;
         }
-        let trigger = *self.refit_trigger.get_or_insert(p.stored);
+        let trigger_due = *self.refit_trigger.get_or_insert(p.updates_due(&self.cfg));
         if p.refits_done >= refits_due {
             self.refit_trigger = None;
             return false;
         }
-        if done >= self.cfg.training.updates_due(trigger) || p.starved {
+        if done >= trigger_due || p.starved {
             self.refit_trigger = None;
             return true;
         }
@@ -289,7 +323,7 @@ impl Trainer {
         let has_gp = self.gp.is_some();
         let owed = |s: &TrainingShared| {
             let p = *s.progress.borrow();
-            s.updates_due() > done || (has_gp && p.refits_done < p.refits_due(&self.cfg))
+            s.updates_due() > done || (has_gp && p.refits_done < p.refits_due(&self.cfg)) || p.episodes_diagnosed < p.episodes.ended
         };
         if !owed(shared) && !shared.shutdown.load(Ordering::SeqCst) {
             shared.wake.wait_for(&mut guard, Duration::from_millis(200));

@@ -8,6 +8,7 @@
 pub mod correction;
 pub mod infer;
 pub mod mlp;
+pub mod model_error;
 mod nets;
 
 pub use mlp::NamedTensor;

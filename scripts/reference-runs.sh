@@ -1,0 +1,29 @@
+#!/usr/bin/env bash
+# Learning runs under the reference protocol (`sim-bridge run --protocol reference`: actions in
+# [-1, 1], updates between episodes in the reference's blocks, same-seed resets), lockstep, at
+# the reference's length with the configs/<Env>.toml settings, into results/<Env>/:
+#   gpmpc_<METHOD>_reference_<SEED>.csv / .log, and gpmpc_<METHOD>_reference.png over the seeds.
+# Usage: scripts/reference-runs.sh ENV KERNEL SEED...   (KERNEL: none | rbf | matern32 | ...)
+# A seed whose log already ends with the run's summary is skipped, so a stopped matrix resumes
+# where it stopped. SIM_BRIDGE overrides the binary (default target/release/sim-bridge).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+env_id="$1"; kernel="$2"; shift 2
+case "$kernel" in
+  none) method=NA ;; rbf) method=RBF ;; matern32|matern) method=Matern ;; sm) method=SM ;; *) method="$kernel" ;;
+esac
+bin="${SIM_BRIDGE:-target/release/sim-bridge}"
+[ -x "$bin" ] || cargo build --release -p sim-bridge
+mkdir -p "results/$env_id"
+for seed in "$@"; do
+  base="results/$env_id/gpmpc_${method}_reference_${seed}"
+  if [ -f "$base.log" ] && grep -q '^CSV: ' "$base.log"; then
+    echo "$base: done, skipped"
+    continue
+  fi
+  "$bin" run --env "$env_id" --seed "$seed" --protocol reference --kernel "$kernel" --quiet \
+    --csv "$base.csv" > "$base.log" 2>&1 || { echo "$base: failed, see $base.log"; exit 1; }
+  tail -n 3 "$base.log"
+done
+"$bin" plot --env "$env_id" --methods "$method" --out "results/$env_id/gpmpc_${method}_reference.png" \
+  --runs results/"$env_id"/gpmpc_"${method}"_reference_*.csv
