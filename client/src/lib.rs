@@ -287,8 +287,30 @@ impl GpmpcClient {
 
     /// Plans one action for `observation`, without a deadline.
     pub async fn plan(&mut self, session_id: &str, observation: &[f32], episode_start: bool, explore: bool) -> Result<PlanResponse, Status> {
-        let req = PlanRequest { session_id: session_id.to_owned(), observation: observation.to_vec(), episode_start, explore, wait_for_transitions: None };
+        let req = PlanRequest { session_id: session_id.to_owned(), observation: observation.to_vec(), episode_start, explore, ..Default::default() };
         self.plan_with(req, None).await
+    }
+
+    /// Plans one action that arrives by `deadline` whatever happens: MPPI stops in time and
+    /// the answer is the best of what it finished (`cut_short` says so), or the policy's
+    /// action when no iteration finished.
+    pub async fn plan_best_effort(
+        &mut self,
+        session_id: &str,
+        observation: &[f32],
+        episode_start: bool,
+        explore: bool,
+        deadline: Duration,
+    ) -> Result<PlanResponse, Status> {
+        let req = PlanRequest {
+            session_id: session_id.to_owned(),
+            observation: observation.to_vec(),
+            episode_start,
+            explore,
+            on_deadline: proto::OnDeadline::BestEffort as i32,
+            ..Default::default()
+        };
+        self.plan_with(req, Some(deadline)).await
     }
 
     /// Plans with a full request and an optional gRPC deadline (`grpc-timeout`).

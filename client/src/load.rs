@@ -202,7 +202,7 @@ async fn caller(
         let (session_id, dim) = &targets[which];
         let samples = &mut per_session[which];
         let observation: Vec<f32> = (0..*dim).map(|_| rng.random_range(-1.0f32..=1.0)).collect();
-        let req = PlanRequest { session_id: session_id.clone(), observation, episode_start: false, explore: false, wait_for_transitions: None };
+        let req = PlanRequest { session_id: session_id.clone(), observation, ..Default::default() };
         let t0 = Instant::now();
         let result = tokio::select! {
             r = client.plan_with(req, timeout) => r,

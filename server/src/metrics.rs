@@ -49,6 +49,7 @@ pub struct Metrics {
     pub panics_caught: Counter,
     /// Plans stopped because their caller had gone (cancelled, or past its deadline).
     pub plans_abandoned: Counter,
+    pub plans_cut_short: Counter,
     /// Calls answered DEADLINE_EXCEEDED by the deadline layer (before their handler finished).
     pub deadline_answers: Counter,
     /// Connections open now, and those refused by the connection caps or closed for sending
@@ -93,6 +94,7 @@ impl Metrics {
             sessions_restore_failed: Counter::default(),
             panics_caught: Counter::default(),
             plans_abandoned: Counter::default(),
+            plans_cut_short: Counter::default(),
             deadline_answers: Counter::default(),
             connections_open: Gauge::default(),
             connections_refused: Counter::default(),
@@ -120,6 +122,7 @@ impl Metrics {
         r.register("sessions_restore_failed", "Stored sessions a start skipped (see the log)", m.sessions_restore_failed.clone());
         r.register("panics_caught", "Panics caught in planning, training or refit threads", m.panics_caught.clone());
         r.register("plans_abandoned", "Plans stopped early because their caller had gone", m.plans_abandoned.clone());
+        r.register("plans_cut_short", "Best-effort plans answered at their deadline with fewer MPPI iterations than configured", m.plans_cut_short.clone());
         r.register("deadline_answers", "Calls answered DEADLINE_EXCEEDED at their deadline by the server's deadline layer", m.deadline_answers.clone());
         r.register("connections_open", "Client connections open", m.connections_open.clone());
         r.register("connections_refused", "Connections refused by the caps or closed idle before their first byte", m.connections_refused.clone());

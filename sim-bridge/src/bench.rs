@@ -159,7 +159,7 @@ pub async fn run(iters: usize, json: Option<PathBuf>, gp_only: bool) -> anyhow::
         let bare1 = pool1.install(|| time_n(iters, || plan::matmul_floor(&snapshot, &cfg.planner)));
         let inproc = pool.install(|| {
             time_n(iters, || {
-                session.plan(&obs, false, true, None, None).expect("no deadline");
+                session.plan(&obs, false, true, Default::default()).expect("no deadline");
             })
         });
         session.shutdown();
@@ -234,7 +234,16 @@ pub async fn run(iters: usize, json: Option<PathBuf>, gp_only: bool) -> anyhow::
         // Wall times, and CPU milliseconds per plan over the same calls.
         let time_plan = |snap: &Snapshot| {
             let mut rng = rand_pcg::Pcg64::seed_from_u64(3);
-            let req = PlanRequest { observation: &obs, warm_start: None, std_floor: 0.05, explore: true, deadline: None, abandoned: None };
+            let req = PlanRequest {
+                observation: &obs,
+                warm_start: None,
+                std_floor: 0.05,
+                explore: true,
+                deadline: None,
+                abandoned: None,
+                best_effort_by: None,
+                iteration_estimate: None,
+            };
             let cpu0 = process_cpu_seconds();
             let t = pool.install(|| {
                 time_n(iters, || {

@@ -396,6 +396,7 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
                 episode_start: t == 0,
                 explore: true,
                 wait_for_transitions: (file.agent.mode == Mode::Lockstep).then_some(sent),
+                ..Default::default()
             };
             let action = if args.realtime {
                 // The tick comes whether or not the plan has: hold the last action then.

@@ -221,6 +221,7 @@ async fn a_gp_session_killed_after_a_refit_comes_back_with_its_correction() {
             explore: true,
             episode_start: true,
             wait_for_transitions: Some(20 * (e + 1)),
+            ..Default::default()
         };
         c.plan_with(req, None).await.unwrap();
     }
@@ -248,8 +249,14 @@ async fn a_gp_session_killed_after_a_refit_comes_back_with_its_correction() {
 
     // Training and refitting go on from there.
     assert_eq!(c.stream_transitions(episode(2)).await.unwrap().accepted, 20);
-    let req =
-        proto::PlanRequest { session_id: id.clone(), observation: vec![1.0, 0.0, 0.0], explore: true, episode_start: true, wait_for_transitions: Some(60) };
+    let req = proto::PlanRequest {
+        session_id: id.clone(),
+        observation: vec![1.0, 0.0, 0.0],
+        explore: true,
+        episode_start: true,
+        wait_for_transitions: Some(60),
+        ..Default::default()
+    };
     let p = c.plan_with(req, None).await.unwrap();
     let s = c.status(&id).await.unwrap();
     assert_eq!((s.gp.unwrap().refits_done, s.transitions_stored), (3, 60));

@@ -278,6 +278,7 @@ async fn gp_corrected_lockstep_session_refits_after_each_episode() {
             explore: true,
             episode_start: true,
             wait_for_transitions: Some(sent),
+            ..Default::default()
         };
         let p = c.plan_with(req, None).await.unwrap();
         assert!(p.action.iter().all(|a| a.is_finite() && (-2.0..=2.0).contains(a)), "{p:?}");

@@ -5,7 +5,7 @@ use std::time::Duration;
 
 use clap::{Parser, Subcommand};
 use gpmpc_client::load::{self, LoadConfig, LoadReport};
-use gpmpc_client::proto::{AgentConfig, GpConfig, Mode, PlanRequest, PlanResponse, SessionStatus, SessionSummary};
+use gpmpc_client::proto::{AgentConfig, GpConfig, Mode, OnDeadline, PlanRequest, PlanResponse, SessionStatus, SessionSummary};
 use gpmpc_client::{code_name, read_ca, ClientError, ConnectOptions, GpmpcClient, SessionSpec};
 
 #[derive(Debug, Parser)]
@@ -89,6 +89,10 @@ enum Command {
         /// gRPC deadline of the call, in milliseconds.
         #[arg(long, value_name = "N")]
         timeout_ms: Option<u64>,
+        /// At the deadline, answer with the best of what MPPI finished instead of
+        /// DEADLINE_EXCEEDED (needs --timeout-ms).
+        #[arg(long, requires = "timeout_ms")]
+        best_effort: bool,
         /// Print the response as JSON.
         #[arg(long)]
         json: bool,
@@ -173,8 +177,9 @@ async fn run(cli: Cli) -> Result<(), ClientError> {
                 print!("{}", status_text(&status));
             }
         }
-        Command::Plan { session, obs, explore, episode_start, timeout_ms, json } => {
-            let req = PlanRequest { session_id: session, observation: obs.0, episode_start, explore, wait_for_transitions: None };
+        Command::Plan { session, obs, explore, episode_start, timeout_ms, best_effort, json } => {
+            let on_deadline = if best_effort { OnDeadline::BestEffort } else { OnDeadline::Error } as i32;
+            let req = PlanRequest { session_id: session, observation: obs.0, episode_start, explore, on_deadline, ..Default::default() };
             let resp = client.plan_with(req, timeout_ms.map(Duration::from_millis)).await?;
             if json {
                 println!("{}", to_json(&plan_json(&resp)));
@@ -420,12 +425,14 @@ fn status_json(s: &SessionStatus) -> serde_json::Value {
 fn plan_text(r: &PlanResponse) -> String {
     let action: Vec<String> = r.action.iter().map(|a| format!("{a:.6}")).collect();
     format!(
-        "action:         [{}]{}\nmodel version:  {}\nplanning time:  {}\nvalue estimate: {}\n",
+        "action:         [{}]{}\nmodel version:  {}\nplanning time:  {}{}\nvalue estimate: {}\nsequence:       {} steps\n",
         action.join(", "),
         if r.random { "  (random: seeding)" } else { "" },
         r.model_version,
         fmt_us(r.planning_time_us),
+        if r.cut_short { format!("  (best effort: {} MPPI iterations finished)", r.iterations) } else { String::new() },
         r.value_estimate,
+        if r.action.is_empty() { 0 } else { r.action_sequence.len() / r.action.len() },
     )
 }
 
@@ -436,6 +443,11 @@ fn plan_json(r: &PlanResponse) -> serde_json::Value {
         "planning_time_us": r.planning_time_us,
         "value_estimate": r.value_estimate,
         "random": r.random,
+        "action_sequence": r.action_sequence,
+        "predicted_states": r.predicted_states,
+        "predicted_rewards": r.predicted_rewards,
+        "iterations": r.iterations,
+        "cut_short": r.cut_short,
     })
 }
 

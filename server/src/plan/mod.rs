@@ -13,7 +13,7 @@
 use std::cell::RefCell;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::thread::LocalKey;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use faer::{Mat, MatRef};
 use rand::{Rng, SeedableRng};
@@ -30,6 +30,10 @@ pub enum PlanError {
     DeadlineExceeded,
     #[error("the plan's caller has gone")]
     Abandoned,
+    /// The best-effort instant passed: the plan answers with what it has (never leaves
+    /// [`plan`]).
+    #[error("the plan's best-effort time is up")]
+    OutOfTime,
     #[error("the planner panicked: {0}")]
     Panicked(String),
 }
@@ -46,6 +50,12 @@ pub struct PlanRequest<'a> {
     pub deadline: Option<Instant>,
     /// Raised when nobody waits for the answer any more.
     pub abandoned: Option<&'a AtomicBool>,
+    /// Stop MPPI at this instant and answer with the last finished iteration's elites (or
+    /// the policy's action when none finished) instead of failing at the deadline.
+    pub best_effort_by: Option<Instant>,
+    /// What one MPPI iteration of this model has been taking: a best-effort plan starts no
+    /// iteration that would end past `best_effort_by` (later ones are timed as they run).
+    pub iteration_estimate: Option<Duration>,
 }
 
 impl PlanRequest<'_> {
@@ -55,7 +65,11 @@ impl PlanRequest<'_> {
         if self.abandoned.is_some_and(|a| a.load(Ordering::Relaxed)) {
             return Err(PlanError::Abandoned);
         }
-        if self.deadline.is_some_and(|d| Instant::now() >= d) {
+        let now = Instant::now();
+        if self.best_effort_by.is_some_and(|d| now >= d) {
+            return Err(PlanError::OutOfTime);
+        }
+        if self.deadline.is_some_and(|d| now >= d) {
             return Err(PlanError::DeadlineExceeded);
         }
         Ok(())
@@ -66,10 +80,18 @@ impl PlanRequest<'_> {
 pub struct PlanOutcome {
     /// First action of the chosen sequence, normalised, inside [-1, 1].
     pub action: Vec<f32>,
+    /// The chosen sequence (`horizon × act_dim`, row-major by step, normalised), its first
+    /// step the action above.
+    pub sequence: Vec<f32>,
     /// Final mean sequence (`horizon × act_dim`): the next plan's warm start.
     pub mean: Vec<f32>,
-    /// Estimated return of the chosen sequence.
+    /// Estimated return of the chosen sequence (NaN for the policy's fallback action).
     pub value: f32,
+    /// MPPI iterations finished: fewer than configured when a best-effort plan ran out of
+    /// time (0: the policy's action).
+    pub iterations: u32,
+    /// The mean time of those iterations.
+    pub iteration_time: Option<Duration>,
 }
 
 /// The population is evaluated in this many independent row blocks, in parallel on the
@@ -105,6 +127,9 @@ struct PlanWorkspace {
     elite_idx: Vec<usize>,
     elite_returns: Vec<f32>,
     scores: Vec<f32>,
+    /// The latest finished iteration's elite sequences (`k × horizon × act_dim`), what the
+    /// output is drawn from even when a later iteration is cut short.
+    elite_seqs: Vec<f32>,
 }
 
 fn empty() -> Mat<f32> {
@@ -141,6 +166,7 @@ impl Default for PlanWorkspace {
             elite_idx: Vec::new(),
             elite_returns: Vec::new(),
             scores: Vec::new(),
+            elite_seqs: Vec::new(),
         }
     }
 }
@@ -260,23 +286,12 @@ pub fn plan(model: &Snapshot, cfg: &PlannerConfig, req: &PlanRequest<'_>, rng: &
 
 fn plan_in(model: &Snapshot, cfg: &PlannerConfig, req: &PlanRequest<'_>, rng: &mut impl Rng, ws: &mut PlanWorkspace) -> Result<PlanOutcome, PlanError> {
     let (da, h) = (model.act_dim, cfg.horizon as usize);
-    let (n_gauss, n_pi) = (cfg.num_samples as usize, cfg.num_policy_trajectories as usize);
-    let pop = n_gauss + n_pi;
+    let pop = (cfg.num_samples + cfg.num_policy_trajectories) as usize;
     ws.actions.resize_with(h, empty);
     ws.pi_actions.resize_with(h, empty);
-
-    // Policy-prior trajectories: rolled once with the policy plus small noise.
-    if n_pi > 0 {
-        broadcast(&mut ws.z, n_pi, req.observation);
-        for t in 0..h {
-            req.check()?;
-            policy_actions(model, ws.z.as_ref(), cfg.min_std, &mut ws.scratch, &mut ws.pi_actions[t], rng);
-            if t + 1 < h {
-                state_action_into(ws.z.as_ref(), ws.pi_actions[t].as_ref(), &mut ws.x);
-                model.dynamics.forward_into(ws.x.as_ref(), &mut ws.scratch, &mut ws.z_next);
-                std::mem::swap(&mut ws.z, &mut ws.z_next);
-            }
-        }
+    match policy_prior(model, cfg, req, rng, ws) {
+        Err(PlanError::OutOfTime) => return Ok(policy_fallback(model, cfg, req.observation)),
+        other => other?,
     }
 
     // mean and std: `h × da`, row-major by step.
@@ -294,53 +309,25 @@ fn plan_in(model: &Snapshot, cfg: &PlannerConfig, req: &PlanRequest<'_>, rng: &m
     ws.elite_idx.clear();
     ws.scores.clear();
     ws.elite_returns.clear();
-
+    let mut finished = 0;
+    let started = Instant::now();
+    let mut per_iteration = req.iteration_estimate;
     for _ in 0..cfg.iterations {
-        req.check()?;
-        for (t, a) in ws.actions.iter_mut().enumerate() {
-            for j in 0..da {
-                let (m, s) = (mean[t * da + j], std[t * da + j]);
-                let col = a.col_as_slice_mut(j);
-                for v in col[..n_gauss].iter_mut() {
-                    *v = (m + s * rng.sample::<f32, _>(StandardNormal)).clamp(-1.0, 1.0);
-                }
-                if n_pi > 0 {
-                    col[n_gauss..].copy_from_slice(ws.pi_actions[t].col_as_slice(j));
-                }
+        if let (Some(by), Some(t)) = (req.best_effort_by, per_iteration) {
+            if Instant::now() + t > by {
+                break;
             }
         }
-        estimate_returns(model, cfg, req, &ws.actions, &mut ws.returns, rng)?;
-        let returns = &ws.returns;
-
-        // Elites: the k best returns; a non-finite return never becomes one.
-        let key = |i: usize| if returns[i].is_finite() { returns[i] } else { f32::NEG_INFINITY };
-        ws.order.clear();
-        ws.order.extend(0..pop);
-        ws.order.select_nth_unstable_by(k - 1, |&a, &b| key(b).total_cmp(&key(a)));
-        ws.elite_idx.clear();
-        ws.elite_idx.extend_from_slice(&ws.order[..k]);
-        ws.elite_returns.clear();
-        ws.elite_returns.extend(ws.elite_idx.iter().map(|&i| key(i)));
-        let best = ws.elite_returns.iter().cloned().fold(f32::NEG_INFINITY, f32::max);
-        ws.scores.clear();
-        ws.scores.extend(ws.elite_returns.iter().map(|&g| if g.is_finite() { (cfg.temperature * (g - best)).exp() } else { 0.0 }));
-        let total: f32 = ws.scores.iter().sum();
-        if !(total > 0.0) {
-            ws.scores.fill(1.0 / k as f32);
-        } else {
-            ws.scores.iter_mut().for_each(|s| *s /= total);
+        match mppi_iteration(model, cfg, req, rng, ws, &mut mean, &mut std, k) {
+            Ok(()) => finished += 1,
+            Err(PlanError::OutOfTime) => break,
+            Err(e) => return Err(e),
         }
-
-        for (t, a) in ws.actions.iter().enumerate() {
-            for j in 0..da {
-                let col = a.col_as_slice(j);
-                let m: f32 = ws.elite_idx.iter().zip(&ws.scores).map(|(&i, &w)| w * col[i]).sum();
-                let var: f32 = ws.elite_idx.iter().zip(&ws.scores).map(|(&i, &w)| w * (col[i] - m) * (col[i] - m)).sum();
-                let idx = t * da + j;
-                std[idx] = var.sqrt().clamp(req.std_floor, cfg.max_std);
-                mean[idx] = cfg.momentum * mean[idx] + (1.0 - cfg.momentum) * m;
-            }
-        }
+        per_iteration = Some(started.elapsed() / finished);
+    }
+    let iteration_time = (finished > 0).then(|| started.elapsed() / finished);
+    if finished == 0 {
+        return Ok(policy_fallback(model, cfg, req.observation));
     }
 
     // The output: one elite sequence, drawn by score when exploring, else the best one.
@@ -358,15 +345,144 @@ fn plan_in(model: &Snapshot, cfg: &PlannerConfig, req: &PlanRequest<'_>, rng: &m
     } else {
         (0..k).max_by(|&a, &b| ws.elite_returns[a].total_cmp(&ws.elite_returns[b])).unwrap_or(0)
     };
-    let row = ws.elite_idx[pick];
-    let action: Vec<f32> = (0..da)
-        .map(|j| {
-            let a = ws.actions[0][(row, j)];
-            let noise = if req.explore { std[j] * rng.sample::<f32, _>(StandardNormal) } else { 0.0 };
-            (a + noise).clamp(-1.0, 1.0)
-        })
-        .collect();
-    Ok(PlanOutcome { action, mean, value: ws.elite_returns[pick] })
+    let mut sequence = ws.elite_seqs[pick * h * da..(pick + 1) * h * da].to_vec();
+    for (j, a) in sequence[..da].iter_mut().enumerate() {
+        let noise = if req.explore { std[j] * rng.sample::<f32, _>(StandardNormal) } else { 0.0 };
+        *a = (*a + noise).clamp(-1.0, 1.0);
+    }
+    Ok(PlanOutcome { action: sequence[..da].to_vec(), sequence, mean, value: ws.elite_returns[pick], iterations: finished, iteration_time })
+}
+
+/// The policy-prior trajectories, rolled once with the policy plus small noise.
+fn policy_prior(model: &Snapshot, cfg: &PlannerConfig, req: &PlanRequest<'_>, rng: &mut impl Rng, ws: &mut PlanWorkspace) -> Result<(), PlanError> {
+    let (h, n_pi) = (cfg.horizon as usize, cfg.num_policy_trajectories as usize);
+    if n_pi == 0 {
+        return Ok(());
+    }
+    broadcast(&mut ws.z, n_pi, req.observation);
+    for t in 0..h {
+        req.check()?;
+        policy_actions(model, ws.z.as_ref(), cfg.min_std, &mut ws.scratch, &mut ws.pi_actions[t], rng);
+        if t + 1 < h {
+            state_action_into(ws.z.as_ref(), ws.pi_actions[t].as_ref(), &mut ws.x);
+            model.dynamics.forward_into(ws.x.as_ref(), &mut ws.scratch, &mut ws.z_next);
+            std::mem::swap(&mut ws.z, &mut ws.z_next);
+        }
+    }
+    Ok(())
+}
+
+/// One MPPI iteration: sample the population around `mean`/`std`, estimate its returns,
+/// refit `mean`/`std` to the score-weighted elites and keep the elites' sequences. `mean`,
+/// `std` and the kept elites change only once the iteration has finished.
+#[allow(clippy::too_many_arguments)]
+fn mppi_iteration(
+    model: &Snapshot,
+    cfg: &PlannerConfig,
+    req: &PlanRequest<'_>,
+    rng: &mut impl Rng,
+    ws: &mut PlanWorkspace,
+    mean: &mut [f32],
+    std: &mut [f32],
+    k: usize,
+) -> Result<(), PlanError> {
+    let da = model.act_dim;
+    let (n_gauss, n_pi) = (cfg.num_samples as usize, cfg.num_policy_trajectories as usize);
+    let pop = n_gauss + n_pi;
+    req.check()?;
+    for (t, a) in ws.actions.iter_mut().enumerate() {
+        for j in 0..da {
+            let (m, s) = (mean[t * da + j], std[t * da + j]);
+            let col = a.col_as_slice_mut(j);
+            for v in col[..n_gauss].iter_mut() {
+                *v = (m + s * rng.sample::<f32, _>(StandardNormal)).clamp(-1.0, 1.0);
+            }
+            if n_pi > 0 {
+                col[n_gauss..].copy_from_slice(ws.pi_actions[t].col_as_slice(j));
+            }
+        }
+    }
+    estimate_returns(model, cfg, req, &ws.actions, &mut ws.returns, rng)?;
+    let returns = &ws.returns;
+
+    // Elites: the k best returns; a non-finite return never becomes one.
+    let key = |i: usize| if returns[i].is_finite() { returns[i] } else { f32::NEG_INFINITY };
+    ws.order.clear();
+    ws.order.extend(0..pop);
+    ws.order.select_nth_unstable_by(k - 1, |&a, &b| key(b).total_cmp(&key(a)));
+    ws.elite_idx.clear();
+    ws.elite_idx.extend_from_slice(&ws.order[..k]);
+    ws.elite_returns.clear();
+    ws.elite_returns.extend(ws.elite_idx.iter().map(|&i| key(i)));
+    let best = ws.elite_returns.iter().cloned().fold(f32::NEG_INFINITY, f32::max);
+    ws.scores.clear();
+    ws.scores.extend(ws.elite_returns.iter().map(|&g| if g.is_finite() { (cfg.temperature * (g - best)).exp() } else { 0.0 }));
+    let total: f32 = ws.scores.iter().sum();
+    if !(total > 0.0) {
+        ws.scores.fill(1.0 / k as f32);
+    } else {
+        ws.scores.iter_mut().for_each(|s| *s /= total);
+    }
+
+    for (t, a) in ws.actions.iter().enumerate() {
+        for j in 0..da {
+            let col = a.col_as_slice(j);
+            let m: f32 = ws.elite_idx.iter().zip(&ws.scores).map(|(&i, &w)| w * col[i]).sum();
+            let var: f32 = ws.elite_idx.iter().zip(&ws.scores).map(|(&i, &w)| w * (col[i] - m) * (col[i] - m)).sum();
+            let idx = t * da + j;
+            std[idx] = var.sqrt().clamp(req.std_floor, cfg.max_std);
+            mean[idx] = cfg.momentum * mean[idx] + (1.0 - cfg.momentum) * m;
+        }
+    }
+    ws.elite_seqs.clear();
+    for &row in &ws.elite_idx {
+        for a in &ws.actions {
+            ws.elite_seqs.extend((0..da).map(|j| a[(row, j)]));
+        }
+    }
+    Ok(())
+}
+
+/// A best-effort plan out of time before its first MPPI iteration: the policy's own
+/// sequence from the observation (no noise), rolled through the MLP dynamics.
+pub fn policy_fallback(model: &Snapshot, cfg: &PlannerConfig, observation: &[f32]) -> PlanOutcome {
+    let h = cfg.horizon as usize;
+    let mut scratch = MlpScratch::default();
+    let mut z = Mat::from_fn(1, model.obs_dim, |_, j| observation[j]);
+    let mut sequence = Vec::with_capacity(h * model.act_dim);
+    for t in 0..h {
+        let a = model.policy.forward(z.as_ref(), &mut scratch);
+        sequence.extend((0..model.act_dim).map(|j| a[(0, j)].clamp(-1.0, 1.0)));
+        if t + 1 < h {
+            let x = crate::world::infer::state_action(z.as_ref(), a.as_ref());
+            z = model.dynamics.forward(x.as_ref(), &mut scratch);
+        }
+    }
+    let action = sequence[..model.act_dim].to_vec();
+    PlanOutcome { action, mean: sequence.clone(), sequence, value: f32::NAN, iterations: 0, iteration_time: None }
+}
+
+/// The model's predictions along `sequence` (normalised, `horizon × act_dim`) from the
+/// observation, with the correction where the model has one: the states after each step
+/// (`horizon × obs_dim`) and the rewards of each step.
+pub fn predict_along(model: &Snapshot, observation: &[f32], sequence: &[f32]) -> (Vec<f32>, Vec<f32>) {
+    let (ds, da) = (model.obs_dim, model.act_dim);
+    let mut scratch = MlpScratch::default();
+    let mut correction = CorrectionScratch::default();
+    let mut z = Mat::from_fn(1, ds, |_, j| observation[j]);
+    let (mut states, mut rewards) = (Vec::with_capacity(sequence.len() / da * ds), Vec::with_capacity(sequence.len() / da));
+    for a in sequence.chunks_exact(da) {
+        let x = crate::world::infer::state_action(z.as_ref(), MatRef::from_row_major_slice(a, 1, da));
+        let mut next = model.dynamics.forward(x.as_ref(), &mut scratch);
+        let mut r = model.reward.forward(x.as_ref(), &mut scratch);
+        if let Some(c) = &model.correction {
+            c.apply(x.as_ref(), &mut next, &mut r, &mut correction);
+        }
+        states.extend((0..ds).map(|j| next[(0, j)]));
+        rewards.push(r[(0, 0)]);
+        z = next;
+    }
+    (states, rewards)
 }
 
 /// Floating-point operations of the matrix products one plan performs (the machine's limit
@@ -454,7 +570,16 @@ mod tests {
         let cfg = AgentConfig::default().planner;
         let mut rng = rand_pcg::Pcg64::seed_from_u64(11);
         let obs = [0.3f32];
-        let req = PlanRequest { observation: &obs, warm_start: None, std_floor: 0.05, explore: false, deadline: None, abandoned: None };
+        let req = PlanRequest {
+            observation: &obs,
+            warm_start: None,
+            std_floor: 0.05,
+            explore: false,
+            deadline: None,
+            abandoned: None,
+            best_effort_by: None,
+            iteration_estimate: None,
+        };
         let out = plan(&model, &cfg, &req, &mut rng).unwrap();
         assert!(out.action[0] > 0.9, "{:?}", out.action);
         assert!(out.mean.iter().all(|m| *m > 0.8), "{:?}", out.mean);
@@ -474,7 +599,16 @@ mod tests {
         let cfg = AgentConfig::default().planner;
         let mut rng = rand_pcg::Pcg64::seed_from_u64(1);
         let obs = [0.0f32];
-        let req = PlanRequest { observation: &obs, warm_start: None, std_floor: 0.05, explore: true, deadline: Some(Instant::now()), abandoned: None };
+        let req = PlanRequest {
+            observation: &obs,
+            warm_start: None,
+            std_floor: 0.05,
+            explore: true,
+            deadline: Some(Instant::now()),
+            abandoned: None,
+            best_effort_by: None,
+            iteration_estimate: None,
+        };
         assert_eq!(plan(&model, &cfg, &req, &mut rng).unwrap_err(), PlanError::DeadlineExceeded);
         let gone = AtomicBool::new(true);
         let req = PlanRequest { deadline: None, abandoned: Some(&gone), ..req };

@@ -14,7 +14,8 @@ use tonic::Status;
 use tower::{Layer, Service};
 
 /// How much earlier than the caller's deadline the server answers, so that its
-/// DEADLINE_EXCEEDED arrives before the caller's own timer (and tonic's) fire.
+/// DEADLINE_EXCEEDED arrives before the caller's own timer (and tonic's) fire: this, or a
+/// quarter of a shorter timeout (a best-effort plan under a 2 ms deadline needs its time).
 pub const DEADLINE_MARGIN: Duration = Duration::from_millis(2);
 
 /// When a call must be answered by, if its caller set a deadline.
@@ -43,7 +44,8 @@ pub fn parse_timeout(header: &str) -> Option<Duration> {
 /// The instant to answer by for a call received at `received` with this header; `None`
 /// without a (valid) header, or when it lies beyond what an `Instant` can hold.
 pub fn deadline_of(header: Option<&str>, received: Instant) -> Option<Instant> {
-    received.checked_add(parse_timeout(header?)?.saturating_sub(DEADLINE_MARGIN))
+    let timeout = parse_timeout(header?)?;
+    received.checked_add(timeout.saturating_sub(DEADLINE_MARGIN.min(timeout / 4)))
 }
 
 #[derive(Debug, Clone, Copy, Default)]
@@ -109,6 +111,8 @@ mod tests {
         }
         let now = Instant::now();
         assert!(deadline_of(Some("99999999H"), now).is_some_and(|d| d > now));
-        assert_eq!(deadline_of(Some("1m"), now), Some(now), "within the margin: due at once");
+        assert_eq!(deadline_of(Some("10m"), now), Some(now + Duration::from_millis(8)), "answered 2 ms early");
+        assert_eq!(deadline_of(Some("2m"), now), Some(now + Duration::from_micros(1500)), "a short deadline keeps three quarters of it");
+        assert_eq!(deadline_of(Some("0n"), now), Some(now), "due at once");
     }
 }

@@ -11,7 +11,7 @@ pub mod validate;
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use gpmpc_proto::v1 as pb;
 use gpmpc_proto::v1::planner_server::Planner;
@@ -22,7 +22,7 @@ use crate::config::Limits;
 use crate::config::Mode;
 use crate::metrics::metrics;
 use crate::plan::PlanError;
-use crate::session::{Registry, RegistryError, Session};
+use crate::session::{PlanLimits, Registry, RegistryError, Session};
 use admission::Admission;
 use deadline::CallDeadline;
 
@@ -69,6 +69,10 @@ impl Drop for AbandonOnDrop {
         self.0.store(true, Ordering::Relaxed);
     }
 }
+
+/// How long before the deadline a best-effort plan stops: the time its answer needs to be
+/// handed back, encoded and sent.
+const BEST_EFFORT_MARGIN: Duration = Duration::from_micros(500);
 
 fn deadline_exceeded(what: &str) -> Status {
     Status::deadline_exceeded(format!("{what} could not finish before the request deadline"))
@@ -147,8 +151,17 @@ impl PlannerService {
         if expired() {
             return Err(deadline_exceeded("the plan"));
         }
+        let best_effort = match pb::OnDeadline::try_from(r.on_deadline) {
+            Ok(pb::OnDeadline::Error) => false,
+            Ok(pb::OnDeadline::BestEffort) => true,
+            Err(_) => return Err(Status::invalid_argument(format!("on_deadline: unknown value {}", r.on_deadline))),
+        };
+        // A best-effort plan stops early enough for its answer to leave before the deadline.
+        let best_effort_by = deadline.filter(|_| best_effort).map(|d| d.checked_sub(BEST_EFFORT_MARGIN).unwrap_or(received));
         if session.config().mode == Mode::Lockstep {
-            let wait_until = deadline.unwrap_or(received + self.limits.lockstep_wait_limit);
+            let waited_for = deadline.unwrap_or(received + self.limits.lockstep_wait_limit);
+            // A best-effort plan ends its wait in time to plan with the model there is.
+            let wait_until = best_effort_by.unwrap_or(waited_for);
             let want = r.wait_for_transitions.unwrap_or(0);
             metrics().lockstep_waiters.inc();
             let _waiting = GaugeGuard(&metrics().lockstep_waiters);
@@ -156,17 +169,28 @@ impl PlannerService {
                 waited = session.wait_for_lockstep(want) => if waited.is_err() {
                     return Err(Status::not_found(format!("session_id: session {:?} was deleted while this plan waited for it", r.session_id)));
                 },
-                _ = tokio::time::sleep_until(wait_until.into()) => return Err(deadline_exceeded("waiting for the lockstep trainer")),
+                _ = tokio::time::sleep_until(wait_until.into()), if best_effort_by.is_none() => return Err(deadline_exceeded("waiting for the lockstep trainer")),
+                _ = tokio::time::sleep_until(wait_until.into()), if best_effort_by.is_some() => {}
             }
         }
 
         if expired() {
             return Err(deadline_exceeded("the plan"));
         }
+        // A best-effort plan with no time for one MPPI iteration is answered here with the
+        // policy's action, without waiting for a planning thread.
+        if let (Some(by), Some(t)) = (best_effort_by, session.iteration_estimate()) {
+            if Instant::now() + t > by {
+                let p = session.policy_action(&r.observation);
+                metrics().plans_cut_short.inc();
+                session.count_cut_short();
+                return Ok(Response::new(plan_response(p)));
+            }
+        }
         let pool_permit = self.admission.enter_pool()?;
         let (tx, rx) = tokio::sync::oneshot::channel();
         let job_session = session.clone();
-        let obs = r.observation;
+        let obs = r.observation.clone();
         let (episode_start, explore) = (r.episode_start, r.explore);
         let admitted = Instant::now();
         let abandoned = Arc::new(AtomicBool::new(false));
@@ -184,8 +208,9 @@ impl PlannerService {
             let running = GaugeGuard(&metrics().plans_running);
             // A panic is caught here, at the pool's edge: the caller gets INTERNAL and every
             // other session keeps its planner.
-            let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| job_session.plan(&obs, episode_start, explore, deadline, Some(&abandoned))))
-                .unwrap_or_else(|p| {
+            let limits = PlanLimits { deadline, best_effort_by, abandoned: Some(&abandoned) };
+            let result =
+                std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| job_session.plan(&obs, episode_start, explore, limits))).unwrap_or_else(|p| {
                     metrics().panics_caught.inc();
                     let why = crate::panic_message(&*p);
                     tracing::error!(session = %job_session.id, panic = %why, "a plan panicked");
@@ -199,22 +224,28 @@ impl PlannerService {
             let _ = tx.send(result);
         });
         let _session_place = session_permit;
-        let outcome = match deadline {
-            Some(d) => match tokio::time::timeout_at(d.into(), rx).await {
+        let outcome = match (best_effort_by, deadline) {
+            // A best-effort plan the pool has not answered in time (it is busy, or this
+            // thread's turn came late) gets the policy's action here; the job stops unread.
+            (Some(by), _) => match tokio::time::timeout_at((by + BEST_EFFORT_MARGIN / 2).into(), rx).await {
+                Ok(r) => r,
+                Err(_) => Ok(Ok(session.policy_action(&r.observation))),
+            },
+            (None, Some(d)) => match tokio::time::timeout_at(d.into(), rx).await {
                 Ok(r) => r,
                 Err(_) => return Err(deadline_exceeded("the plan")),
             },
-            None => rx.await,
+            (None, None) => rx.await,
         };
         match outcome {
-            Ok(Ok(p)) => Ok(Response::new(pb::PlanResponse {
-                action: p.action,
-                model_version: p.model_version,
-                planning_time_us: p.planning_time.as_micros() as u64,
-                value_estimate: p.value,
-                random: p.random,
-            })),
-            Ok(Err(PlanError::DeadlineExceeded | PlanError::Abandoned)) => Err(deadline_exceeded("the plan")),
+            Ok(Ok(p)) => {
+                if p.cut_short {
+                    metrics().plans_cut_short.inc();
+                    session.count_cut_short();
+                }
+                Ok(Response::new(plan_response(p)))
+            }
+            Ok(Err(PlanError::DeadlineExceeded | PlanError::Abandoned | PlanError::OutOfTime)) => Err(deadline_exceeded("the plan")),
             Ok(Err(PlanError::Panicked(why))) => Err(Status::internal(format!("the planner failed: {why}"))),
             Err(_) => Err(Status::internal("the planner dropped the request")),
         }
@@ -315,6 +346,7 @@ impl PlannerService {
             plan_latency_p50_us: s.plan_p50_us,
             plan_latency_p99_us: s.plan_p99_us,
             plans_served: s.plans_served,
+            plans_cut_short: s.plans_cut_short,
             mode: session.config().mode_proto() as i32,
             observation_dim: session.spec.obs_dim as u32,
             action_dim: session.spec.act_dim as u32,
@@ -384,4 +416,19 @@ impl PlannerService {
 
 fn prediction_error_proto(e: &crate::world::model_error::PredictionError) -> pb::PredictionError {
     pb::PredictionError { state_mse_1: e.state_1, reward_mse_1: e.reward_1, state_mse_h: e.state_h, reward_mse_h: e.reward_h }
+}
+
+fn plan_response(p: crate::session::PlanResult) -> pb::PlanResponse {
+    pb::PlanResponse {
+        action: p.action,
+        model_version: p.model_version,
+        planning_time_us: p.planning_time.as_micros() as u64,
+        value_estimate: p.value,
+        random: p.random,
+        action_sequence: p.sequence,
+        predicted_states: p.predicted_states,
+        predicted_rewards: p.predicted_rewards,
+        iterations: p.iterations,
+        cut_short: p.cut_short,
+    }
 }

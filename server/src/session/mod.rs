@@ -49,10 +49,32 @@ impl SessionSpec {
 pub struct PlanResult {
     /// In the session's true action bounds.
     pub action: Vec<f32>,
+    /// The chosen sequence (`horizon × act_dim`, row-major by step, in the true bounds), its
+    /// first step `action`; only `action` while seeding.
+    pub sequence: Vec<f32>,
+    /// The model's predictions along the sequence (MLPs + correction): states after each step
+    /// (`horizon × obs_dim`) and each step's reward; empty while seeding.
+    pub predicted_states: Vec<f32>,
+    pub predicted_rewards: Vec<f32>,
     pub model_version: u64,
     pub planning_time: Duration,
     pub value: f32,
     pub random: bool,
+    /// MPPI iterations finished (0 for a seed action or the policy's fallback).
+    pub iterations: u32,
+    /// A best-effort plan that stopped early: fewer iterations than configured.
+    pub cut_short: bool,
+}
+
+/// When a plan must stop, and what it does then.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct PlanLimits<'a> {
+    /// Past it the plan fails (DeadlineExceeded).
+    pub deadline: Option<Instant>,
+    /// At it the plan stops and answers with what it has.
+    pub best_effort_by: Option<Instant>,
+    /// Raised when nobody waits for the answer any more: the plan stops at its next step.
+    pub abandoned: Option<&'a AtomicBool>,
 }
 
 #[derive(Debug, Clone)]
@@ -65,6 +87,8 @@ pub struct StatusReport {
     pub plan_p50_us: u64,
     pub plan_p99_us: u64,
     pub plans_served: u64,
+    /// Best-effort plans answered with fewer iterations than configured.
+    pub plans_cut_short: u64,
     pub trainer_state: String,
     /// `None` for a session without a GP correction.
     pub gp: Option<GpStatus>,
@@ -121,6 +145,10 @@ pub struct Session {
     planner: Mutex<PlannerState>,
     latencies: Mutex<LatencyWindow>,
     plans_served: AtomicU64,
+    plans_cut_short: AtomicU64,
+    /// Running mean of one MPPI iteration's time (ns; 0 before the first plan), what a
+    /// best-effort plan budgets its iterations by.
+    iteration_ns: AtomicU64,
     /// Plans of this session admitted and not yet answered (the per-session admission bound).
     pub plans_in_flight: std::sync::atomic::AtomicUsize,
     /// Raised once when the registry removes this session: wakes whatever waits on it.
@@ -171,6 +199,8 @@ impl Session {
             trainer: Mutex::new(Some((handle, finished))),
             latencies: Mutex::new(LatencyWindow { samples: Vec::new(), next: 0 }),
             plans_served: AtomicU64::new(0),
+            plans_cut_short: AtomicU64::new(0),
+            iteration_ns: AtomicU64::new(0),
             plans_in_flight: std::sync::atomic::AtomicUsize::new(0),
             deleted: tokio::sync::watch::channel(false).0,
             durable: parts.durable,
@@ -244,15 +274,7 @@ impl Session {
     }
 
     /// Plans one action (blocking; run it on the compute pool).
-    /// `abandoned`, once raised, stops the plan at its next step.
-    pub fn plan(
-        &self,
-        observation: &[f32],
-        episode_start: bool,
-        explore: bool,
-        deadline: Option<Instant>,
-        abandoned: Option<&AtomicBool>,
-    ) -> Result<PlanResult, PlanError> {
+    pub fn plan(&self, observation: &[f32], episode_start: bool, explore: bool, limits: PlanLimits<'_>) -> Result<PlanResult, PlanError> {
         let started = Instant::now();
         let snapshot = self.training.snapshot();
         let stored = self.training.progress().stored;
@@ -266,24 +288,89 @@ impl Session {
             (st.warm_start.clone(), Pcg64::seed_from_u64(st.rng.next_u64()))
         };
         let result = if explore && stored < cfg.training.seed_steps as u64 {
-            let action = self.spec.action_low.iter().zip(&self.spec.action_high).map(|(lo, hi)| rng.random_range(*lo..*hi)).collect();
-            PlanResult { action, model_version: snapshot.version, planning_time: Duration::ZERO, value: 0.0, random: true }
-        } else {
-            let req = PlanRequest { observation, warm_start: warm.as_deref(), std_floor: cfg.planner.std_floor(stored), explore, deadline, abandoned };
-            let out = plan::plan(&snapshot, &cfg.planner, &req, &mut rng)?;
-            self.planner.lock().warm_start = Some(out.mean);
+            let action: Vec<f32> = self.spec.action_low.iter().zip(&self.spec.action_high).map(|(lo, hi)| rng.random_range(*lo..*hi)).collect();
             PlanResult {
-                action: self.spec.bounds().denormalize(&out.action),
+                sequence: action.clone(),
+                action,
+                predicted_states: Vec::new(),
+                predicted_rewards: Vec::new(),
+                model_version: snapshot.version,
+                planning_time: Duration::ZERO,
+                value: 0.0,
+                random: true,
+                iterations: 0,
+                cut_short: false,
+            }
+        } else {
+            let req = PlanRequest {
+                observation,
+                warm_start: warm.as_deref(),
+                std_floor: cfg.planner.std_floor(stored),
+                explore,
+                deadline: limits.deadline,
+                abandoned: limits.abandoned,
+                best_effort_by: limits.best_effort_by,
+                iteration_estimate: self.iteration_estimate(),
+            };
+            let out = plan::plan(&snapshot, &cfg.planner, &req, &mut rng)?;
+            if let Some(t) = out.iteration_time {
+                self.record_iteration_time(t);
+            }
+            let (predicted_states, predicted_rewards) = plan::predict_along(&snapshot, observation, &out.sequence);
+            self.planner.lock().warm_start = Some(out.mean);
+            let bounds = self.spec.bounds();
+            PlanResult {
+                action: bounds.denormalize(&out.action),
+                sequence: out.sequence.chunks_exact(self.spec.act_dim).flat_map(|a| bounds.denormalize(a)).collect(),
+                predicted_states,
+                predicted_rewards,
                 model_version: snapshot.version,
                 planning_time: Duration::ZERO,
                 value: out.value,
                 random: false,
+                iterations: out.iterations,
+                cut_short: out.iterations < cfg.planner.iterations,
             }
         };
         let elapsed = started.elapsed();
         self.latencies.lock().record(elapsed.as_micros() as u64);
         self.plans_served.fetch_add(1, Ordering::Relaxed);
         Ok(PlanResult { planning_time: elapsed, ..result })
+    }
+
+    /// What one MPPI iteration of this session has been taking (none before its first plan).
+    pub fn iteration_estimate(&self) -> Option<Duration> {
+        Some(self.iteration_ns.load(Ordering::Relaxed)).filter(|&ns| ns > 0).map(Duration::from_nanos)
+    }
+
+    fn record_iteration_time(&self, t: Duration) {
+        let ns = t.as_nanos().min(u64::MAX as u128) as u64;
+        let old = self.iteration_ns.load(Ordering::Relaxed);
+        // A running mean that follows a changed model (a GP correction, a busier machine)
+        // within a few plans.
+        let new = if old == 0 { ns } else { (old * 3 + ns) / 4 };
+        self.iteration_ns.store(new, Ordering::Relaxed);
+    }
+
+    /// The policy's own action for `observation` and its sequence through the current model:
+    /// what a best-effort plan answers when MPPI has no time at all.
+    pub fn policy_action(&self, observation: &[f32]) -> PlanResult {
+        let snapshot = self.training.snapshot();
+        let out = plan::policy_fallback(&snapshot, &self.spec.config.planner, observation);
+        let (predicted_states, predicted_rewards) = plan::predict_along(&snapshot, observation, &out.sequence);
+        let bounds = self.spec.bounds();
+        PlanResult {
+            action: bounds.denormalize(&out.action),
+            sequence: out.sequence.chunks_exact(self.spec.act_dim).flat_map(|a| bounds.denormalize(a)).collect(),
+            predicted_states,
+            predicted_rewards,
+            model_version: snapshot.version,
+            planning_time: Duration::ZERO,
+            value: out.value,
+            random: false,
+            iterations: 0,
+            cut_short: true,
+        }
     }
 
     pub fn status(&self) -> StatusReport {
@@ -299,6 +386,7 @@ impl Session {
             plan_p50_us,
             plan_p99_us,
             plans_served: self.plans_served.load(Ordering::Relaxed),
+            plans_cut_short: self.plans_cut_short.load(Ordering::Relaxed),
             trainer_state: self.training.state_line(),
             gp: self.training.gp_status(),
             held_out: self.training.held_out(),
@@ -310,6 +398,11 @@ impl Session {
                 (None, _) => String::new(),
             },
         }
+    }
+
+    /// Counts a best-effort plan answered early.
+    pub fn count_cut_short(&self) {
+        self.plans_cut_short.fetch_add(1, Ordering::Relaxed);
     }
 
     /// Arms a one-shot trainer fault (fault-injection tests; not reachable over the API).
@@ -616,7 +709,7 @@ mod tests {
 
     fn assert_plans_ok(s: &Session) {
         for _ in 0..5 {
-            let p = s.plan(&[0.3, -0.2], false, true, None, None).unwrap();
+            let p = s.plan(&[0.3, -0.2], false, true, PlanLimits::default()).unwrap();
             assert!(p.action.iter().all(|a| a.is_finite() && (-2.0..=2.0).contains(a)), "{:?}", p.action);
             assert!(p.value.is_finite());
         }

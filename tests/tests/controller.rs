@@ -1,0 +1,104 @@
+//! What a real controller needs, over real gRPC against the `gpmpc-server` binary: the whole
+//! planned sequence with the model's predictions along it, and best-effort plans that answer
+//! by their deadline.
+
+mod common;
+
+use std::time::{Duration, Instant};
+
+use common::{pendulum_spec, small_config, transition, ServerProcess};
+use gpmpc_client::proto::{self, AgentConfig, PlannerConfig, TrainingConfig};
+use gpmpc_client::GpmpcClient;
+use tonic::Code;
+
+/// The timing test must not share the cores with the other tests of this binary.
+static ONE_AT_A_TIME: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
+
+/// A session past seeding (20 random steps), its 30 transitions stored.
+async fn seeded(c: &mut GpmpcClient, name: &str, config: AgentConfig) -> String {
+    let id = c.create_session(pendulum_spec(name, config)).await.unwrap().session_id;
+    assert_eq!(c.stream_transitions((0..30).map(|s| transition(&id, 0, s))).await.unwrap().accepted, 30);
+    id
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_plan_carries_its_whole_sequence_and_the_predictions_along_it() {
+    let _alone = ONE_AT_A_TIME.lock().await;
+    let server = ServerProcess::start(&[]);
+    let mut c = server.client().await;
+    let id = c.create_session(pendulum_spec("chunks", small_config(proto::Mode::Lockstep, 20))).await.unwrap().session_id;
+    // While seeding: the one random action is the whole sequence; nothing is predicted.
+    let p = c.plan(&id, &[1.0, 0.0, 0.0], true, true).await.unwrap();
+    assert!(p.random);
+    assert_eq!((p.action_sequence.as_slice(), p.predicted_states.len(), p.predicted_rewards.len()), (p.action.as_slice(), 0, 0));
+
+    assert_eq!(c.stream_transitions((0..30).map(|s| transition(&id, 0, s))).await.unwrap().accepted, 30);
+    for explore in [false, true] {
+        let p = c.plan(&id, &[1.0, 0.0, 0.0], true, explore).await.unwrap();
+        assert!(!p.random && p.model_version >= 1, "{p:?}");
+        // horizon 5 × action 1, in the bounds, its first step the action; 5 × 3 predicted
+        // states and 5 rewards, all finite.
+        assert_eq!(p.action_sequence.len(), 5);
+        assert_eq!(p.action_sequence[0], p.action[0]);
+        assert!(p.action_sequence.iter().all(|a| (-2.0..=2.0).contains(a)), "{:?}", p.action_sequence);
+        assert_eq!((p.predicted_states.len(), p.predicted_rewards.len()), (15, 5));
+        assert!(p.predicted_states.iter().chain(&p.predicted_rewards).all(|v| v.is_finite()), "{p:?}");
+        assert_eq!((p.iterations, p.cut_short), (6, false));
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn best_effort_plans_answer_by_their_deadline_with_an_action_in_bounds() {
+    let _alone = ONE_AT_A_TIME.lock().await;
+    let server = ServerProcess::start(&[]);
+    let mut c = server.client().await;
+    // The reference's planner (512 samples, 256 hidden units): a full plan takes tens of ms.
+    let config = AgentConfig {
+        planner: Some(PlannerConfig::default()),
+        training: Some(TrainingConfig { seed_steps: Some(20), initial_updates: Some(20), ..Default::default() }),
+        mode: proto::Mode::Realtime as i32,
+        ..Default::default()
+    };
+    let id = seeded(&mut c, "best-effort", config).await;
+    let full = c.plan(&id, &[1.0, 0.0, 0.0], true, false).await.unwrap();
+    assert_eq!(full.iterations, 6);
+    assert!(full.planning_time_us > 4_000, "a full plan must outlast the deadlines below: {} us", full.planning_time_us);
+
+    // Without best effort, a 2 ms deadline fails.
+    let req = proto::PlanRequest { session_id: id.clone(), observation: vec![1.0, 0.0, 0.0], ..Default::default() };
+    assert_eq!(c.plan_with(req, Some(Duration::from_millis(2))).await.unwrap_err().code(), Code::DeadlineExceeded);
+
+    // With it, plans arrive by the 2 ms deadline. The caller's timer does not cut the call
+    // (the deadline is the server's to keep), so the time is measured here; a 2-core machine's
+    // scheduler may delay the odd answer (and tests share the cores): at least 15 of 20.
+    let mut times = Vec::new();
+    for step in 0..20 {
+        let t0 = Instant::now();
+        let p = c.plan_best_effort(&id, &[1.0, 0.1 * step as f32, 0.0], step == 0, true, Duration::from_millis(2)).await;
+        match p {
+            Ok(p) => {
+                times.push(Some(t0.elapsed()));
+                assert!(p.cut_short && p.iterations < 6, "{p:?}");
+                assert!(p.action.len() == 1 && (-2.0..=2.0).contains(&p.action[0]), "{p:?}");
+                assert_eq!(p.action_sequence.len(), 5);
+            }
+            Err(s) => {
+                assert_eq!(s.code(), Code::DeadlineExceeded, "{s:?}");
+                times.push(None);
+            }
+        }
+    }
+    let answered = times.iter().flatten().count() as u64;
+    let in_time = times.iter().flatten().filter(|t| **t <= Duration::from_millis(2)).count();
+    assert!(in_time >= 15, "{in_time} of 20 best-effort plans arrived by their 2 ms deadline: {times:?}");
+
+    // A longer deadline finishes some iterations, fewer than configured, in time.
+    let half = Duration::from_micros(full.planning_time_us / 2);
+    let t0 = Instant::now();
+    let p = c.plan_best_effort(&id, &[1.0, 0.0, 0.0], true, false, half).await.unwrap();
+    eprintln!("best effort under {half:?}: {:?}, {} iterations; under 2 ms: {times:?}", t0.elapsed(), p.iterations);
+    assert!(p.cut_short && p.iterations < 6 && p.value_estimate.is_finite(), "{p:?}");
+
+    let s = c.status(&id).await.unwrap();
+    assert!(s.plans_cut_short > answered, "{} counted, {answered} + 1 answered (a call the client gave up on may be counted too)", s.plans_cut_short);
+}
