@@ -367,6 +367,13 @@ impl GpmpcClient {
         self.inner.delete_session(DeleteSessionRequest { session_id: session_id.to_owned() }).await?;
         Ok(())
     }
+
+    /// Changes what may change while the session serves: the planner fields and the mode set
+    /// in `changes` (see UpdateSession); returns the settings it now runs.
+    pub async fn update_session(&mut self, session_id: &str, changes: proto::AgentConfig) -> Result<proto::EffectiveConfig, Status> {
+        let r = self.inner.update_session(proto::UpdateSessionRequest { session_id: session_id.to_owned(), config: Some(changes) }).await?.into_inner();
+        r.config.ok_or_else(|| Status::internal("UpdateSession answered without the settings"))
+    }
 }
 
 /// The sending half of a transition stream opened by

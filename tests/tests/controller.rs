@@ -102,3 +102,80 @@ async fn best_effort_plans_answer_by_their_deadline_with_an_action_in_bounds() {
     let s = c.status(&id).await.unwrap();
     assert!(s.plans_cut_short > answered, "{} counted, {answered} + 1 answered (a call the client gave up on may be counted too)", s.plans_cut_short);
 }
+
+async fn wait_for(c: &mut GpmpcClient, id: &str, what: &str, done: impl Fn(&proto::SessionStatus) -> bool) -> proto::SessionStatus {
+    let t0 = Instant::now();
+    loop {
+        let s = c.status(id).await.unwrap();
+        if done(&s) {
+            return s;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(60), "{what}: {s:?}");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+}
+
+fn assert_code<T: std::fmt::Debug>(r: Result<T, tonic::Status>, code: Code, field: &str) {
+    match r {
+        Ok(v) => panic!("expected {code:?} naming {field:?}, got Ok({v:?})"),
+        Err(s) => assert!(s.code() == code && s.message().contains(field), "expected {code:?} naming {field:?}: {s:?}"),
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_frozen_session_stores_but_never_trains_and_update_session_changes_mode_and_planner() {
+    let _alone = ONE_AT_A_TIME.lock().await;
+    // A plan budget the small config fits into 4 times over: a change past it is refused.
+    let dir = common::TempDir::new("update-session");
+    let config = dir.join("server.toml");
+    std::fs::write(&config, "[limits]\nmax_plan_flops = 4e8\n").unwrap();
+    let server = ServerProcess::start(&["--config", config.to_str().unwrap()]);
+    let mut c = server.client().await;
+    let id = seeded(&mut c, "frozen", small_config(proto::Mode::Realtime, 20)).await;
+    wait_for(&mut c, &id, "training the first 30 updates", |s| s.updates_done == 30 && s.model_version >= 1).await;
+
+    let frozen = AgentConfig { mode: proto::Mode::Frozen as i32, ..Default::default() };
+    let eff = c.update_session(&id, frozen.clone()).await.unwrap();
+    assert_eq!(eff.mode, proto::Mode::Frozen as i32);
+    let s = wait_for(&mut c, &id, "the trainer reporting frozen", |s| s.trainer_state == "frozen").await;
+    let version = s.model_version;
+    // Transitions are stored, nothing trains, plans keep the model as it was.
+    assert_eq!(c.stream_transitions((30..60).map(|s| transition(&id, 1, s))).await.unwrap().accepted, 30);
+    tokio::time::sleep(Duration::from_millis(800)).await;
+    let s = c.status(&id).await.unwrap();
+    assert_eq!((s.transitions_stored, s.updates_done, s.updates_due, s.model_version), (60, 30, 60, version), "{s:?}");
+    assert_eq!(s.mode, proto::Mode::Frozen as i32);
+    let p = c.plan(&id, &[1.0, 0.0, 0.0], true, false).await.unwrap();
+    assert!(!p.random && p.model_version == version && p.iterations == 6, "{p:?}");
+
+    // Planner settings change at once; what shapes or trains the model is refused by name.
+    let fewer = AgentConfig { planner: Some(PlannerConfig { iterations: Some(2), num_samples: Some(32), ..Default::default() }), ..Default::default() };
+    let eff = c.update_session(&id, fewer).await.unwrap();
+    assert_eq!((eff.iterations, eff.num_samples, eff.mode), (2, 32, proto::Mode::Frozen as i32), "the mode stays when unset");
+    assert_eq!(c.plan(&id, &[1.0, 0.0, 0.0], true, false).await.unwrap().iterations, 2);
+    let refused = |config: AgentConfig| config;
+    for (changes, field) in [
+        (refused(AgentConfig { model: Some(proto::ModelConfig { hidden_dim: Some(64) }), ..Default::default() }), "config.model.hidden_dim"),
+        (refused(AgentConfig { training: Some(TrainingConfig { batch_size: Some(8), ..Default::default() }), ..Default::default() }), "config.training.batch_size"),
+        (refused(AgentConfig { gp: Some(proto::GpConfig { kernel: Some("rbf".into()), ..Default::default() }), ..Default::default() }), "config.gp.kernel"),
+        (refused(AgentConfig { planner: Some(PlannerConfig { horizon: Some(3), ..Default::default() }), ..Default::default() }), "config.planner.horizon"),
+        (refused(AgentConfig { planner: Some(PlannerConfig { num_elites: Some(0), ..Default::default() }), ..Default::default() }), "config.planner.num_elites"),
+        (refused(AgentConfig { planner: Some(PlannerConfig { num_samples: Some(4096), iterations: Some(6), ..Default::default() }), ..Default::default() }), "limits.max_plan_flops"),
+        (refused(AgentConfig { mode: 9, ..Default::default() }), "config.mode"),
+    ] {
+        assert_code(c.update_session(&id, changes).await, Code::InvalidArgument, field);
+    }
+    assert_code(c.update_session("no-such-session", frozen.clone()).await, Code::NotFound, "session_id");
+    assert_eq!(c.plan(&id, &[1.0, 0.0, 0.0], true, false).await.unwrap().iterations, 2, "a refused change changes nothing");
+
+    // Thawed, the trainer works off what the frozen transitions are owed.
+    c.update_session(&id, AgentConfig { mode: proto::Mode::Realtime as i32, ..Default::default() }).await.unwrap();
+    let s = wait_for(&mut c, &id, "catching up after the thaw", |s| s.updates_done == 60).await;
+    assert!(s.model_version > version && s.trainer_state != "frozen", "{s:?}");
+
+    // Created frozen: never trains.
+    let id = seeded(&mut c, "born-frozen", small_config(proto::Mode::Frozen, 20)).await;
+    tokio::time::sleep(Duration::from_millis(800)).await;
+    let s = c.status(&id).await.unwrap();
+    assert_eq!((s.updates_done, s.model_version, s.trainer_state.as_str()), (0, 0, "frozen"), "{s:?}");
+}

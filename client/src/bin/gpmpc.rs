@@ -5,7 +5,7 @@ use std::time::Duration;
 
 use clap::{Parser, Subcommand};
 use gpmpc_client::load::{self, LoadConfig, LoadReport};
-use gpmpc_client::proto::{AgentConfig, GpConfig, Mode, OnDeadline, PlanRequest, PlanResponse, SessionStatus, SessionSummary};
+use gpmpc_client::proto::{AgentConfig, GpConfig, Mode, OnDeadline, PlanRequest, PlannerConfig, PlanResponse, SessionStatus, SessionSummary};
 use gpmpc_client::{code_name, read_ca, ClientError, ConnectOptions, GpmpcClient, SessionSpec};
 
 #[derive(Debug, Parser)]
@@ -49,12 +49,28 @@ enum Command {
         high: Observation,
         #[arg(long, default_value_t = 0)]
         seed: u64,
-        /// realtime (training runs freely) or lockstep (plans wait for the trainer).
-        #[arg(long, default_value = "realtime", value_parser = ["realtime", "lockstep"])]
+        /// realtime (training runs freely), lockstep (plans wait for the trainer) or frozen
+        /// (no training).
+        #[arg(long, default_value = "realtime", value_parser = ["realtime", "lockstep", "frozen"])]
         mode: String,
         /// GP correction: none (TD-MPC), rbf, matern12, matern32, matern52, sm, smQ.
         #[arg(long, default_value = "none")]
         kernel: String,
+    },
+    /// Change what may change while a session serves: its mode and planner settings.
+    Update {
+        #[arg(long, value_name = "ID")]
+        session: String,
+        #[arg(long, value_parser = ["realtime", "lockstep", "frozen"])]
+        mode: Option<String>,
+        #[arg(long, value_name = "N")]
+        iterations: Option<u32>,
+        #[arg(long, value_name = "N")]
+        num_samples: Option<u32>,
+        #[arg(long, value_name = "N")]
+        num_elites: Option<u32>,
+        #[arg(long, value_name = "X")]
+        temperature: Option<f32>,
     },
     /// Delete a session (its trainer stops; with a data directory its files are removed).
     Delete {
@@ -154,12 +170,28 @@ async fn run(cli: Cli) -> Result<(), ClientError> {
     };
     match cli.command {
         Command::Create { name, obs_dim, low, high, seed, mode, kernel } => {
-            let mode = if mode == "lockstep" { Mode::Lockstep } else { Mode::Realtime };
+            let mode = mode_named(&mode);
             let config = AgentConfig { mode: mode as i32, gp: Some(GpConfig { kernel: Some(kernel), ..Default::default() }), ..Default::default() };
             let action_dim = low.0.len() as u32;
             let spec = SessionSpec { name, observation_dim: obs_dim, action_dim, action_low: low.0, action_high: high.0, seed, config: Some(config) };
             let created = client.create_session(spec).await?;
             println!("session {} {}", created.session_id, if created.created { "created" } else { "exists" });
+        }
+        Command::Update { session, mode, iterations, num_samples, num_elites, temperature } => {
+            let changes = AgentConfig {
+                mode: mode.as_deref().map_or(Mode::Unspecified, mode_named) as i32,
+                planner: Some(PlannerConfig { iterations, num_samples, num_elites, temperature, ..Default::default() }),
+                ..Default::default()
+            };
+            let eff = client.update_session(&session, changes).await?;
+            println!(
+                "session {session}: mode {}, iterations {}, num_samples {}, num_elites {}, temperature {}",
+                mode_name(eff.mode),
+                eff.iterations,
+                eff.num_samples,
+                eff.num_elites,
+                eff.temperature
+            );
         }
         Command::Delete { session } => {
             client.delete_session(&session).await?;
@@ -591,5 +623,13 @@ mod tests {
         assert_eq!(fmt_us(2_500_000), "2.500 s");
         assert_eq!(mode_name(2), "MODE_LOCKSTEP");
         assert_eq!(mode_name(99), "MODE_UNKNOWN");
+    }
+}
+
+fn mode_named(name: &str) -> Mode {
+    match name {
+        "lockstep" => Mode::Lockstep,
+        "frozen" => Mode::Frozen,
+        _ => Mode::Realtime,
     }
 }

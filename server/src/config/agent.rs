@@ -27,6 +27,9 @@ pub enum Mode {
     Realtime,
     /// A plan waits until every update due for the transitions received so far is done.
     Lockstep,
+    /// Serving a model as it is: no updates, no refits, plans never wait. Transitions are
+    /// still stored (and logged), and the updates they are owed run once the mode changes.
+    Frozen,
 }
 
 /// When gradient updates are owed.

@@ -6,29 +6,69 @@ use gpmpc_proto::v1 as pb;
 
 use crate::config::{AgentConfig, ConfigError, Mode, UpdateSchedule};
 
+/// Applies the planner fields set in a request.
+fn apply_planner(d: &mut crate::config::PlannerConfig, p: &pb::PlannerConfig) {
+    macro_rules! set { ($($f:ident),*) => { $( if let Some(v) = p.$f { d.$f = v; } )* } }
+    set!(
+        iterations,
+        num_samples,
+        num_policy_trajectories,
+        num_elites,
+        temperature,
+        momentum,
+        horizon,
+        max_std,
+        min_std,
+        std_schedule_start,
+        std_schedule_end,
+        std_schedule_steps,
+        discount
+    );
+}
+
+/// The first field set in a request message, by its name (the fields of `model`, `training`
+/// and `gp` that a serving session refuses to change).
+macro_rules! first_set {
+    ($m:expr, $prefix:literal: $($f:ident),*) => {
+        None$(.or_else(|| $m.$f.is_some().then(|| concat!($prefix, ".", stringify!($f)))))*
+    };
+}
+
 impl AgentConfig {
+    /// This configuration with the changes a serving session accepts: planner fields (not
+    /// the horizon, which the world model trains on) and the mode (unspecified: unchanged).
+    /// Any set field of `model`, `training` or `gp` is refused by name.
+    pub fn with_runtime_changes(&self, c: &pb::AgentConfig) -> Result<Self, ConfigError> {
+        let fixed = c.model.as_ref().and_then(|m| first_set!(m, "model": hidden_dim))
+            .or_else(|| c.training.as_ref().and_then(|t| first_set!(t, "training": batch_size, learning_rate, grad_clip_norm, tau, rho, reward_coef, value_coef, consistency_coef, per_alpha, per_beta, seed_steps, initial_updates, updates_per_step, replay_capacity, update_schedule)))
+            .or_else(|| c.gp.as_ref().and_then(|g| first_set!(g, "gp": kernel, num_inducing_points, error_tolerance, mll_subsample, fps_candidates, refit_every, learning_rate, hyper_steps_per_update, per_output_inducing)));
+        if let Some(field) = fixed {
+            return Err(ConfigError::new(field, "cannot change while the session serves (it shapes or trains the model); create a new session for it"));
+        }
+        let mut cfg = self.clone();
+        if let Some(p) = &c.planner {
+            if p.horizon.is_some_and(|h| h != self.planner.horizon) {
+                return Err(ConfigError::new("planner.horizon", "cannot change while the session serves: the world model trains on sequences of this horizon"));
+            }
+            apply_planner(&mut cfg.planner, p);
+        }
+        cfg.mode = match pb::Mode::try_from(c.mode) {
+            Ok(pb::Mode::Unspecified) => self.mode,
+            Ok(pb::Mode::Realtime) => Mode::Realtime,
+            Ok(pb::Mode::Lockstep) => Mode::Lockstep,
+            Ok(pb::Mode::Frozen) => Mode::Frozen,
+            Err(_) => return Err(ConfigError::new("mode", format!("unknown mode {}", c.mode))),
+        };
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
     /// Applies the fields set in a request over the defaults.
     pub fn from_proto(c: Option<&pb::AgentConfig>) -> Result<Self, ConfigError> {
         let mut cfg = AgentConfig::default();
         if let Some(c) = c {
             if let Some(p) = &c.planner {
-                let d = &mut cfg.planner;
-                macro_rules! set { ($($f:ident),*) => { $( if let Some(v) = p.$f { d.$f = v; } )* } }
-                set!(
-                    iterations,
-                    num_samples,
-                    num_policy_trajectories,
-                    num_elites,
-                    temperature,
-                    momentum,
-                    horizon,
-                    max_std,
-                    min_std,
-                    std_schedule_start,
-                    std_schedule_end,
-                    std_schedule_steps,
-                    discount
-                );
+                apply_planner(&mut cfg.planner, p);
             }
             if let Some(m) = &c.model {
                 if let Some(v) = m.hidden_dim {
@@ -81,6 +121,7 @@ impl AgentConfig {
             cfg.mode = match pb::Mode::try_from(c.mode) {
                 Ok(pb::Mode::Unspecified) | Ok(pb::Mode::Realtime) => Mode::Realtime,
                 Ok(pb::Mode::Lockstep) => Mode::Lockstep,
+                Ok(pb::Mode::Frozen) => Mode::Frozen,
                 Err(_) => return Err(ConfigError::new("mode", format!("unknown mode {}", c.mode))),
             };
         }
@@ -145,6 +186,7 @@ impl AgentConfig {
         match self.mode {
             Mode::Realtime => pb::Mode::Realtime,
             Mode::Lockstep => pb::Mode::Lockstep,
+            Mode::Frozen => pb::Mode::Frozen,
         }
     }
 

@@ -110,6 +110,10 @@ impl Planner for PlannerService {
     async fn delete_session(&self, request: Request<pb::DeleteSessionRequest>) -> Result<Response<pb::DeleteSessionResponse>, Status> {
         counted("DeleteSession", self.delete_session_inner(request.into_inner()).await)
     }
+
+    async fn update_session(&self, request: Request<pb::UpdateSessionRequest>) -> Result<Response<pb::UpdateSessionResponse>, Status> {
+        counted("UpdateSession", self.update_session_inner(request.into_inner()).await)
+    }
 }
 
 impl PlannerService {
@@ -395,6 +399,26 @@ impl PlannerService {
             })
             .collect();
         Ok(Response::new(pb::ListSessionsResponse { sessions }))
+    }
+
+    async fn update_session_inner(&self, r: pb::UpdateSessionRequest) -> Result<Response<pb::UpdateSessionResponse>, Status> {
+        validate::session_id(&r.session_id)?;
+        let session = self.session(&r.session_id)?;
+        let changes = r.config.unwrap_or_default();
+        let cfg = session.config().with_runtime_changes(&changes).map_err(|e| Status::invalid_argument(format!("config.{e}")))?;
+        let registry = self.registry.clone();
+        let id = r.session_id;
+        let updated = tokio::task::spawn_blocking(move || registry.update(&id, cfg)).await.map_err(|e| Status::internal(format!("update panicked: {e}")))?;
+        match updated {
+            Ok(Some(session)) => {
+                tracing::info!(session = %session.id, mode = ?session.config().mode, "session settings changed");
+                Ok(Response::new(pb::UpdateSessionResponse { config: Some(session.config().to_effective()) }))
+            }
+            Ok(None) => Err(Status::not_found("session_id: no such session")),
+            Err(RegistryError::OverBudget(e)) if e.total => Err(Status::resource_exhausted(e.to_string())),
+            Err(RegistryError::OverBudget(e)) => Err(Status::invalid_argument(e.to_string())),
+            Err(e) => Err(Status::internal(e.to_string())),
+        }
     }
 
     async fn delete_session_inner(&self, r: pb::DeleteSessionRequest) -> Result<Response<pb::DeleteSessionResponse>, Status> {

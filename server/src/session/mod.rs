@@ -138,7 +138,10 @@ struct PlannerState {
 
 pub struct Session {
     pub id: String,
+    /// What the session was created with (its identity; persisted).
     pub spec: SessionSpec,
+    /// The settings it runs now (see [`Self::config`]).
+    settings: arc_swap::ArcSwap<AgentConfig>,
     training: Arc<TrainingShared>,
     /// The trainer thread and the signal it sends when it ends.
     trainer: Mutex<Option<(JoinHandle<()>, std::sync::mpsc::Receiver<()>)>>,
@@ -194,6 +197,7 @@ impl Session {
         Ok(Arc::new(Self {
             id,
             planner: Mutex::new(PlannerState { warm_start: None, rng: Pcg64::seed_from_u64(spec.seed ^ 0x706c_616e) }),
+            settings: arc_swap::ArcSwap::from_pointee(spec.config.clone()),
             spec,
             training,
             trainer: Mutex::new(Some((handle, finished))),
@@ -207,8 +211,16 @@ impl Session {
         }))
     }
 
-    pub fn config(&self) -> &AgentConfig {
-        &self.spec.config
+    /// The settings the session runs now: its spec's, with what UpdateSession changed since
+    /// (planner settings and mode).
+    pub fn config(&self) -> Arc<AgentConfig> {
+        self.settings.load_full()
+    }
+
+    /// Makes `cfg` the session's settings (validated and priced by [`Registry::update`]).
+    fn apply_settings(&self, cfg: AgentConfig) {
+        self.training.set_frozen(cfg.mode == crate::config::Mode::Frozen);
+        self.settings.store(Arc::new(cfg));
     }
 
     /// The model plans use now.
@@ -278,7 +290,7 @@ impl Session {
         let started = Instant::now();
         let snapshot = self.training.snapshot();
         let stored = self.training.progress().stored;
-        let cfg = &self.spec.config;
+        let cfg = self.config();
         // Take what this plan needs and release the lock: plans of one session may overlap.
         let (warm, mut rng) = {
             let mut st = self.planner.lock();
@@ -356,7 +368,7 @@ impl Session {
     /// what a best-effort plan answers when MPPI has no time at all.
     pub fn policy_action(&self, observation: &[f32]) -> PlanResult {
         let snapshot = self.training.snapshot();
-        let out = plan::policy_fallback(&snapshot, &self.spec.config.planner, observation);
+        let out = plan::policy_fallback(&snapshot, &self.config().planner, observation);
         let (predicted_states, predicted_rewards) = plan::predict_along(&snapshot, observation, &out.sequence);
         let bounds = self.spec.bounds();
         PlanResult {
@@ -572,6 +584,21 @@ impl Registry {
 
     pub fn get(&self, id: &str) -> Option<Arc<Session>> {
         self.inner.read().by_id.get(id).map(|(s, _)| s.clone())
+    }
+
+    /// Makes `cfg` (the session's settings with runtime changes, validated) what session `id`
+    /// runs, once it is priced as a creation would be; `Ok(None)` if there is no such session.
+    pub fn update(&self, id: &str, cfg: AgentConfig) -> Result<Option<Arc<Session>>, RegistryError> {
+        let Some(session) = self.get(id) else { return Ok(None) };
+        let cost = SessionCost::of(session.spec.obs_dim, session.spec.act_dim, &cfg, self.concurrent_plans);
+        self.budget.admit(&cost)?;
+        let mut inner = self.inner.write();
+        let others = inner.committed_bytes() - inner.by_id.get(id).map_or(0.0, |(_, bytes)| *bytes);
+        self.budget.admit_beside(&cost, others)?;
+        let Some(entry) = inner.by_id.get_mut(id) else { return Ok(None) };
+        entry.1 = cost.bytes();
+        session.apply_settings(cfg);
+        Ok(Some(session))
     }
 
     pub fn list(&self) -> Vec<Arc<Session>> {

@@ -122,6 +122,7 @@ pub enum TrainerState {
     Seeding,
     Training,
     Idle,
+    Frozen,
     Failed(String),
 }
 
@@ -131,6 +132,7 @@ impl std::fmt::Display for TrainerState {
             TrainerState::Seeding => write!(f, "seeding"),
             TrainerState::Training => write!(f, "training"),
             TrainerState::Idle => write!(f, "idle"),
+            TrainerState::Frozen => write!(f, "frozen"),
             TrainerState::Failed(why) => write!(f, "failed: {why}"),
         }
     }
@@ -161,11 +163,14 @@ pub struct TrainingShared {
     pub(crate) wake_lock: Mutex<()>,
     /// Raised by [`Self::stop`]; shared with the GP refit, which stops at its next stage.
     pub(crate) shutdown: Arc<AtomicBool>,
+    /// A frozen session trains nothing until it is thawed.
+    frozen: AtomicBool,
 }
 
 impl TrainingShared {
     pub fn new(config: AgentConfig, replay: ReplayBuffer, initial: Snapshot) -> Arc<Self> {
         let (progress, _) = watch::channel(Progress::default());
+        let frozen = config.mode == crate::config::Mode::Frozen;
         let gp_status = config.gp.kernel_kind().map(|_| GpStatus { kernel: config.gp.kernel.clone(), last_mll: f64::NAN, ..GpStatus::default() });
         Arc::new(Self {
             config,
@@ -180,6 +185,7 @@ impl TrainingShared {
             faults: Mutex::new(Vec::new()),
             refused: Mutex::new(None),
             checkpoint: Mutex::new(CheckpointStatus::default()),
+            frozen: AtomicBool::new(frozen),
             wake: Condvar::new(),
             wake_lock: Mutex::new(()),
             shutdown: Arc::new(AtomicBool::new(false)),
@@ -288,6 +294,17 @@ impl TrainingShared {
         });
         let _guard = self.wake_lock.lock();
         self.wake.notify_one();
+    }
+
+    /// Freezes (no updates, refits or measurements) or thaws the trainer, and wakes it.
+    pub fn set_frozen(&self, frozen: bool) {
+        self.frozen.store(frozen, Ordering::SeqCst);
+        let _guard = self.wake_lock.lock();
+        self.wake.notify_one();
+    }
+
+    pub fn is_frozen(&self) -> bool {
+        self.frozen.load(Ordering::SeqCst)
     }
 
     /// Arms `fault` for the trainer's next publication or refit (fault-injection tests).

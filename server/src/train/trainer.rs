@@ -125,6 +125,10 @@ impl Trainer {
                 self.final_checkpoint();
                 return;
             }
+            if self.shared.is_frozen() {
+                self.wait_while_frozen();
+                continue;
+            }
             // One reading of the position per iteration, which every decision below uses.
             let done = self.shared.updates_done.load(Ordering::SeqCst);
             let due = self.shared.updates_due();
@@ -259,7 +263,7 @@ impl Trainer {
             shared.wake.wait_for(&mut guard, Duration::from_millis(200));
             return Next::Again;
         };
-        if matches!(*shared.state.lock(), TrainerState::Seeding | TrainerState::Idle) {
+        if matches!(*shared.state.lock(), TrainerState::Seeding | TrainerState::Idle | TrainerState::Frozen) {
             *shared.state.lock() = TrainerState::Training;
         }
         if shared.take_fault(Fault::Panic) {
@@ -312,6 +316,16 @@ impl Trainer {
                 *shared.refused.lock() = Some(format!("model after {done} updates was non-finite; last good snapshot kept"));
             }
             Err(e) => tracing::error!(error = %e, "snapshot export failed"),
+        }
+    }
+
+    /// Frozen: report it and sleep until woken (thawed, stopped) or 200 ms pass.
+    fn wait_while_frozen(&self) {
+        let shared = &self.shared;
+        *shared.state.lock() = TrainerState::Frozen;
+        let mut guard = shared.wake_lock.lock();
+        if shared.is_frozen() && !shared.shutdown.load(Ordering::SeqCst) {
+            shared.wake.wait_for(&mut guard, Duration::from_millis(200));
         }
     }
 

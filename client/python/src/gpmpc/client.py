@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Iterable, Iterator, List, Mapping, Optional, Sequence, Union
 
 import grpc
@@ -39,7 +39,7 @@ __all__ = [
 #: `{"mode": "lockstep", "planner": {"num_samples": 64}, "training": {"seed_steps": 200}}`.
 AgentConfigLike = Union[pb.AgentConfig, Mapping[str, Any], None]
 
-_MODES = {"realtime": "MODE_REALTIME", "lockstep": "MODE_LOCKSTEP", "unspecified": "MODE_UNSPECIFIED"}
+_MODES = {"realtime": "MODE_REALTIME", "lockstep": "MODE_LOCKSTEP", "frozen": "MODE_FROZEN", "unspecified": "MODE_UNSPECIFIED"}
 
 
 def agent_config(config: AgentConfigLike) -> Optional[pb.AgentConfig]:
@@ -136,6 +136,14 @@ class PlanResult:
     value_estimate: float
     #: True while seeding: the action was drawn uniformly.
     random: bool
+    #: The whole chosen sequence, horizon x action_dim row-major (only `action` while seeding).
+    action_sequence: List[float] = field(default_factory=list)
+    #: The model's predictions along it: horizon x obs_dim states, horizon rewards.
+    predicted_states: List[float] = field(default_factory=list)
+    predicted_rewards: List[float] = field(default_factory=list)
+    #: MPPI iterations finished; `cut_short`: a best-effort plan stopped early.
+    iterations: int = 0
+    cut_short: bool = False
 
 
 @dataclass
@@ -405,6 +413,12 @@ class Client:
     def delete_session(self, session_id: str, timeout: Optional[float] = None) -> None:
         self.stub.DeleteSession(pb.DeleteSessionRequest(session_id=session_id), timeout=timeout)
 
+    def update_session(self, session_id: str, config: AgentConfigLike, timeout: Optional[float] = None) -> pb.EffectiveConfig:
+        """Changes what may change while the session serves (planner settings, mode
+        "realtime" | "lockstep" | "frozen"); returns the settings it now runs."""
+        r = self.stub.UpdateSession(pb.UpdateSessionRequest(session_id=session_id, config=agent_config(config)), timeout=timeout)
+        return r.config
+
     # -- control
 
     def plan(
@@ -415,15 +429,19 @@ class Client:
         explore: bool = True,
         timeout: Optional[float] = None,
         wait_for_transitions: Optional[int] = None,
+        best_effort: bool = False,
     ) -> PlanResult:
         """One action for the (flattened) observation `obs`. `timeout` (seconds) is the gRPC
-        deadline: a plan that cannot finish in time is DEADLINE_EXCEEDED. `wait_for_transitions`
-        (lockstep sessions only) first waits until that many transitions are stored."""
+        deadline: a plan that cannot finish in time is DEADLINE_EXCEEDED, unless `best_effort`,
+        which answers by the deadline with the best of what MPPI finished (`cut_short`).
+        `wait_for_transitions` (lockstep sessions only) first waits until that many
+        transitions are stored."""
         req = pb.PlanRequest(
             session_id=session_id,
             observation=_floats(obs),
             episode_start=bool(episode_start),
             explore=bool(explore),
+            on_deadline=pb.ON_DEADLINE_BEST_EFFORT if best_effort else pb.ON_DEADLINE_ERROR,
         )
         if wait_for_transitions is not None:
             req.wait_for_transitions = int(wait_for_transitions)
@@ -434,6 +452,11 @@ class Client:
             planning_time_us=r.planning_time_us,
             value_estimate=r.value_estimate,
             random=r.random,
+            action_sequence=list(r.action_sequence),
+            predicted_states=list(r.predicted_states),
+            predicted_rewards=list(r.predicted_rewards),
+            iterations=r.iterations,
+            cut_short=r.cut_short,
         )
 
     def stream_transitions(
