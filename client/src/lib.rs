@@ -368,6 +368,28 @@ impl GpmpcClient {
         Ok(())
     }
 
+    /// The model the session serves, as one model file (safetensors; see ExportModel).
+    pub async fn export_model(&mut self, session_id: &str) -> Result<Vec<u8>, Status> {
+        let mut stream = self.inner.export_model(proto::ExportModelRequest { session_id: session_id.to_owned() }).await?.into_inner();
+        let mut bytes = Vec::new();
+        while let Some(chunk) = stream.message().await? {
+            bytes.extend_from_slice(&chunk.data);
+        }
+        Ok(bytes)
+    }
+
+    /// Creates a session named `name` serving the exported model file `bytes` (frozen).
+    pub async fn import_model(&mut self, name: &str, bytes: &[u8]) -> Result<CreatedSession, Status> {
+        const CHUNK: usize = 1 << 20;
+        let mut chunks: Vec<proto::ImportModelChunk> = bytes.chunks(CHUNK).map(|c| proto::ImportModelChunk { name: String::new(), data: c.to_vec() }).collect();
+        if chunks.is_empty() {
+            chunks.push(proto::ImportModelChunk::default());
+        }
+        chunks[0].name = name.to_owned();
+        let r = self.inner.import_model(tokio_stream::iter(chunks)).await?.into_inner();
+        Ok(CreatedSession { session_id: r.session_id, created: r.created, config: r.config })
+    }
+
     /// Changes what may change while the session serves: the planner fields and the mode set
     /// in `changes` (see UpdateSession); returns the settings it now runs.
     pub async fn update_session(&mut self, session_id: &str, changes: proto::AgentConfig) -> Result<proto::EffectiveConfig, Status> {

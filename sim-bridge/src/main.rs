@@ -174,6 +174,10 @@ struct RunArgs {
     /// the current directory if there is one, else the repository's it was built from).
     #[arg(long, value_name = "DIR", default_value_os_t = default_reference_dir())]
     reference_dir: PathBuf,
+    /// Write the trained model to this file at the end of the run (a model file for
+    /// `gpmpc import` / ImportModel).
+    #[arg(long, value_name = "FILE")]
+    export: Option<PathBuf>,
     /// Session name (default: <env>-seed<S>-<protocol>).
     #[arg(long)]
     name: Option<String>,
@@ -512,6 +516,11 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
         outln!("realtime pacing: {:.1} ms per decision, {missed_deadlines} of {sent} deadlines missed (previous action held)", period.as_secs_f64() * 1e3);
     }
     outln!("CSV: {}", csv_path.display());
+    if let Some(path) = &args.export {
+        let bytes = client.export_model(&session).await.context("exporting the model")?;
+        std::fs::write(path, &bytes).with_context(|| format!("writing {}", path.display()))?;
+        outln!("model: {} ({} bytes, model v{})", path.display(), bytes.len(), status.model_version);
+    }
     if let Some(plot_path) = &args.plot {
         let label = format!("gpmpc seed {}", args.seed);
         draw(&args.env, &[(label, rows)], plot_path, &[reference_method(&file.agent.gp.kernel).to_string()], &args.reference_dir)?;

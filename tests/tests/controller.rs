@@ -156,11 +156,20 @@ async fn a_frozen_session_stores_but_never_trains_and_update_session_changes_mod
     let refused = |config: AgentConfig| config;
     for (changes, field) in [
         (refused(AgentConfig { model: Some(proto::ModelConfig { hidden_dim: Some(64) }), ..Default::default() }), "config.model.hidden_dim"),
-        (refused(AgentConfig { training: Some(TrainingConfig { batch_size: Some(8), ..Default::default() }), ..Default::default() }), "config.training.batch_size"),
+        (
+            refused(AgentConfig { training: Some(TrainingConfig { batch_size: Some(8), ..Default::default() }), ..Default::default() }),
+            "config.training.batch_size",
+        ),
         (refused(AgentConfig { gp: Some(proto::GpConfig { kernel: Some("rbf".into()), ..Default::default() }), ..Default::default() }), "config.gp.kernel"),
         (refused(AgentConfig { planner: Some(PlannerConfig { horizon: Some(3), ..Default::default() }), ..Default::default() }), "config.planner.horizon"),
-        (refused(AgentConfig { planner: Some(PlannerConfig { num_elites: Some(0), ..Default::default() }), ..Default::default() }), "config.planner.num_elites"),
-        (refused(AgentConfig { planner: Some(PlannerConfig { num_samples: Some(4096), iterations: Some(6), ..Default::default() }), ..Default::default() }), "limits.max_plan_flops"),
+        (
+            refused(AgentConfig { planner: Some(PlannerConfig { num_elites: Some(0), ..Default::default() }), ..Default::default() }),
+            "config.planner.num_elites",
+        ),
+        (
+            refused(AgentConfig { planner: Some(PlannerConfig { num_samples: Some(4096), iterations: Some(6), ..Default::default() }), ..Default::default() }),
+            "limits.max_plan_flops",
+        ),
         (refused(AgentConfig { mode: 9, ..Default::default() }), "config.mode"),
     ] {
         assert_code(c.update_session(&id, changes).await, Code::InvalidArgument, field);
@@ -178,4 +187,91 @@ async fn a_frozen_session_stores_but_never_trains_and_update_session_changes_mod
     tokio::time::sleep(Duration::from_millis(800)).await;
     let s = c.status(&id).await.unwrap();
     assert_eq!((s.updates_done, s.model_version, s.trainer_state.as_str()), (0, 0, "frozen"), "{s:?}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_exported_model_plans_the_same_on_another_server_and_bad_files_create_nothing() {
+    let _alone = ONE_AT_A_TIME.lock().await;
+    let sim = ServerProcess::start(&[]);
+    let mut a = sim.client().await;
+    let mut config = small_config(proto::Mode::Realtime, 20);
+    config.gp = Some(proto::GpConfig {
+        kernel: Some("rbf".into()),
+        num_inducing_points: Some(16),
+        mll_subsample: Some(16),
+        refit_every: Some(20),
+        ..Default::default()
+    });
+    let trained = seeded(&mut a, "sim", config).await;
+    wait_for(&mut a, &trained, "a GP refit", |s| s.gp.as_ref().is_some_and(|g| g.active) && s.updates_done == 30).await;
+    // Frozen, so the model exported is the one planned with below.
+    a.update_session(&trained, AgentConfig { mode: proto::Mode::Frozen as i32, ..Default::default() }).await.unwrap();
+    let file = a.export_model(&trained).await.unwrap();
+
+    let robot = ServerProcess::start(&[]);
+    let mut b = robot.client().await;
+    let imported = b.import_model("robot", &file).await.unwrap();
+    assert!(imported.created);
+    let eff = imported.config.unwrap();
+    assert_eq!((eff.mode, eff.gp_kernel.as_str(), eff.hidden_dim), (proto::Mode::Frozen as i32, "rbf", 32));
+    let s = b.status(&imported.session_id).await.unwrap();
+    let (ga, gb) = (a.status(&trained).await.unwrap().gp.unwrap(), s.gp.unwrap());
+    assert!(gb.active && gb.num_inducing_points == ga.num_inducing_points, "{gb:?} vs {ga:?}");
+    // Same seed, same observations: the same plans, bit for bit, correction included.
+    for (t, obs) in [[1.0, 0.0, 0.0], [0.8, 0.6, -0.5], [0.0, 1.0, 1.0]].iter().enumerate() {
+        let (pa, pb) = (a.plan(&trained, obs, t == 0, true).await.unwrap(), b.plan(&imported.session_id, obs, t == 0, true).await.unwrap());
+        assert!(!pa.random && pa.model_version >= 1);
+        assert_eq!(
+            (&pa.action, &pa.action_sequence, &pa.predicted_states, pa.value_estimate, pa.model_version),
+            (&pb.action, &pb.action_sequence, &pb.predicted_states, pb.value_estimate, pb.model_version)
+        );
+    }
+    // It serves frozen: transitions are stored, nothing trains, and it cannot be thawed.
+    assert_eq!(b.stream_transitions((0..30).map(|s| transition(&imported.session_id, 0, s))).await.unwrap().accepted, 30);
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    assert_eq!(b.status(&imported.session_id).await.unwrap().updates_done, 0);
+    let thaw = AgentConfig { mode: proto::Mode::Realtime as i32, ..Default::default() };
+    assert_code(b.update_session(&imported.session_id, thaw).await, Code::FailedPrecondition, "config.mode");
+
+    // Truncated, corrupt, empty or not a model file; a taken or invalid name: refused, and
+    // nothing is created.
+    let mut flipped = file.clone();
+    let at = file.len() - 100;
+    flipped[at] ^= 0x01;
+    for (bytes, name, code, field) in [
+        (file[..file.len() / 2].to_vec(), "half", Code::InvalidArgument, "data"),
+        (flipped, "flipped", Code::InvalidArgument, "corrupt"),
+        (Vec::new(), "empty", Code::InvalidArgument, "data"),
+        (b"not a model".to_vec(), "text", Code::InvalidArgument, "data"),
+        (file.clone(), "robot", Code::AlreadyExists, "name"),
+        (file.clone(), "bad name!", Code::InvalidArgument, "name"),
+    ] {
+        assert_code(b.import_model(name, &bytes).await, code, field);
+    }
+    let names: Vec<String> = b.list_sessions().await.unwrap().into_iter().map(|s| s.name).collect();
+    assert_eq!(names, ["robot"]);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_imported_model_survives_a_restart_of_a_durable_server() {
+    let _alone = ONE_AT_A_TIME.lock().await;
+    let sim = ServerProcess::start(&[]);
+    let mut a = sim.client().await;
+    let trained = seeded(&mut a, "sim", small_config(proto::Mode::Realtime, 20)).await;
+    wait_for(&mut a, &trained, "training", |s| s.updates_done == 30 && s.model_version >= 1).await;
+    let file = a.export_model(&trained).await.unwrap();
+
+    let data = common::TempDir::new("import-durable");
+    let dir = data.path().to_str().unwrap().to_string();
+    let mut robot = ServerProcess::start(&["--data-dir", &dir]);
+    let mut b = robot.client().await;
+    let id = b.import_model("robot", &file).await.unwrap().session_id;
+    let before = b.plan(&id, &[1.0, 0.0, 0.0], true, false).await.unwrap();
+    assert_eq!(robot.terminate(Duration::from_secs(5)), Some(0));
+    let robot = ServerProcess::start(&["--data-dir", &dir]);
+    let mut b = robot.client().await;
+    let s = b.status(&id).await.unwrap();
+    assert_eq!((s.mode, s.model_version), (proto::Mode::Frozen as i32, before.model_version), "{s:?}");
+    let after = b.plan(&id, &[1.0, 0.0, 0.0], true, false).await.unwrap();
+    assert_eq!(after.predicted_states, before.predicted_states, "the restored session serves the imported networks");
 }

@@ -5,7 +5,7 @@ use std::time::Duration;
 
 use clap::{Parser, Subcommand};
 use gpmpc_client::load::{self, LoadConfig, LoadReport};
-use gpmpc_client::proto::{AgentConfig, GpConfig, Mode, OnDeadline, PlanRequest, PlannerConfig, PlanResponse, SessionStatus, SessionSummary};
+use gpmpc_client::proto::{AgentConfig, GpConfig, Mode, OnDeadline, PlanRequest, PlanResponse, PlannerConfig, SessionStatus, SessionSummary};
 use gpmpc_client::{code_name, read_ca, ClientError, ConnectOptions, GpmpcClient, SessionSpec};
 
 #[derive(Debug, Parser)]
@@ -71,6 +71,21 @@ enum Command {
         num_elites: Option<u32>,
         #[arg(long, value_name = "X")]
         temperature: Option<f32>,
+    },
+    /// Write the model a session serves to a file (safetensors), for `gpmpc import`.
+    Export {
+        #[arg(long, value_name = "ID")]
+        session: String,
+        #[arg(long, value_name = "FILE")]
+        out: std::path::PathBuf,
+    },
+    /// Create a session serving a model file written by `gpmpc export` (frozen) and print
+    /// its id.
+    Import {
+        #[arg(long = "in", value_name = "FILE")]
+        input: std::path::PathBuf,
+        #[arg(long)]
+        name: String,
     },
     /// Delete a session (its trainer stops; with a data directory its files are removed).
     Delete {
@@ -192,6 +207,16 @@ async fn run(cli: Cli) -> Result<(), ClientError> {
                 eff.num_elites,
                 eff.temperature
             );
+        }
+        Command::Export { session, out } => {
+            let bytes = client.export_model(&session).await?;
+            std::fs::write(&out, &bytes).map_err(|e| ClientError::InvalidArgument(format!("writing {}: {e}", out.display())))?;
+            println!("session {session}: {} bytes written to {}", bytes.len(), out.display());
+        }
+        Command::Import { input, name } => {
+            let bytes = std::fs::read(&input).map_err(|e| ClientError::InvalidArgument(format!("reading {}: {e}", input.display())))?;
+            let created = client.import_model(&name, &bytes).await?;
+            println!("{}", created.session_id);
         }
         Command::Delete { session } => {
             client.delete_session(&session).await?;

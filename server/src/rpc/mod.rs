@@ -70,6 +70,9 @@ impl Drop for AbandonOnDrop {
     }
 }
 
+/// Bytes per message of an exported model file.
+const MODEL_CHUNK: usize = 1 << 20;
+
 /// How long before the deadline a best-effort plan stops: the time its answer needs to be
 /// handed back, encoded and sent.
 const BEST_EFFORT_MARGIN: Duration = Duration::from_micros(500);
@@ -113,6 +116,16 @@ impl Planner for PlannerService {
 
     async fn update_session(&self, request: Request<pb::UpdateSessionRequest>) -> Result<Response<pb::UpdateSessionResponse>, Status> {
         counted("UpdateSession", self.update_session_inner(request.into_inner()).await)
+    }
+
+    type ExportModelStream = tokio_stream::Iter<std::vec::IntoIter<Result<pb::ExportModelChunk, Status>>>;
+
+    async fn export_model(&self, request: Request<pb::ExportModelRequest>) -> Result<Response<Self::ExportModelStream>, Status> {
+        counted("ExportModel", self.export_model_inner(request.into_inner()).await)
+    }
+
+    async fn import_model(&self, request: Request<Streaming<pb::ImportModelChunk>>) -> Result<Response<pb::CreateSessionResponse>, Status> {
+        counted("ImportModel", self.import_model_inner(request.into_inner()).await)
     }
 }
 
@@ -406,6 +419,9 @@ impl PlannerService {
         let session = self.session(&r.session_id)?;
         let changes = r.config.unwrap_or_default();
         let cfg = session.config().with_runtime_changes(&changes).map_err(|e| Status::invalid_argument(format!("config.{e}")))?;
+        if session.is_imported() && cfg.mode != Mode::Frozen {
+            return Err(Status::failed_precondition("config.mode: an imported model carries no training state; it serves frozen"));
+        }
         let registry = self.registry.clone();
         let id = r.session_id;
         let updated = tokio::task::spawn_blocking(move || registry.update(&id, cfg)).await.map_err(|e| Status::internal(format!("update panicked: {e}")))?;
@@ -419,6 +435,55 @@ impl PlannerService {
             Err(RegistryError::OverBudget(e)) => Err(Status::invalid_argument(e.to_string())),
             Err(e) => Err(Status::internal(e.to_string())),
         }
+    }
+
+    async fn export_model_inner(&self, r: pb::ExportModelRequest) -> Result<Response<<Self as Planner>::ExportModelStream>, Status> {
+        validate::session_id(&r.session_id)?;
+        let session = self.session(&r.session_id)?;
+        let bytes = tokio::task::spawn_blocking(move || session.export_model())
+            .await
+            .map_err(|e| Status::internal(format!("export panicked: {e}")))?
+            .map_err(|e| Status::failed_precondition(format!("session_id: {e}")))?;
+        let chunks: Vec<_> = bytes.chunks(MODEL_CHUNK).map(|c| Ok(pb::ExportModelChunk { data: c.to_vec() })).collect();
+        Ok(Response::new(tokio_stream::iter(chunks)))
+    }
+
+    async fn import_model_inner(&self, mut stream: Streaming<pb::ImportModelChunk>) -> Result<Response<pb::CreateSessionResponse>, Status> {
+        // The file is priced by its size before it is read: no larger than a session may be.
+        let max_bytes = usize::try_from(self.limits.max_session_bytes).unwrap_or(usize::MAX);
+        let (mut name, mut bytes) = (None, Vec::new());
+        while let Some(chunk) = stream.next().await {
+            let chunk = chunk?;
+            name.get_or_insert(chunk.name);
+            if bytes.len() + chunk.data.len() > max_bytes {
+                return Err(Status::invalid_argument(format!("data: the model file exceeds limits.max_session_bytes = {max_bytes}")));
+            }
+            bytes.extend_from_slice(&chunk.data);
+        }
+        let name = name.unwrap_or_default();
+        validate::session_name(&name)?;
+        let registry = self.registry.clone();
+        let limits = self.limits.clone();
+        let imported = tokio::task::spawn_blocking(move || {
+            let file = crate::session::model_file::decode(&bytes).map_err(|e| match e {
+                crate::session::model_file::ModelFileError::Format(_) => Status::failed_precondition(format!("data: {e}")),
+                crate::session::model_file::ModelFileError::Invalid(_) => Status::invalid_argument(format!("data: {e}")),
+            })?;
+            validate::spec_within_limits(&file.spec, &limits)?;
+            registry.import(name, file, &bytes).map_err(|e| match e {
+                RegistryError::AlreadyExists(name) => Status::already_exists(format!("name: a session named {name:?} exists")),
+                RegistryError::Full(n) => Status::resource_exhausted(format!("sessions: the server holds its maximum of {n}")),
+                RegistryError::BeingCreated(name) => Status::unavailable(format!("name: a session named {name:?} is being created; retry")),
+                RegistryError::OverBudget(e) if e.total => Status::resource_exhausted(e.to_string()),
+                RegistryError::OverBudget(e) => Status::invalid_argument(e.to_string()),
+                RegistryError::ShuttingDown => Status::unavailable("the server is shutting down"),
+                e @ RegistryError::Start(_) => Status::internal(e.to_string()),
+            })
+        })
+        .await
+        .map_err(|e| Status::internal(format!("import panicked: {e}")))??;
+        tracing::info!(session = %imported.id, name = %imported.spec.name, "model imported");
+        Ok(Response::new(pb::CreateSessionResponse { session_id: imported.id.clone(), created: true, config: Some(imported.config().to_effective()) }))
     }
 
     async fn delete_session_inner(&self, r: pb::DeleteSessionRequest) -> Result<Response<pb::DeleteSessionResponse>, Status> {

@@ -85,6 +85,18 @@ pub fn create_request(r: pb::CreateSessionRequest, limits: &Limits) -> Result<Se
     Ok(SessionSpec { name: r.name, obs_dim, act_dim, action_low: r.action_low, action_high: r.action_high, seed: r.seed, config })
 }
 
+/// The spec an imported model file carries, checked as a creation's would be.
+pub fn spec_within_limits(spec: &SessionSpec, limits: &Limits) -> Result<(), Status> {
+    let in_file = |s: Status| Status::invalid_argument(format!("data: the model file's {}", s.message()));
+    observation_dim(spec.obs_dim as u32, limits).map_err(in_file)?;
+    action_dim(spec.act_dim as u32, limits).map_err(in_file)?;
+    bounds(&spec.action_low, &spec.action_high, spec.act_dim).map_err(in_file)?;
+    if spec.config.training.replay_capacity as usize > limits.max_replay_capacity {
+        return Err(invalid("data", format!("the model file's config.training.replay_capacity exceeds this server's limit of {}", limits.max_replay_capacity)));
+    }
+    Ok(())
+}
+
 /// A streamed transition checked against its session's spec, in the replay's form (actions
 /// normalised to [-1, 1] of the bounds); the error names the field.
 pub fn transition(spec: &SessionSpec, t: &pb::Transition) -> Result<StoredTransition, String> {

@@ -15,7 +15,7 @@ use crate::train::gp::{GpCheckpoint, GpFitter, GpStatus};
 use crate::train::replay::ReplayBuffer;
 use crate::train::schedule::Episodes;
 use crate::train::{trainer_rng, CheckpointStatus, Checkpointing, RestoredGp, TrainerPosition, TrainingShared};
-use crate::world::{Losses, ModelState, WorldModel};
+use crate::world::{Losses, ModelState, Snapshot, WorldModel};
 
 /// The data directory and how to use it.
 pub struct Durability {
@@ -68,7 +68,12 @@ pub(super) struct Launch {
     episodes: Episodes,
     /// The checkpoint's record of the correction it was served with.
     gp: Option<GpCheckpoint>,
+    /// An imported model (it serves frozen) and the planning step its exporter had reached.
+    pub(super) imported: Option<(Snapshot, u64)>,
 }
+
+/// The model file of an imported session, in its folder.
+const MODEL_FILE: &str = "model.safetensors";
 
 pub(super) struct Position {
     updates: u64,
@@ -219,6 +224,15 @@ fn restore_one(dir: SessionDir, config: &DurabilityConfig, admit: impl FnOnce(&S
             dropped_bytes = torn.dropped_bytes, reason = %torn.reason, "torn or corrupt log tail truncated");
         notes.push(format!("transitions.log: torn tail of {torn}; {} good records kept", opened.records));
     }
+    // An imported model: its file is what the session serves (frozen; no checkpoints).
+    let model_file = dir.path().join(MODEL_FILE);
+    let imported = if model_file.exists() {
+        let bytes = std::fs::read(&model_file).map_err(|e| anyhow::anyhow!("{}: {e}", model_file.display()))?;
+        let file = super::model_file::decode(&bytes).map_err(|e| anyhow::anyhow!("{}: {e}", model_file.display()))?;
+        Some((file.snapshot, file.steps))
+    } else {
+        None
+    };
     let mut model = fresh_model(&spec)?;
     let (checkpoint, problems) = dir.checkpoints(config.keep_checkpoints).load_latest(|ck| model.import_state(&model_state(ck)));
     for p in &problems {
@@ -255,20 +269,28 @@ fn restore_one(dir: SessionDir, config: &DurabilityConfig, admit: impl FnOnce(&S
         disk: Some(OnDisk { dir, log: opened.writer, config: config.clone(), recovery }),
         episodes,
         gp,
+        imported,
     };
     Ok((Session::launch(id, spec, launch)?, bytes))
 }
 
 impl Registry {
-    /// Starts a new session: on disk first (its folder, log and spec, all fsynced), so that
-    /// an acknowledged creation survives a crash.
-    pub(super) fn start_new(&self, id: String, spec: SessionSpec) -> anyhow::Result<Arc<Session>> {
+    /// Starts a new session: on disk first (its folder, log and spec, all fsynced; an
+    /// imported model's file beside them), so that an acknowledged creation survives a crash.
+    pub(super) fn start_new(&self, id: String, spec: SessionSpec, imported: Option<(Snapshot, u64, &[u8])>) -> anyhow::Result<Arc<Session>> {
+        let launched = |disk| Launch { disk, imported: imported.as_ref().map(|(s, steps, _)| (s.clone(), *steps)), ..Launch::default() };
         let Some(d) = &self.durability else {
-            return Session::start(id, spec);
+            return Session::launch(id, spec, launched(None));
         };
         let (dir, log) = d.store.create_session(&id, &spec)?;
+        if let Some((_, _, bytes)) = &imported {
+            if let Err(e) = crate::store::write_atomic(&dir.path().join(MODEL_FILE), bytes) {
+                let _ = d.store.delete_session(&id);
+                return Err(e.into());
+            }
+        }
         let disk = OnDisk { dir, log, config: d.config.clone(), recovery: "created on this run".into() };
-        Session::launch(id.clone(), spec, Launch { disk: Some(disk), ..Launch::default() }).inspect_err(|_| {
+        Session::launch(id.clone(), spec, launched(Some(disk))).inspect_err(|_| {
             let _ = d.store.delete_session(&id);
         })
     }

@@ -3,6 +3,7 @@
 //! keeps each one on disk and restores them all at start ([`durable`]).
 
 pub mod durable;
+pub mod model_file;
 
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -149,6 +150,9 @@ pub struct Session {
     latencies: Mutex<LatencyWindow>,
     plans_served: AtomicU64,
     plans_cut_short: AtomicU64,
+    /// For an imported model: the planning step its exporter had reached (the exploration
+    /// schedule and the end of seeding count on from it). `None`: trained here.
+    imported_steps: Option<u64>,
     /// Running mean of one MPPI iteration's time (ns; 0 before the first plan), what a
     /// best-effort plan budgets its iterations by.
     iteration_ns: AtomicU64,
@@ -172,10 +176,18 @@ impl Session {
 
     /// Starts the session from what `launch` gives (a restored replay, model and position, a
     /// log to append to), or fresh where it gives nothing.
-    fn launch(id: String, spec: SessionSpec, launch: Launch) -> anyhow::Result<Arc<Self>> {
+    fn launch(id: String, spec: SessionSpec, mut launch: Launch) -> anyhow::Result<Arc<Self>> {
+        let imported = launch.imported.take();
         let mut parts = durable::prepare(&id, &spec, launch)?;
         let training = TrainingShared::new(spec.config.clone(), parts.replay, parts.model.snapshot(parts.version, parts.updates)?);
         durable::restore_position(&training, &parts.position);
+        let imported_steps = imported.map(|(snapshot, steps)| {
+            if let (Some(c), Some(status)) = (&snapshot.correction, training.gp_status()) {
+                training.restore_gp(GpStatus { active: true, num_inducing: c.num_inducing().iter().map(|&m| m as u32).collect(), ..status }, 0);
+            }
+            training.publish(snapshot);
+            steps
+        });
         let (restored_gp, gp_note) = durable::restore_gp(&spec, &training, parts.gp.take());
         if let (Some(d), Some(note)) = (parts.durable.as_mut(), gp_note) {
             tracing::info!(session = %id, "{note}");
@@ -205,6 +217,7 @@ impl Session {
             plans_served: AtomicU64::new(0),
             plans_cut_short: AtomicU64::new(0),
             iteration_ns: AtomicU64::new(0),
+            imported_steps,
             plans_in_flight: std::sync::atomic::AtomicUsize::new(0),
             deleted: tokio::sync::watch::channel(false).0,
             durable: parts.durable,
@@ -215,6 +228,19 @@ impl Session {
     /// (planner settings and mode).
     pub fn config(&self) -> Arc<AgentConfig> {
         self.settings.load_full()
+    }
+
+    /// The model this session serves, as a model file (see [`model_file`]), with its current
+    /// settings as the spec's configuration.
+    pub fn export_model(&self) -> Result<Vec<u8>, String> {
+        let spec = SessionSpec { config: (*self.config()).clone(), ..self.spec.clone() };
+        let steps = self.training.progress().stored + self.imported_steps.unwrap_or(0);
+        model_file::encode(&spec, &self.training.snapshot(), steps)
+    }
+
+    /// Whether the session serves an imported model (which carries no training state).
+    pub fn is_imported(&self) -> bool {
+        self.imported_steps.is_some()
     }
 
     /// Makes `cfg` the session's settings (validated and priced by [`Registry::update`]).
@@ -289,7 +315,9 @@ impl Session {
     pub fn plan(&self, observation: &[f32], episode_start: bool, explore: bool, limits: PlanLimits<'_>) -> Result<PlanResult, PlanError> {
         let started = Instant::now();
         let snapshot = self.training.snapshot();
-        let stored = self.training.progress().stored;
+        // Where the exploration schedule stands: the transitions stored, counted on from the
+        // exporter's for an imported model.
+        let stored = self.training.progress().stored + self.imported_steps.unwrap_or(0);
         let cfg = self.config();
         // Take what this plan needs and release the lock: plans of one session may overlap.
         let (warm, mut rng) = {
@@ -546,6 +574,26 @@ impl Registry {
     /// The networks are built outside every lock: lookups and other creations never wait for
     /// them, and a name being created is reserved (with its bytes) until it is in.
     pub fn create(&self, spec: SessionSpec) -> Result<(Arc<Session>, bool), RegistryError> {
+        self.create_with(spec, None)
+    }
+
+    /// Creates a session named `name` serving the model `file` (its bytes, kept with the
+    /// session's files) frozen; the spec is the file's with this name. Priced and refused as a
+    /// creation is; a name already taken is [`RegistryError::AlreadyExists`].
+    pub fn import(&self, name: String, file: model_file::ModelFile, bytes: &[u8]) -> Result<Arc<Session>, RegistryError> {
+        let mut spec = file.spec;
+        spec.name = name;
+        spec.config.mode = crate::config::Mode::Frozen;
+        if self.inner.read().by_name.contains_key(&spec.name) {
+            return Err(RegistryError::AlreadyExists(spec.name));
+        }
+        match self.create_with(spec, Some((file.snapshot, file.steps, bytes)))? {
+            (session, true) => Ok(session),
+            (session, false) => Err(RegistryError::AlreadyExists(session.spec.name.clone())),
+        }
+    }
+
+    fn create_with(&self, spec: SessionSpec, imported: Option<(Snapshot, u64, &[u8])>) -> Result<(Arc<Session>, bool), RegistryError> {
         let cost = self.cost_of(&spec)?;
         let name = spec.name.clone();
         {
@@ -567,7 +615,7 @@ impl Registry {
             inner.pending.insert(name.clone(), cost.bytes());
         }
         let id = uuid::Uuid::new_v4().to_string();
-        let started = self.start_new(id.clone(), spec);
+        let started = self.start_new(id.clone(), spec, imported);
         let mut inner = self.inner.write();
         inner.pending.remove(&name);
         let session = started?;

@@ -48,7 +48,7 @@ pub struct Checkpoint {
     pub tensors: Vec<NamedTensor>,
 }
 
-fn crc_of(meta_json: &str, tensors: &[(&str, &[u8])]) -> u32 {
+pub(crate) fn crc_of(meta_json: &str, tensors: &[(&str, &[u8])]) -> u32 {
     let mut sorted: Vec<_> = tensors.to_vec();
     sorted.sort_by(|a, b| a.0.cmp(b.0));
     let mut h = crc32fast::Hasher::new();

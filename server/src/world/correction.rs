@@ -9,6 +9,7 @@
 
 use faer::{Mat, MatRef};
 
+use super::NamedTensor;
 use crate::gp::{KernelKind, MultiOutputCache};
 use crate::simd::{self, Profile};
 
@@ -87,6 +88,65 @@ impl Correction {
 
     pub fn kernel(&self) -> KernelKind {
         self.kind
+    }
+
+    /// The planner's copy as named tensors (`gp.<b>.mean`, `.inv_lengthscales`,
+    /// `.z_scaled` m × d, `.weights`), what a model file carries; `None` for the spectral
+    /// mixture, whose correction is evaluated through its f64 caches.
+    pub fn to_tensors(&self) -> Option<Vec<NamedTensor>> {
+        let Evaluator::Stationary { outputs, .. } = &self.eval else { return None };
+        let d = self.in_dim;
+        let t = |name: String, shape: Vec<usize>, data: Vec<f32>| NamedTensor { name, shape, data };
+        Some(
+            outputs
+                .iter()
+                .enumerate()
+                .flat_map(|(b, o)| {
+                    [
+                        t(format!("gp.{b}.mean"), vec![1], vec![o.mean]),
+                        t(format!("gp.{b}.inv_lengthscales"), vec![d], o.inv_lengthscales.clone()),
+                        t(format!("gp.{b}.z_scaled"), vec![o.weights.len(), d], o.z_scaled.clone()),
+                        t(format!("gp.{b}.weights"), vec![o.weights.len()], o.weights.clone()),
+                    ]
+                })
+                .collect(),
+        )
+    }
+
+    /// The correction [`Self::to_tensors`] wrote, for `outputs` outputs over `in_dim` inputs;
+    /// the error names the tensor that is missing or has the wrong shape.
+    pub fn from_tensors(kind: KernelKind, in_dim: usize, outputs: usize, by_name: &std::collections::HashMap<String, NamedTensor>) -> Result<Self, String> {
+        let profile = match kind {
+            KernelKind::Rbf => Profile::Rbf,
+            KernelKind::Matern12 => Profile::Matern12,
+            KernelKind::Matern32 => Profile::Matern32,
+            KernelKind::Matern52 => Profile::Matern52,
+            KernelKind::SpectralMixture { .. } => return Err("a spectral-mixture correction cannot be carried in a model file".into()),
+        };
+        let get = |name: String, want: &dyn Fn(&[usize]) -> bool| -> Result<Vec<f32>, String> {
+            let t = by_name.get(&name).ok_or_else(|| format!("tensor {name} is missing"))?;
+            if !want(&t.shape) || t.data.len() != t.shape.iter().product::<usize>() {
+                return Err(format!("tensor {name} has shape {:?}", t.shape));
+            }
+            Ok(t.data.clone())
+        };
+        let mut outs = Vec::with_capacity(outputs);
+        for b in 0..outputs {
+            let weights = get(format!("gp.{b}.weights"), &|s| s.len() == 1 && s[0] >= 1)?;
+            let m = weights.len();
+            outs.push(StationaryOutput {
+                mean: get(format!("gp.{b}.mean"), &|s| s == [1])?[0],
+                inv_lengthscales: get(format!("gp.{b}.inv_lengthscales"), &|s| s == [in_dim])?,
+                z_scaled: get(format!("gp.{b}.z_scaled"), &|s| s == [m, in_dim])?,
+                weights,
+            });
+        }
+        let num_inducing = outs.iter().map(|o| o.weights.len()).collect();
+        let c = Self { kind, in_dim, num_inducing, eval: Evaluator::Stationary { profile, outputs: outs } };
+        if !c.is_finite() {
+            return Err("the correction has non-finite or non-positive values".into());
+        }
+        Ok(c)
     }
 
     pub fn outputs(&self) -> usize {

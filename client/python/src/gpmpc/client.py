@@ -413,6 +413,22 @@ class Client:
     def delete_session(self, session_id: str, timeout: Optional[float] = None) -> None:
         self.stub.DeleteSession(pb.DeleteSessionRequest(session_id=session_id), timeout=timeout)
 
+    def export_model(self, session_id: str, timeout: Optional[float] = None) -> bytes:
+        """The model the session serves, as one model file (bytes; write it to a file)."""
+        return b"".join(c.data for c in self.stub.ExportModel(pb.ExportModelRequest(session_id=session_id), timeout=timeout))
+
+    def import_model(self, name: str, data: bytes, timeout: Optional[float] = None) -> CreatedSession:
+        """Creates a session named `name` serving the exported model file `data` (frozen)."""
+        chunk = 1 << 20
+
+        def requests() -> Iterator[pb.ImportModelChunk]:
+            yield pb.ImportModelChunk(name=name, data=data[:chunk])
+            for i in range(chunk, len(data), chunk):
+                yield pb.ImportModelChunk(data=data[i : i + chunk])
+
+        r = self.stub.ImportModel(requests(), timeout=timeout)
+        return CreatedSession(session_id=r.session_id, created=r.created, config=r.config)
+
     def update_session(self, session_id: str, config: AgentConfigLike, timeout: Optional[float] = None) -> pb.EffectiveConfig:
         """Changes what may change while the session serves (planner settings, mode
         "realtime" | "lockstep" | "frozen"); returns the settings it now runs."""
