@@ -12,9 +12,14 @@ scripts/setup-venv.sh and `.venv/bin/pip install ./client/python`).
 Prints, one line each (the test suite parses these):
     session <id> name <name> created <true|false> obs_dim <n> action_dim <m>
     episode <i> return <R> steps <T> random_actions <k> model_version <v>
-    latency plans <n> p50_ms <x> p99_ms <y> server_p50_ms <x> server_p99_ms <y>
+    latency plans <n> p50_ms <x> p99_ms <y> server_p50_ms <x> server_p99_ms <y> cut_short <k>
 "latency" is the client's round trip of each Plan call (perf_counter around the call);
 "server" is the planning time the server reported in each answer.
+
+--model FILE imports a model file (`gpmpc export`, `sim-bridge run --export`) into a new
+session instead of creating one: it serves frozen (no training; the transitions streamed back
+are stored for later), and plans with explore=false. --best-effort-ms N gives every Plan an
+N ms deadline that it answers by, whatever MPPI has finished ("cut_short" counts those).
 
 --config FILE takes the agent configuration from the [agent] table of a TOML file in the
 format of the repository's configs/<env>.toml (mode, planner, model, training); without it
@@ -68,6 +73,8 @@ def main() -> int:
     ap.add_argument("--eval", action="store_true", help="plan with explore=false (no seeding, no noise)")
     ap.add_argument("--plan-timeout-ms", type=float, help="gRPC deadline of each Plan call")
     ap.add_argument("--max-steps", type=int, help="cut episodes at this many steps (truncated)")
+    ap.add_argument("--model", help="import this model file and serve it frozen (implies --eval)")
+    ap.add_argument("--best-effort-ms", type=float, help="best-effort deadline of each Plan call")
     args = ap.parse_args()
     if args.episodes < 1:
         ap.error("--episodes must be at least 1")
@@ -76,11 +83,19 @@ def main() -> int:
     name = args.name or f"gym-{args.env}-s{args.seed}-{uuid.uuid4().hex[:8]}"
     config = load_agent_config(args.config)
     timeout = args.plan_timeout_ms / 1000.0 if args.plan_timeout_ms else None
+    best_effort = args.best_effort_ms is not None
+    if best_effort:
+        timeout = args.best_effort_ms / 1000.0
+    explore = not (args.eval or args.model)
     act_space = env.action_space
     obs_space = env.observation_space
 
     with gpmpc.Client(args.server) as client:
-        session = client.create_session_for_env(name, env, seed=args.seed, config=config)
+        if args.model:
+            with open(args.model, "rb") as f:
+                session = client.import_model(name, f.read())
+        else:
+            session = client.create_session_for_env(name, env, seed=args.seed, config=config)
         sid = session.session_id
         spec = gpmpc.env_spec(env)
         print(
@@ -91,6 +106,7 @@ def main() -> int:
 
         round_trip_ms = []
         server_ms = []
+        cut_short = 0
         for ep in range(args.episodes):
             raw_obs, _ = env.reset(seed=args.seed if ep == 0 else None)
             obs = gpmpc.flatten_observation(obs_space, raw_obs)
@@ -101,7 +117,8 @@ def main() -> int:
             t = 0
             while True:
                 t0 = time.perf_counter()
-                plan = client.plan(sid, obs, episode_start=(t == 0), explore=not args.eval, timeout=timeout)
+                plan = client.plan(sid, obs, episode_start=(t == 0), explore=explore, timeout=timeout, best_effort=best_effort)
+                cut_short += int(plan.cut_short)
                 round_trip_ms.append((time.perf_counter() - t0) * 1e3)
                 server_ms.append(plan.planning_time_us / 1e3)
                 random_actions += int(plan.random)
@@ -148,7 +165,8 @@ def main() -> int:
         print(
             f"latency plans {len(round_trip_ms)} "
             f"p50_ms {percentile(round_trip_ms, 0.5):.3f} p99_ms {percentile(round_trip_ms, 0.99):.3f} "
-            f"server_p50_ms {percentile(server_ms, 0.5):.3f} server_p99_ms {percentile(server_ms, 0.99):.3f}",
+            f"server_p50_ms {percentile(server_ms, 0.5):.3f} server_p99_ms {percentile(server_ms, 0.99):.3f} "
+            f"cut_short {cut_short}",
             flush=True,
         )
     env.close()

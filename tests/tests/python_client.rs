@@ -261,3 +261,93 @@ fn python_grpcio_reflection_lists_the_services_and_fetches_the_planner() {
     }
     assert!(printed.lines().any(|l| l.starts_with("file ") && l.contains("planner.proto")), "{printed}");
 }
+
+/// From Python: a trained session exported, imported under another name (frozen, the same
+/// plans), a damaged file refused, and best-effort plans answered by their deadline.
+const CONTROLLER: &str = r#"
+import sys, time
+import grpc, gpmpc
+
+url, out = sys.argv[1], sys.argv[2]
+c = gpmpc.Client(url)
+small = {"mode": "realtime", "planner": {"num_samples": 64, "num_policy_trajectories": 4, "num_elites": 8},
+         "model": {"hidden_dim": 32}, "training": {"batch_size": 16, "seed_steps": 20, "initial_updates": 20}}
+
+def transitions(sid, n):
+    for s in range(n):
+        x = s * 0.1
+        yield gpmpc.Transition(sid, 0, s, [1.0, x, 0.1], [0.5], -1.0 - x, [1.0, x + 0.1, 0.1])
+
+s = c.create_session("py-sim", 3, [-2.0], [2.0], seed=4, config=small)
+c.stream_transitions(transitions(s.session_id, 30))
+t0 = time.time()
+while c.status(s.session_id).updates_done < 30 and time.time() - t0 < 60:
+    time.sleep(0.05)
+c.update_session(s.session_id, {"mode": "frozen"})
+data = c.export_model(s.session_id)
+open(out, "wb").write(data)
+imported = c.import_model("py-robot", data)
+print("imported", imported.created, imported.config.mode == gpmpc.planner_pb2.MODE_FROZEN)
+a = c.plan(s.session_id, [1.0, 0.0, 0.0], episode_start=True, explore=False)
+b = c.plan(imported.session_id, [1.0, 0.0, 0.0], episode_start=True, explore=False)
+print("same_plan", a.action == b.action and a.action_sequence == b.action_sequence and len(a.action_sequence) == 5)
+try:
+    c.import_model("py-broken", data[: len(data) // 2])
+    print("broken OK")
+except grpc.RpcError as e:
+    print("broken", e.code().name, "|", e.details())
+
+heavy = {"mode": "realtime", "training": {"seed_steps": 20, "initial_updates": 20}}
+h = c.create_session("py-heavy", 3, [-2.0], [2.0], seed=4, config=heavy)
+c.stream_transitions(transitions(h.session_id, 30))
+full = c.plan(h.session_id, [1.0, 0.0, 0.0], episode_start=True, explore=False)
+ok = short = 0
+for i in range(10):
+    try:
+        p = c.plan(h.session_id, [1.0, 0.0, 0.0], explore=False, timeout=0.01, best_effort=True)
+        ok += 1
+        short += int(p.cut_short and -2.0 <= p.action[0] <= 2.0)
+    except grpc.RpcError as e:
+        print("late", e.code().name)
+print("best_effort", full.iterations, ok, short)
+"#;
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn python_exports_imports_and_plans_best_effort_and_gym_controller_serves_the_model() {
+    let py = venv_python();
+    let server = ServerProcess::start(&[]);
+    let dir = TempDir::new("py-controller");
+    let model = dir.join("model.safetensors");
+    let out = run_bounded(Command::new(py).args(["-c", CONTROLLER, &server.url]).arg(&model).current_dir(dir.path()), SNIPPET_TIMEOUT);
+    assert!(out.status.success(), "the controller snippet failed:\n{}", text(&out));
+    let printed = stdout(&out);
+    eprintln!("{printed}");
+    let line = |key: &str| printed.lines().find(|l| l.split_whitespace().next() == Some(key)).unwrap_or_else(|| panic!("no {key} line in:\n{printed}")).to_string();
+    assert_eq!(line("imported"), "imported True True");
+    assert_eq!(line("same_plan"), "same_plan True");
+    assert!(line("broken").starts_with("broken INVALID_ARGUMENT | data"), "{}", line("broken"));
+    // Ten 10 ms best-effort plans of a ~60 ms planner: answered in time, cut short, in bounds
+    // (a 2-core machine may delay one past its deadline).
+    let be: Vec<u32> = line("best_effort").split_whitespace().skip(1).map(|v| v.parse().unwrap()).collect();
+    assert_eq!(be[0], 6, "the full plan ran every iteration");
+    assert!(be[1] >= 9 && be[2] == be[1], "{be:?}");
+
+    // The example controller on the imported model: a real Pendulum episode, frozen.
+    let out = run_bounded(
+        Command::new(py)
+            .arg(repo_root().join("examples/gym_controller.py"))
+            .args(["--env", "Pendulum-v1", "--episodes", "1", "--max-steps", "50", "--server", &server.url, "--name", "py-gym-robot"])
+            .arg("--model")
+            .arg(&model)
+            .current_dir(dir.path()),
+        CONTROLLER_TIMEOUT,
+    );
+    assert!(out.status.success(), "gym_controller.py --model failed:\n{}", text(&out));
+    let printed = stdout(&out);
+    let episode = printed.lines().find(|l| l.starts_with("episode ")).unwrap_or_else(|| panic!("no episode line:\n{printed}"));
+    assert_eq!((field(episode, "steps"), field(episode, "random_actions")), (Some("50"), Some("0")), "{episode}");
+    let session = field(printed.lines().find(|l| l.starts_with("session ")).unwrap(), "session").unwrap().to_string();
+    let mut c = server.client().await;
+    let s = c.status(&session).await.unwrap();
+    assert_eq!((s.mode, s.transitions_stored, s.updates_done), (gpmpc_client::proto::Mode::Frozen as i32, 50, 0), "{s:?}");
+}
