@@ -66,11 +66,70 @@ struct RefitFigures {
     cpu_s: f64,
 }
 
+/// Best-effort plans over loopback gRPC under one deadline (the default Pendulum agent).
+#[derive(Serialize)]
+struct BestEffortFigures {
+    deadline_ms: f64,
+    calls: usize,
+    /// Answered with an action (the rest: DEADLINE_EXCEEDED).
+    answered: usize,
+    /// Answered later than the deadline, as the caller measured.
+    late: usize,
+    latency_p50_ms: f64,
+    latency_p99_ms: f64,
+    latency_max_ms: f64,
+    mean_iterations: f64,
+}
+
 #[derive(Serialize)]
 struct AllFigures {
     plans: Vec<Figures>,
+    best_effort: Vec<BestEffortFigures>,
     corrected_plans: Vec<CorrectedPlan>,
     refits: Vec<RefitFigures>,
+}
+
+/// `calls` best-effort plans under each deadline: how many are answered, how late, and how
+/// many MPPI iterations fit.
+async fn best_effort_figures(client: &mut GpmpcClient, session_id: &str, obs: &[f32], calls: usize) -> anyhow::Result<Vec<BestEffortFigures>> {
+    let mut out = Vec::new();
+    for deadline_ms in [2.0, 5.0, 10.0, 20.0, 40.0] {
+        let deadline = Duration::from_secs_f64(deadline_ms / 1e3);
+        let req = proto::PlanRequest {
+            session_id: session_id.to_owned(),
+            observation: obs.to_vec(),
+            explore: true,
+            on_deadline: proto::OnDeadline::BestEffort as i32,
+            ..Default::default()
+        };
+        let (mut lat, mut iterations, mut answered) = (Vec::with_capacity(calls), 0u64, 0);
+        for _ in 0..calls {
+            let t = Instant::now();
+            let r = client.plan_with(req.clone(), Some(deadline)).await;
+            lat.push(t.elapsed());
+            if let Ok(p) = r {
+                answered += 1;
+                iterations += p.iterations as u64;
+            }
+        }
+        lat.sort();
+        let f = BestEffortFigures {
+            deadline_ms,
+            calls,
+            answered,
+            late: lat.iter().filter(|l| **l > deadline).count(),
+            latency_p50_ms: percentile(&lat, 0.5),
+            latency_p99_ms: percentile(&lat, 0.99),
+            latency_max_ms: lat.last().map_or(0.0, |l| l.as_secs_f64() * 1e3),
+            mean_iterations: iterations as f64 / answered.max(1) as f64,
+        };
+        outln!(
+            "best effort, deadline {:>4.0} ms: answered {}/{} ({} late), latency p50 {:.2} ms p99 {:.2} ms max {:.2} ms, MPPI iterations {:.1} of 6",
+            f.deadline_ms, f.answered, f.calls, f.late, f.latency_p50_ms, f.latency_p99_ms, f.latency_max_ms, f.mean_iterations
+        );
+        out.push(f);
+    }
+    Ok(out)
 }
 
 /// Smooth residual-like synthetic data: inputs in [-1, 1]^d, one sine target per output.
@@ -138,6 +197,7 @@ pub async fn run(iters: usize, json: Option<PathBuf>, gp_only: bool) -> anyhow::
     let running = server::start(ServerConfig { listen: ([127, 0, 0, 1], 0).into(), ..Default::default() }).await?;
     let mut client = GpmpcClient::connect(format!("http://{}", running.addr)).await?;
     let mut all = Vec::new();
+    let mut best_effort = Vec::new();
     for (label, ds, da) in shapes.into_iter().filter(|_| !gp_only) {
         let mut cfg = AgentConfig::default();
         // No seeding phase: every timed call runs the full MPPI.
@@ -186,6 +246,9 @@ pub async fn run(iters: usize, json: Option<PathBuf>, gp_only: bool) -> anyhow::
             grpc.push(t.elapsed());
         }
         grpc.sort();
+        if ds == 3 {
+            best_effort = best_effort_figures(&mut client, &created.session_id, &obs, iters.min(100)).await?;
+        }
         client.delete_session(&created.session_id).await?;
 
         let bare_median = percentile(&bare, 0.5);
@@ -321,7 +384,7 @@ pub async fn run(iters: usize, json: Option<PathBuf>, gp_only: bool) -> anyhow::
         refits.push(r);
     }
     if let Some(p) = json {
-        std::fs::write(&p, serde_json::to_string_pretty(&AllFigures { plans: all, corrected_plans, refits })?)?;
+        std::fs::write(&p, serde_json::to_string_pretty(&AllFigures { plans: all, best_effort, corrected_plans, refits })?)?;
         outln!("figures: {}", p.display());
     }
     Ok(())

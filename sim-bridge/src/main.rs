@@ -178,7 +178,7 @@ struct RunArgs {
     /// `gpmpc import` / ImportModel).
     #[arg(long, value_name = "FILE")]
     export: Option<PathBuf>,
-    /// Session name (default: <env>-seed<S>-<protocol>).
+    /// Session name (default: <env>-seed<S>-<reset>, or <env>-seed<S>-reference).
     #[arg(long)]
     name: Option<String>,
     /// No progress bar (one line per episode instead, as whenever stderr is not a terminal).
@@ -333,7 +333,8 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
         ResetProtocol::Fresh => "fresh",
     };
     let protocol = args.protocol.as_str();
-    let name = args.name.clone().unwrap_or_else(|| format!("{}-seed{}-{protocol}-{reset}", args.env, args.seed));
+    let label = if args.protocol == Protocol::Reference { protocol } else { reset };
+    let name = args.name.clone().unwrap_or_else(|| format!("{}-seed{}-{label}", args.env, args.seed));
     let (action_low, action_high) = match args.protocol {
         Protocol::Gpmpc => (env.action_low(), env.action_high()),
         Protocol::Reference => (vec![-1.0; env.action_dim()], vec![1.0; env.action_dim()]),

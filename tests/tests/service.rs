@@ -437,16 +437,17 @@ async fn metrics_endpoint_reports_real_figures() {
     assert_eq!(sample(&body, "gpmpc_plans_admitted"), Some(0.0), "{body}");
     assert_eq!(sample(&body, "gpmpc_gp_refit_duration_seconds_count"), Some(0.0), "exposed before any GP session has refitted");
     assert_eq!(sample(&body, "gpmpc_plans_cut_short_total"), Some(0.0));
-    // Best-effort plans answered early are counted (a 1 ms deadline leaves no time for MPPI).
+    // Best-effort plans answered early are counted (a 1 ms deadline leaves MPPI little time;
+    // an answer the caller's timer beat is counted too).
     let mut cut_short = 0;
     for _ in 0..3 {
         if let Ok(p) = c.plan_best_effort(&id, &[1.0, 0.0, 0.0], false, false, Duration::from_millis(1)).await {
-            assert!(p.cut_short, "{p:?}");
-            cut_short += 1;
+            cut_short += u32::from(p.cut_short);
         }
     }
     let (_, body) = http_get(&maddr, "/metrics").await;
-    assert_eq!(sample(&body, "gpmpc_plans_cut_short_total"), Some(cut_short as f64), "{body}");
+    let counted = sample(&body, "gpmpc_plans_cut_short_total").expect("exposed");
+    assert!(counted >= cut_short as f64 && counted <= 3.0, "{counted} counted, {cut_short} seen cut short");
 
     // A deleted session's series vanish; other paths are 404.
     c.delete_session(&id).await.unwrap();

@@ -19,7 +19,7 @@ fn small_run() -> String {
     format!("[run]\nepisodes = 2\naction_repeat = 1\n\n{}", common::small_agent_toml("lockstep"))
 }
 
-const HEADER: &str = "episode,step,env_step,total_time,episode_reward,num_inducing_points";
+const HEADER: &str = "episode,step,env_step,total_time,episode_reward,num_inducing_points,protocol,mlp_state_mse_1,mlp_reward_mse_1,mlp_state_mse_h,mlp_reward_mse_h,corrected_state_mse_1,corrected_reward_mse_1,corrected_state_mse_h,corrected_reward_mse_h";
 
 /// Runs `sim-bridge run --env Pendulum-v1 --episodes 2 --seed 3` with the config `config`,
 /// writing `run.csv` and `run.png` into `dir`, plus `extra` arguments.
@@ -59,7 +59,9 @@ struct Row {
     num_inducing_points: u64,
 }
 
-/// Reads the metrics CSV, checking its header and that every line has six parsable fields.
+/// Reads the metrics CSV, checking its header (the reference's six columns, then ours) and
+/// that every line has the reference's six fields parsable, the protocol, and the held-out
+/// errors empty or finite.
 fn read_csv(path: &Path) -> Vec<Row> {
     let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("reading {}: {e}", path.display()));
     let mut lines = text.lines();
@@ -67,7 +69,9 @@ fn read_csv(path: &Path) -> Vec<Row> {
     lines
         .map(|l| {
             let f: Vec<&str> = l.split(',').collect();
-            assert_eq!(f.len(), 6, "{l:?}");
+            assert_eq!(f.len(), 15, "{l:?}");
+            assert!(f[6] == "gpmpc" || f[6] == "reference", "{l:?}");
+            assert!(f[7..].iter().all(|v| v.is_empty() || v.parse::<f64>().is_ok_and(f64::is_finite)), "{l:?}");
             let p = |i: usize| f[i].parse::<u64>().unwrap_or_else(|e| panic!("{l:?} field {i}: {e}"));
             let x = |i: usize| f[i].parse::<f64>().unwrap_or_else(|e| panic!("{l:?} field {i}: {e}"));
             Row { episode: p(0), step: p(1), env_step: p(2), total_time: x(3), episode_reward: x(4), num_inducing_points: p(5) }

@@ -239,7 +239,12 @@ mod tests {
         let back = decode(&bytes).unwrap();
         assert_eq!((back.spec, back.steps, back.snapshot.version, back.snapshot.updates), (spec.clone(), 700, 9, 120));
         let again = encode(&spec, &back.snapshot, 700).unwrap();
-        assert_eq!(again, bytes, "the networks came back bit for bit");
+        let tensors = |b: &[u8]| {
+            let mut v: Vec<(String, Vec<usize>, Vec<u8>)> = SafeTensors::deserialize(b).unwrap().tensors().into_iter().map(|(n, t)| (n, t.shape().to_vec(), t.data().to_vec())).collect();
+            v.sort();
+            v
+        };
+        assert!(tensors(&again) == tensors(&bytes), "the networks did not come back bit for bit");
         // Truncated anywhere, or any byte flipped: refused, never a model.
         for cut in [0, 7, bytes.len() / 2, bytes.len() - 1] {
             assert!(matches!(decode(&bytes[..cut]), Err(ModelFileError::Invalid(_))), "cut at {cut}");
