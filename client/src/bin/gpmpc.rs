@@ -553,6 +553,14 @@ fn load_text(r: &LoadReport) -> String {
     out
 }
 
+fn mode_named(name: &str) -> Mode {
+    match name {
+        "lockstep" => Mode::Lockstep,
+        "frozen" => Mode::Frozen,
+        _ => Mode::Realtime,
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -648,13 +656,5 @@ mod tests {
         assert_eq!(fmt_us(2_500_000), "2.500 s");
         assert_eq!(mode_name(2), "MODE_LOCKSTEP");
         assert_eq!(mode_name(99), "MODE_UNKNOWN");
-    }
-}
-
-fn mode_named(name: &str) -> Mode {
-    match name {
-        "lockstep" => Mode::Lockstep,
-        "frozen" => Mode::Frozen,
-        _ => Mode::Realtime,
     }
 }

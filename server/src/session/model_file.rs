@@ -240,7 +240,8 @@ mod tests {
         assert_eq!((back.spec, back.steps, back.snapshot.version, back.snapshot.updates), (spec.clone(), 700, 9, 120));
         let again = encode(&spec, &back.snapshot, 700).unwrap();
         let tensors = |b: &[u8]| {
-            let mut v: Vec<(String, Vec<usize>, Vec<u8>)> = SafeTensors::deserialize(b).unwrap().tensors().into_iter().map(|(n, t)| (n, t.shape().to_vec(), t.data().to_vec())).collect();
+            let mut v: Vec<(String, Vec<usize>, Vec<u8>)> =
+                SafeTensors::deserialize(b).unwrap().tensors().into_iter().map(|(n, t)| (n, t.shape().to_vec(), t.data().to_vec())).collect();
             v.sort();
             v
         };
