@@ -356,21 +356,9 @@ impl Session {
             if let Some(t) = out.iteration_time {
                 self.record_iteration_time(t);
             }
-            let (predicted_states, predicted_rewards) = plan::predict_along(&snapshot, observation, &out.sequence);
+            let result = self.planned(&snapshot, observation, &out, cfg.planner.iterations);
             self.planner.lock().warm_start = Some(out.mean);
-            let bounds = self.spec.bounds();
-            PlanResult {
-                action: bounds.denormalize(&out.action),
-                sequence: out.sequence.chunks_exact(self.spec.act_dim).flat_map(|a| bounds.denormalize(a)).collect(),
-                predicted_states,
-                predicted_rewards,
-                model_version: snapshot.version,
-                planning_time: Duration::ZERO,
-                value: out.value,
-                random: false,
-                iterations: out.iterations,
-                cut_short: out.iterations < cfg.planner.iterations,
-            }
+            result
         };
         let elapsed = started.elapsed();
         self.latencies.lock().record(elapsed.as_micros() as u64);
@@ -396,8 +384,13 @@ impl Session {
     /// what a best-effort plan answers when MPPI has no time at all.
     pub fn policy_action(&self, observation: &[f32]) -> PlanResult {
         let snapshot = self.training.snapshot();
-        let out = plan::policy_fallback(&snapshot, &self.config().planner, observation);
-        let (predicted_states, predicted_rewards) = plan::predict_along(&snapshot, observation, &out.sequence);
+        let cfg = self.config();
+        self.planned(&snapshot, observation, &plan::policy_fallback(&snapshot, &cfg.planner, observation), cfg.planner.iterations)
+    }
+
+    /// A planner outcome in the session's bounds, with the model's predictions along it.
+    fn planned(&self, snapshot: &Snapshot, observation: &[f32], out: &plan::PlanOutcome, configured_iterations: u32) -> PlanResult {
+        let (predicted_states, predicted_rewards) = plan::predict_along(snapshot, observation, &out.sequence);
         let bounds = self.spec.bounds();
         PlanResult {
             action: bounds.denormalize(&out.action),
@@ -408,8 +401,8 @@ impl Session {
             planning_time: Duration::ZERO,
             value: out.value,
             random: false,
-            iterations: 0,
-            cut_short: true,
+            iterations: out.iterations,
+            cut_short: out.iterations < configured_iterations,
         }
     }
 
