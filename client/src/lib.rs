@@ -368,6 +368,16 @@ impl GpmpcClient {
         Ok(())
     }
 
+    /// Plans for every observation at once (PlanBatch): each as an episode start.
+    pub async fn plan_batch(&mut self, session_id: &str, observations: &[Vec<f32>], explore: bool) -> Result<Vec<PlanResponse>, Status> {
+        let req = proto::PlanBatchRequest {
+            session_id: session_id.to_owned(),
+            observations: observations.iter().map(|o| proto::Observation { values: o.clone() }).collect(),
+            explore,
+        };
+        Ok(self.inner.plan_batch(req).await?.into_inner().plans)
+    }
+
     /// The model the session serves, as one model file (safetensors; see ExportModel).
     pub async fn export_model(&mut self, session_id: &str) -> Result<Vec<u8>, Status> {
         let mut stream = self.inner.export_model(proto::ExportModelRequest { session_id: session_id.to_owned() }).await?.into_inner();

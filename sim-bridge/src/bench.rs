@@ -81,9 +81,20 @@ struct BestEffortFigures {
     mean_iterations: f64,
 }
 
+/// PlanBatch in-process: time per observation against single plans (default Pendulum agent).
+#[derive(Serialize)]
+struct BatchFigures {
+    observations: usize,
+    single_plan_median_ms: f64,
+    batch_median_ms: f64,
+    per_observation_ms: f64,
+    ratio_to_single: f64,
+}
+
 #[derive(Serialize)]
 struct AllFigures {
     plans: Vec<Figures>,
+    batches: Vec<BatchFigures>,
     best_effort: Vec<BestEffortFigures>,
     corrected_plans: Vec<CorrectedPlan>,
     refits: Vec<RefitFigures>,
@@ -125,7 +136,14 @@ async fn best_effort_figures(client: &mut GpmpcClient, session_id: &str, obs: &[
         };
         outln!(
             "best effort, deadline {:>4.0} ms: answered {}/{} ({} late), latency p50 {:.2} ms p99 {:.2} ms max {:.2} ms, MPPI iterations {:.1} of 6",
-            f.deadline_ms, f.answered, f.calls, f.late, f.latency_p50_ms, f.latency_p99_ms, f.latency_max_ms, f.mean_iterations
+            f.deadline_ms,
+            f.answered,
+            f.calls,
+            f.late,
+            f.latency_p50_ms,
+            f.latency_p99_ms,
+            f.latency_max_ms,
+            f.mean_iterations
         );
         out.push(f);
     }
@@ -198,6 +216,7 @@ pub async fn run(iters: usize, json: Option<PathBuf>, gp_only: bool) -> anyhow::
     let mut client = GpmpcClient::connect(format!("http://{}", running.addr)).await?;
     let mut all = Vec::new();
     let mut best_effort = Vec::new();
+    let mut batches = Vec::new();
     for (label, ds, da) in shapes.into_iter().filter(|_| !gp_only) {
         let mut cfg = AgentConfig::default();
         // No seeding phase: every timed call runs the full MPPI.
@@ -222,6 +241,34 @@ pub async fn run(iters: usize, json: Option<PathBuf>, gp_only: bool) -> anyhow::
                 session.plan(&obs, false, true, Default::default()).expect("no deadline");
             })
         });
+        if ds == 3 {
+            let single = percentile(&inproc, 0.5);
+            for n in [1usize, 8, 32] {
+                let many: Vec<Vec<f32>> = (0..n).map(|p| obs.iter().map(|v| v + 0.01 * p as f32).collect()).collect();
+                let t = pool.install(|| {
+                    time_n((iters / n).max(5), || {
+                        session.plan_batch(&many, true, Default::default()).expect("no deadline");
+                    })
+                });
+                let batch = percentile(&t, 0.5);
+                let f = BatchFigures {
+                    observations: n,
+                    single_plan_median_ms: single,
+                    batch_median_ms: batch,
+                    per_observation_ms: batch / n as f64,
+                    ratio_to_single: batch / n as f64 / single,
+                };
+                outln!(
+                    "PlanBatch of {:>2} (in-process): {:.2} ms, {:.2} ms per observation = {:.2}x a single plan ({:.2} ms)",
+                    n,
+                    f.batch_median_ms,
+                    f.per_observation_ms,
+                    f.ratio_to_single,
+                    single
+                );
+                batches.push(f);
+            }
+        }
         session.shutdown();
 
         let created = client
@@ -384,7 +431,7 @@ pub async fn run(iters: usize, json: Option<PathBuf>, gp_only: bool) -> anyhow::
         refits.push(r);
     }
     if let Some(p) = json {
-        std::fs::write(&p, serde_json::to_string_pretty(&AllFigures { plans: all, best_effort, corrected_plans, refits })?)?;
+        std::fs::write(&p, serde_json::to_string_pretty(&AllFigures { plans: all, batches, best_effort, corrected_plans, refits })?)?;
         outln!("figures: {}", p.display());
     }
     Ok(())

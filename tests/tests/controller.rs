@@ -284,3 +284,45 @@ async fn an_imported_model_survives_a_restart_of_a_durable_server() {
     let after = b.plan(&id, &[1.0, 0.0, 0.0], true, false).await.unwrap();
     assert_eq!(after.predicted_states, before.predicted_states, "the restored session serves the imported networks");
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_plan_batch_answers_what_single_plans_answer_and_refuses_bad_batches_by_field() {
+    let _alone = ONE_AT_A_TIME.lock().await;
+    let server = ServerProcess::start(&[]);
+    let mut c = server.client().await;
+    // Two sessions of one spec (and seed), frozen so that both keep the same model.
+    let config = AgentConfig {
+        training: Some(TrainingConfig { seed_steps: Some(20), initial_updates: Some(20), ..Default::default() }),
+        mode: proto::Mode::Frozen as i32,
+        ..Default::default()
+    };
+    let spec = |name: &str| gpmpc_client::SessionSpec { name: name.into(), ..pendulum_spec(name, config.clone()) };
+    let batched = c.create_session(spec("fleet")).await.unwrap().session_id;
+    let single = c.create_session(spec("one-by-one")).await.unwrap().session_id;
+    let obs: Vec<Vec<f32>> = (0..8).map(|p| vec![(p as f32).cos(), (p as f32).sin(), 0.5 * p as f32 - 2.0]).collect();
+    // While seeding, then planned: the batch's answers are the single plans', in order.
+    for phase in ["seeding", "planned"] {
+        let plans = c.plan_batch(&batched, &obs, true).await.unwrap();
+        assert_eq!(plans.len(), 8);
+        for (o, b) in obs.iter().zip(&plans) {
+            let s = c.plan(&single, o, true, true).await.unwrap();
+            assert_eq!((b.random, phase == "seeding"), (s.random, s.random), "{phase}");
+            assert_eq!(
+                (&b.action, &b.action_sequence, &b.predicted_states, b.value_estimate.to_bits()),
+                (&s.action, &s.action_sequence, &s.predicted_states, s.value_estimate.to_bits()),
+                "{phase}"
+            );
+        }
+        for id in [&batched, &single] {
+            assert_eq!(c.stream_transitions((0..30).map(|s| transition(id, 0, s))).await.unwrap().accepted, 30);
+        }
+    }
+    let nan = vec![obs[0].clone(), vec![f32::NAN, 0.0, 0.0]];
+    let short = vec![obs[0].clone(), obs[1].clone(), vec![1.0]];
+    let many: Vec<Vec<f32>> = (0..200).map(|_| obs[0].clone()).collect();
+    assert_code(c.plan_batch(&batched, &[], true).await, Code::InvalidArgument, "observations");
+    assert_code(c.plan_batch(&batched, &nan, true).await, Code::InvalidArgument, "observations[1][0]");
+    assert_code(c.plan_batch(&batched, &short, true).await, Code::InvalidArgument, "observations[2]");
+    assert_code(c.plan_batch(&batched, &many, true).await, Code::InvalidArgument, "limits.max_plan_flops");
+    assert_code(c.plan_batch("no-such-session", &obs, true).await, Code::NotFound, "session_id");
+}

@@ -215,26 +215,44 @@ fn policy_actions(model: &Snapshot, z: MatRef<'_, f32>, noise_std: f32, scratch:
     }
 }
 
-/// Discounted return of each row's action sequence from the observation:
-/// `Σ_t γ^t R(z_t, a_t) + γ^H min(Q1, Q2)(z_H, π(z_H))`, for rows `rows` of the population,
-/// written into `returns` (one per row).
-fn estimate_returns_block(
+/// Consecutive rows of a (possibly stacked) population that start from one observation and
+/// draw their terminal policy noise from one stream: one row block of one plan.
+struct Unit<'a> {
+    observation: &'a [f32],
+    rows: usize,
+    seed: u64,
+}
+
+/// Discounted return of each row's action sequence from its unit's observation:
+/// `Σ_t γ^t R(z_t, a_t) + γ^H min(Q1, Q2)(z_H, π(z_H))`, for the rows `first..` of `actions`
+/// that `units` cover, written into `returns` (one per row). Every row is computed on its own
+/// (the products, activations and kernel sums of a row do not depend on the others), so a
+/// unit gives the same returns alone or stacked with other plans' units.
+fn estimate_returns_units(
     model: &Snapshot,
     cfg: &PlannerConfig,
     req: &PlanRequest<'_>,
+    units: &[Unit<'_>],
     actions: &[Mat<f32>],
-    rows: std::ops::Range<usize>,
+    first: usize,
     returns: &mut [f32],
-    rng: &mut impl Rng,
     ws: &mut BlockWorkspace,
 ) -> Result<(), PlanError> {
-    let n = rows.len();
+    let n: usize = units.iter().map(|u| u.rows).sum();
+    debug_assert_eq!(returns.len(), n);
     returns.fill(0.0);
-    broadcast(&mut ws.z, n, req.observation);
+    shape(&mut ws.z, n, model.obs_dim);
+    let mut at = 0;
+    for u in units {
+        for (j, &v) in u.observation.iter().enumerate() {
+            ws.z.col_as_slice_mut(j)[at..at + u.rows].fill(v);
+        }
+        at += u.rows;
+    }
     let mut discount = 1.0f32;
     for a in actions {
         req.check()?;
-        state_action_into(ws.z.as_ref(), a.as_ref().subrows(rows.start, n), &mut ws.x);
+        state_action_into(ws.z.as_ref(), a.as_ref().subrows(first, n), &mut ws.x);
         model.reward.forward_into(ws.x.as_ref(), &mut ws.scratch, &mut ws.r);
         model.dynamics.forward_into(ws.x.as_ref(), &mut ws.scratch, &mut ws.z_next);
         if let Some(c) = &model.correction {
@@ -246,7 +264,21 @@ fn estimate_returns_block(
         }
         discount *= cfg.discount;
     }
-    policy_actions(model, ws.z.as_ref(), cfg.min_std, &mut ws.scratch, &mut ws.a_h, rng);
+    // The policy's terminal actions, each unit's noise from its own stream (column by column
+    // over its rows, as `policy_actions` draws it).
+    model.policy.forward_into(ws.z.as_ref(), &mut ws.scratch, &mut ws.a_h);
+    if cfg.min_std > 0.0 {
+        let mut at = 0;
+        for u in units {
+            let mut rng = rand_pcg::Pcg64::seed_from_u64(u.seed);
+            for j in 0..ws.a_h.ncols() {
+                for v in &mut ws.a_h.col_as_slice_mut(j)[at..at + u.rows] {
+                    *v = (*v + cfg.min_std * rng.sample::<f32, _>(StandardNormal)).clamp(-1.0, 1.0);
+                }
+            }
+            at += u.rows;
+        }
+    }
     state_action_into(ws.z.as_ref(), ws.a_h.as_ref(), &mut ws.x);
     model.q1.forward_into(ws.x.as_ref(), &mut ws.scratch, &mut ws.q1);
     model.q2.forward_into(ws.x.as_ref(), &mut ws.scratch, &mut ws.q2);
@@ -273,9 +305,8 @@ fn estimate_returns(
     returns.clear();
     returns.resize(pop, 0.0);
     returns.par_chunks_mut(per).zip(seeds).enumerate().try_for_each(|(b, (out, seed))| {
-        let mut block_rng = rand_pcg::Pcg64::seed_from_u64(seed);
-        let rows = b * per..b * per + out.len();
-        with_workspace(&BLOCK_WORKSPACE, |ws| estimate_returns_block(model, cfg, req, actions, rows, out, &mut block_rng, ws))
+        let unit = Unit { observation: req.observation, rows: out.len(), seed };
+        with_workspace(&BLOCK_WORKSPACE, |ws| estimate_returns_units(model, cfg, req, &[unit], actions, b * per, out, ws))
     })
 }
 
@@ -285,30 +316,15 @@ pub fn plan(model: &Snapshot, cfg: &PlannerConfig, req: &PlanRequest<'_>, rng: &
 }
 
 fn plan_in(model: &Snapshot, cfg: &PlannerConfig, req: &PlanRequest<'_>, rng: &mut impl Rng, ws: &mut PlanWorkspace) -> Result<PlanOutcome, PlanError> {
-    let (da, h) = (model.act_dim, cfg.horizon as usize);
-    let pop = (cfg.num_samples + cfg.num_policy_trajectories) as usize;
+    let h = cfg.horizon as usize;
     ws.actions.resize_with(h, empty);
     ws.pi_actions.resize_with(h, empty);
     match policy_prior(model, cfg, req, rng, ws) {
         Err(PlanError::OutOfTime) => return Ok(policy_fallback(model, cfg, req.observation)),
         other => other?,
     }
-
-    // mean and std: `h × da`, row-major by step.
-    let mut mean = vec![0.0f32; h * da];
-    if let Some(prev) = req.warm_start {
-        if prev.len() == h * da {
-            mean[..(h - 1) * da].copy_from_slice(&prev[da..]);
-        }
-    }
-    let mut std = vec![cfg.max_std; h * da];
-    let k = (cfg.num_elites as usize).min(pop);
-    for a in ws.actions.iter_mut() {
-        shape(a, pop, da);
-    }
-    ws.elite_idx.clear();
-    ws.scores.clear();
-    ws.elite_returns.clear();
+    let (mut mean, mut std) = start_distribution(model, cfg, req, ws);
+    let k = elites(cfg);
     let mut finished = 0;
     let started = Instant::now();
     let mut per_iteration = req.iteration_estimate;
@@ -325,12 +341,54 @@ fn plan_in(model: &Snapshot, cfg: &PlannerConfig, req: &PlanRequest<'_>, rng: &m
         }
         per_iteration = Some(started.elapsed() / finished);
     }
-    let iteration_time = (finished > 0).then(|| started.elapsed() / finished);
     if finished == 0 {
         return Ok(policy_fallback(model, cfg, req.observation));
     }
+    let iteration_time = Some(started.elapsed() / finished);
+    Ok(choose(model, req, ws, mean, &std, k, finished, iteration_time, rng))
+}
 
-    // The output: one elite sequence, drawn by score when exploring, else the best one.
+fn elites(cfg: &PlannerConfig) -> usize {
+    (cfg.num_elites as usize).min((cfg.num_samples + cfg.num_policy_trajectories) as usize)
+}
+
+/// The sampling distribution before the first iteration (`h × da` mean and std, row-major by
+/// step): the previous plan's mean shifted by one step, or zeros; the widest std. Shapes the
+/// population's matrices.
+fn start_distribution(model: &Snapshot, cfg: &PlannerConfig, req: &PlanRequest<'_>, ws: &mut PlanWorkspace) -> (Vec<f32>, Vec<f32>) {
+    let (da, h) = (model.act_dim, cfg.horizon as usize);
+    let pop = (cfg.num_samples + cfg.num_policy_trajectories) as usize;
+    let mut mean = vec![0.0f32; h * da];
+    if let Some(prev) = req.warm_start {
+        if prev.len() == h * da {
+            mean[..(h - 1) * da].copy_from_slice(&prev[da..]);
+        }
+    }
+    for a in ws.actions.iter_mut() {
+        shape(a, pop, da);
+    }
+    ws.elite_idx.clear();
+    ws.scores.clear();
+    ws.elite_returns.clear();
+    (mean, vec![cfg.max_std; h * da])
+}
+
+/// The output: one kept elite sequence, drawn by score when exploring (its first action with
+/// exploration noise), else the best one.
+#[allow(clippy::too_many_arguments)]
+fn choose(
+    model: &Snapshot,
+    req: &PlanRequest<'_>,
+    ws: &PlanWorkspace,
+    mean: Vec<f32>,
+    std: &[f32],
+    k: usize,
+    finished: u32,
+    iteration_time: Option<Duration>,
+    rng: &mut impl Rng,
+) -> PlanOutcome {
+    let da = model.act_dim;
+    let h = mean.len() / da;
     let pick = if req.explore {
         let mut u: f32 = rng.random();
         let mut chosen = k - 1;
@@ -350,7 +408,70 @@ fn plan_in(model: &Snapshot, cfg: &PlannerConfig, req: &PlanRequest<'_>, rng: &m
         let noise = if req.explore { std[j] * rng.sample::<f32, _>(StandardNormal) } else { 0.0 };
         *a = (*a + noise).clamp(-1.0, 1.0);
     }
-    Ok(PlanOutcome { action: sequence[..da].to_vec(), sequence, mean, value: ws.elite_returns[pick], iterations: finished, iteration_time })
+    PlanOutcome { action: sequence[..da].to_vec(), sequence, mean, value: ws.elite_returns[pick], iterations: finished, iteration_time }
+}
+
+/// MPPI for several observations of one model at once (a fleet of robots, or vectorised
+/// simulators, on one shared model). Each plan draws from its own stream exactly as [`plan`]
+/// would, and all their rollouts run in shared matrix products: the populations are stacked
+/// and every rollout step is one product per layer over all of them, split in two halves
+/// for the two planning threads. The results equal one [`plan`] per request with the same
+/// streams. The requests share one deadline and caller (the first request's are checked).
+pub fn plan_batch<R: Rng>(model: &Snapshot, cfg: &PlannerConfig, reqs: &[PlanRequest<'_>], rngs: &mut [R]) -> Result<Vec<PlanOutcome>, PlanError> {
+    assert_eq!(reqs.len(), rngs.len(), "one stream per plan");
+    let (n, da, h) = (reqs.len(), model.act_dim, cfg.horizon as usize);
+    if n == 0 {
+        return Ok(Vec::new());
+    }
+    let pop = (cfg.num_samples + cfg.num_policy_trajectories) as usize;
+    let per = pop.div_ceil(ROW_BLOCKS);
+    let k = elites(cfg);
+    let mut wss: Vec<PlanWorkspace> = (0..n).map(|_| PlanWorkspace::default()).collect();
+    let mut dists = Vec::with_capacity(n);
+    for ((req, rng), ws) in reqs.iter().zip(rngs.iter_mut()).zip(&mut wss) {
+        ws.actions.resize_with(h, empty);
+        ws.pi_actions.resize_with(h, empty);
+        policy_prior(model, cfg, req, rng, ws)?;
+        dists.push(start_distribution(model, cfg, req, ws));
+    }
+    let mut stacked: Vec<Mat<f32>> = (0..h).map(|_| Mat::zeros(n * pop, da)).collect();
+    let mut returns = vec![0.0f32; n * pop];
+    for _ in 0..cfg.iterations {
+        reqs[0].check()?;
+        let mut units = Vec::with_capacity(n * ROW_BLOCKS);
+        for (p, ((ws, rng), (mean, std))) in wss.iter_mut().zip(rngs.iter_mut()).zip(&dists).enumerate() {
+            sample_population(model, cfg, ws, mean, std, rng);
+            for (t, a) in ws.actions.iter().enumerate() {
+                for j in 0..da {
+                    stacked[t].col_as_slice_mut(j)[p * pop..(p + 1) * pop].copy_from_slice(a.col_as_slice(j));
+                }
+            }
+            for b in 0..ROW_BLOCKS {
+                let rows = pop.min((b + 1) * per).saturating_sub(b * per);
+                units.push(Unit { observation: reqs[p].observation, rows, seed: rng.next_u64() });
+            }
+        }
+        let half = units.len() / 2;
+        let first_rows: usize = units[..half].iter().map(|u| u.rows).sum();
+        let (r0, r1) = returns.split_at_mut(first_rows);
+        let (a, b) = rayon::join(
+            || with_workspace(&BLOCK_WORKSPACE, |ws| estimate_returns_units(model, cfg, &reqs[0], &units[..half], &stacked, 0, r0, ws)),
+            || with_workspace(&BLOCK_WORKSPACE, |ws| estimate_returns_units(model, cfg, &reqs[0], &units[half..], &stacked, first_rows, r1, ws)),
+        );
+        a?;
+        b?;
+        for (p, (ws, (mean, std))) in wss.iter_mut().zip(dists.iter_mut()).enumerate() {
+            ws.returns.clear();
+            ws.returns.extend_from_slice(&returns[p * pop..(p + 1) * pop]);
+            refit_distribution(model, cfg, &reqs[p], ws, mean, std, k);
+        }
+    }
+    Ok(wss
+        .iter()
+        .zip(dists)
+        .zip(reqs.iter().zip(rngs.iter_mut()))
+        .map(|((ws, (mean, std)), (req, rng))| choose(model, req, ws, mean, &std, k, cfg.iterations, None, rng))
+        .collect())
 }
 
 /// The policy-prior trajectories, rolled once with the policy plus small noise.
@@ -386,10 +507,18 @@ fn mppi_iteration(
     std: &mut [f32],
     k: usize,
 ) -> Result<(), PlanError> {
+    req.check()?;
+    sample_population(model, cfg, ws, mean, std, rng);
+    estimate_returns(model, cfg, req, &ws.actions, &mut ws.returns, rng)?;
+    refit_distribution(model, cfg, req, ws, mean, std, k);
+    Ok(())
+}
+
+/// The population's action sequences: Gaussian samples around `mean`/`std` (clamped to
+/// [-1, 1]), then the policy-prior trajectories.
+fn sample_population(model: &Snapshot, cfg: &PlannerConfig, ws: &mut PlanWorkspace, mean: &[f32], std: &[f32], rng: &mut impl Rng) {
     let da = model.act_dim;
     let (n_gauss, n_pi) = (cfg.num_samples as usize, cfg.num_policy_trajectories as usize);
-    let pop = n_gauss + n_pi;
-    req.check()?;
     for (t, a) in ws.actions.iter_mut().enumerate() {
         for j in 0..da {
             let (m, s) = (mean[t * da + j], std[t * da + j]);
@@ -402,9 +531,14 @@ fn mppi_iteration(
             }
         }
     }
-    estimate_returns(model, cfg, req, &ws.actions, &mut ws.returns, rng)?;
-    let returns = &ws.returns;
+}
 
+/// From the returns in `ws`: the k elites, their scores, the refitted `mean`/`std`, and the
+/// elites' sequences kept for the output.
+fn refit_distribution(model: &Snapshot, cfg: &PlannerConfig, req: &PlanRequest<'_>, ws: &mut PlanWorkspace, mean: &mut [f32], std: &mut [f32], k: usize) {
+    let da = model.act_dim;
+    let pop = (cfg.num_samples + cfg.num_policy_trajectories) as usize;
+    let returns = &ws.returns;
     // Elites: the k best returns; a non-finite return never becomes one.
     let key = |i: usize| if returns[i].is_finite() { returns[i] } else { f32::NEG_INFINITY };
     ws.order.clear();
@@ -440,7 +574,6 @@ fn mppi_iteration(
             ws.elite_seqs.extend((0..da).map(|j| a[(row, j)]));
         }
     }
-    Ok(())
 }
 
 /// A best-effort plan out of time before its first MPPI iteration: the policy's own
@@ -561,6 +694,46 @@ mod tests {
             q2: mlp(zero()),
             policy: InferenceMlp { layers: vec![linear(1, 1, |_, _| 0.0, Post::Tanh)] },
             correction: None,
+        }
+    }
+
+    /// A batch of plans gives, bit for bit, what one plan per observation gives with the
+    /// same streams: with the reference's planner on an initialised Pendulum-shaped model,
+    /// with and without a GP correction, exploring or not, for 1, 3 and 8 observations.
+    #[test]
+    fn a_batch_plans_exactly_as_single_plans() {
+        use crate::gp::{refit, Kernel, KernelKind, MultiOutputGp, RefitConfig};
+        let cfg = AgentConfig::default();
+        let world = crate::world::WorldModel::new(3, 1, &cfg, &mut rand_pcg::Pcg64::seed_from_u64(2)).unwrap();
+        let plain = world.snapshot(1, 0).unwrap();
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(4);
+        let x = Mat::from_fn(300, 4, |_, _| rng.random_range(-1.0f64..1.0));
+        let y = Mat::from_fn(300, 4, |i, o| (x[(i, o)] * 2.0).sin() * 0.1);
+        let mut gp = MultiOutputGp::new(Kernel::new(KernelKind::Matern32, 4), 4, 0.01);
+        let (cache, _) = refit(&mut gp, x.as_ref(), y.as_ref(), &RefitConfig { adam_steps: 2, m_max: 40, ..Default::default() }, &mut rng).unwrap();
+        let mut corrected = plain.clone();
+        corrected.correction = Some(std::sync::Arc::new(crate::world::correction::Correction::from_cache(&cache).unwrap()));
+        for (model, explore, n) in [(&plain, true, 1), (&plain, false, 3), (&corrected, true, 8), (&corrected, false, 3)] {
+            let obs: Vec<[f32; 3]> = (0..n).map(|p| [(p as f32).cos(), (p as f32).sin(), 0.3 * p as f32 - 1.0]).collect();
+            let reqs: Vec<PlanRequest<'_>> = obs
+                .iter()
+                .map(|o| PlanRequest {
+                    observation: o,
+                    warm_start: None,
+                    std_floor: 0.2,
+                    explore,
+                    deadline: None,
+                    abandoned: None,
+                    best_effort_by: None,
+                    iteration_estimate: None,
+                })
+                .collect();
+            let mut streams: Vec<rand_pcg::Pcg64> = (0..n).map(|p| rand_pcg::Pcg64::seed_from_u64(100 + p as u64)).collect();
+            let batch = plan_batch(model, &cfg.planner, &reqs, &mut streams).unwrap();
+            for (p, (r, got)) in reqs.iter().zip(&batch).enumerate() {
+                let want = plan(model, &cfg.planner, r, &mut rand_pcg::Pcg64::seed_from_u64(100 + p as u64)).unwrap();
+                assert_eq!((&got.sequence, &got.mean, got.value.to_bits()), (&want.sequence, &want.mean, want.value.to_bits()), "plan {p} of {n}");
+            }
         }
     }
 

@@ -70,6 +70,9 @@ impl Drop for AbandonOnDrop {
     }
 }
 
+/// Observations one PlanBatch may carry.
+const MAX_BATCH: usize = 1024;
+
 /// Bytes per message of an exported model file.
 const MODEL_CHUNK: usize = 1 << 20;
 
@@ -116,6 +119,10 @@ impl Planner for PlannerService {
 
     async fn update_session(&self, request: Request<pb::UpdateSessionRequest>) -> Result<Response<pb::UpdateSessionResponse>, Status> {
         counted("UpdateSession", self.update_session_inner(request.into_inner()).await)
+    }
+
+    async fn plan_batch(&self, request: Request<pb::PlanBatchRequest>) -> Result<Response<pb::PlanBatchResponse>, Status> {
+        counted("PlanBatch", self.plan_batch_inner(request).await)
     }
 
     type ExportModelStream = tokio_stream::Iter<std::vec::IntoIter<Result<pb::ExportModelChunk, Status>>>;
@@ -434,6 +441,75 @@ impl PlannerService {
             Err(RegistryError::OverBudget(e)) if e.total => Err(Status::resource_exhausted(e.to_string())),
             Err(RegistryError::OverBudget(e)) => Err(Status::invalid_argument(e.to_string())),
             Err(e) => Err(Status::internal(e.to_string())),
+        }
+    }
+
+    async fn plan_batch_inner(&self, request: Request<pb::PlanBatchRequest>) -> Result<Response<pb::PlanBatchResponse>, Status> {
+        let deadline = request.extensions().get::<CallDeadline>().map(|d| d.0);
+        let received = Instant::now();
+        let r = request.into_inner();
+        validate::session_id(&r.session_id)?;
+        let (session, session_permit) = self.admission.enter_session(&self.registry, &r.session_id)?;
+        if r.observations.is_empty() || r.observations.len() > MAX_BATCH {
+            return Err(validate::invalid("observations", format!("must hold 1..={MAX_BATCH} observations, got {}", r.observations.len())));
+        }
+        for (i, o) in r.observations.iter().enumerate() {
+            validate::finite_vector(&format!("observations[{i}]"), &o.values, session.spec.obs_dim)?;
+        }
+        let flops = session.plan_flops() * r.observations.len() as f64;
+        if flops > self.limits.max_plan_flops {
+            return Err(validate::invalid(
+                "observations",
+                format!(
+                    "{} plans cost {flops:.3e} flops, over limits.max_plan_flops = {:.3e}; send fewer at once",
+                    r.observations.len(),
+                    self.limits.max_plan_flops
+                ),
+            ));
+        }
+        if session.config().mode == Mode::Lockstep {
+            let wait_until = deadline.unwrap_or(received + self.limits.lockstep_wait_limit);
+            tokio::select! {
+                waited = session.wait_for_lockstep(0) => if waited.is_err() {
+                    return Err(Status::not_found(format!("session_id: session {:?} was deleted while this plan waited for it", r.session_id)));
+                },
+                _ = tokio::time::sleep_until(wait_until.into()) => return Err(deadline_exceeded("waiting for the lockstep trainer")),
+            }
+        }
+        let pool_permit = self.admission.enter_pool()?;
+        let (tx, rx) = tokio::sync::oneshot::channel();
+        let job_session = session.clone();
+        let observations: Vec<Vec<f32>> = r.observations.into_iter().map(|o| o.values).collect();
+        let explore = r.explore;
+        let abandoned = Arc::new(AtomicBool::new(false));
+        let _abandon_on_drop = AbandonOnDrop(abandoned.clone());
+        let job_abandoned = abandoned.clone();
+        self.pool.spawn(move || {
+            let permits = pool_permit;
+            if tx.is_closed() {
+                return;
+            }
+            let limits = PlanLimits { deadline, best_effort_by: None, abandoned: Some(&job_abandoned) };
+            let result =
+                std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| job_session.plan_batch(&observations, explore, limits))).unwrap_or_else(|p| {
+                    metrics().panics_caught.inc();
+                    let why = crate::panic_message(&*p);
+                    tracing::error!(session = %job_session.id, panic = %why, "a plan batch panicked");
+                    Err(PlanError::Panicked(why))
+                });
+            drop(permits);
+            let _ = tx.send(result);
+        });
+        let _session_place = session_permit;
+        let outcome = match deadline {
+            Some(d) => tokio::time::timeout_at(d.into(), rx).await.map_err(|_| deadline_exceeded("the plan batch"))?,
+            None => rx.await,
+        };
+        match outcome {
+            Ok(Ok(plans)) => Ok(Response::new(pb::PlanBatchResponse { plans: plans.into_iter().map(plan_response).collect() })),
+            Ok(Err(PlanError::DeadlineExceeded | PlanError::Abandoned | PlanError::OutOfTime)) => Err(deadline_exceeded("the plan batch")),
+            Ok(Err(PlanError::Panicked(why))) => Err(Status::internal(format!("the planner failed: {why}"))),
+            Err(_) => Err(Status::internal("the planner dropped the request")),
         }
     }
 

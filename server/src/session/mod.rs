@@ -328,19 +328,7 @@ impl Session {
             (st.warm_start.clone(), Pcg64::seed_from_u64(st.rng.next_u64()))
         };
         let result = if explore && stored < cfg.training.seed_steps as u64 {
-            let action: Vec<f32> = self.spec.action_low.iter().zip(&self.spec.action_high).map(|(lo, hi)| rng.random_range(*lo..*hi)).collect();
-            PlanResult {
-                sequence: action.clone(),
-                action,
-                predicted_states: Vec::new(),
-                predicted_rewards: Vec::new(),
-                model_version: snapshot.version,
-                planning_time: Duration::ZERO,
-                value: 0.0,
-                random: true,
-                iterations: 0,
-                cut_short: false,
-            }
+            self.seed_action(&snapshot, &mut rng)
         } else {
             let req = PlanRequest {
                 observation,
@@ -364,6 +352,67 @@ impl Session {
         self.latencies.lock().record(elapsed.as_micros() as u64);
         self.plans_served.fetch_add(1, Ordering::Relaxed);
         Ok(PlanResult { planning_time: elapsed, ..result })
+    }
+
+    /// Plans for several observations at once on the current model, their rollouts in shared
+    /// products ([`plan::plan_batch`]): each as an episode start (no warm start is used or
+    /// kept) with the next draw of the session's stream, so the answers equal that many
+    /// single plans with `episode_start`, one after another.
+    pub fn plan_batch(&self, observations: &[Vec<f32>], explore: bool, limits: PlanLimits<'_>) -> Result<Vec<PlanResult>, PlanError> {
+        let started = Instant::now();
+        let snapshot = self.training.snapshot();
+        let stored = self.training.progress().stored + self.imported_steps.unwrap_or(0);
+        let cfg = self.config();
+        let mut rngs: Vec<Pcg64> = {
+            let mut st = self.planner.lock();
+            observations.iter().map(|_| Pcg64::seed_from_u64(st.rng.next_u64())).collect()
+        };
+        let results: Vec<PlanResult> = if explore && stored < cfg.training.seed_steps as u64 {
+            rngs.iter_mut().map(|rng| self.seed_action(&snapshot, rng)).collect()
+        } else {
+            let reqs: Vec<PlanRequest<'_>> = observations
+                .iter()
+                .map(|o| PlanRequest {
+                    observation: o,
+                    warm_start: None,
+                    std_floor: cfg.planner.std_floor(stored),
+                    explore,
+                    deadline: limits.deadline,
+                    abandoned: limits.abandoned,
+                    best_effort_by: None,
+                    iteration_estimate: None,
+                })
+                .collect();
+            let outs = plan::plan_batch(&snapshot, &cfg.planner, &reqs, &mut rngs)?;
+            outs.iter().zip(observations).map(|(out, o)| self.planned(&snapshot, o, out, cfg.planner.iterations)).collect()
+        };
+        let elapsed = started.elapsed();
+        self.latencies.lock().record(elapsed.as_micros() as u64);
+        self.plans_served.fetch_add(results.len() as u64, Ordering::Relaxed);
+        Ok(results.into_iter().map(|r| PlanResult { planning_time: elapsed, ..r }).collect())
+    }
+
+    /// A uniform action inside the bounds: what a plan answers while seeding.
+    fn seed_action(&self, snapshot: &Snapshot, rng: &mut Pcg64) -> PlanResult {
+        let action: Vec<f32> = self.spec.action_low.iter().zip(&self.spec.action_high).map(|(lo, hi)| rng.random_range(*lo..*hi)).collect();
+        PlanResult {
+            sequence: action.clone(),
+            action,
+            predicted_states: Vec::new(),
+            predicted_rewards: Vec::new(),
+            model_version: snapshot.version,
+            planning_time: Duration::ZERO,
+            value: 0.0,
+            random: true,
+            iterations: 0,
+            cut_short: false,
+        }
+    }
+
+    /// What one plan of this session costs in the products of its rollouts (the budget a
+    /// batch is checked against, per observation).
+    pub fn plan_flops(&self) -> f64 {
+        crate::cost::SessionCost::of(self.spec.obs_dim, self.spec.act_dim, &self.config(), 1).plan_flops
     }
 
     /// What one MPPI iteration of this session has been taking (none before its first plan).

@@ -475,6 +475,27 @@ class Client:
             cut_short=r.cut_short,
         )
 
+    def plan_batch(self, session_id: str, observations: Iterable[Any], explore: bool = True, timeout: Optional[float] = None) -> List[PlanResult]:
+        """One plan per (flattened) observation, computed together on the session's model;
+        each as an episode start (no warm start)."""
+        req = pb.PlanBatchRequest(session_id=session_id, observations=[pb.Observation(values=_floats(o)) for o in observations], explore=bool(explore))
+        r = self.stub.PlanBatch(req, timeout=timeout)
+        return [
+            PlanResult(
+                action=list(p.action),
+                model_version=p.model_version,
+                planning_time_us=p.planning_time_us,
+                value_estimate=p.value_estimate,
+                random=p.random,
+                action_sequence=list(p.action_sequence),
+                predicted_states=list(p.predicted_states),
+                predicted_rewards=list(p.predicted_rewards),
+                iterations=p.iterations,
+                cut_short=p.cut_short,
+            )
+            for p in r.plans
+        ]
+
     def stream_transitions(
         self, transitions: Iterable[TransitionLike], timeout: Optional[float] = None
     ) -> StreamSummary:
