@@ -254,3 +254,27 @@ fn realtime_pacing_holds_the_control_rate() {
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("--realtime"), "{}", text(&o));
 }
+
+/// Trained by the sim-bridge (a GP session, lockstep), exported at the end of the run, imported
+/// into a separate server: it serves frozen, with the correction, and plans in the bounds.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_run_exports_its_model_and_another_server_serves_it() {
+    let dir = TempDir::new("sim-export");
+    let model = dir.join("model.safetensors");
+    let config = small_run().replace("[agent.training]", "[agent.gp]\nkernel = \"rbf\"\nnum_inducing_points = 32\nmll_subsample = 32\n\n[agent.training]");
+    let path = dir.path().to_path_buf();
+    let export = model.to_str().unwrap().to_string();
+    let o = tokio::task::spawn_blocking(move || sim_bridge(&path, &config, &["--export", &export])).await.unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("model: "), "{}", text(&o));
+    let bytes = std::fs::read(&model).expect("the exported model");
+
+    let server = ServerProcess::start(&[]);
+    let mut c = server.client().await;
+    let imported = c.import_model("robot", &bytes).await.unwrap();
+    let s = c.status(&imported.session_id).await.unwrap();
+    assert_eq!(s.mode, proto::Mode::Frozen as i32);
+    assert!(s.model_version >= 1 && s.gp.as_ref().is_some_and(|g| g.active && g.num_inducing_points.iter().all(|&m| m > 0)), "{s:?}");
+    let p = c.plan(&imported.session_id, &[1.0, 0.0, 0.0], true, true).await.unwrap();
+    assert!(!p.random && (-2.0..=2.0).contains(&p.action[0]) && p.predicted_states.len() == 15, "{p:?}");
+}
