@@ -73,6 +73,9 @@ impl Drop for AbandonOnDrop {
 /// Observations one PlanBatch may carry.
 const MAX_BATCH: usize = 1024;
 
+/// The largest model file ImportModel reads.
+const MAX_MODEL_FILE: usize = 512 << 20;
+
 /// Bytes per message of an exported model file.
 const MODEL_CHUNK: usize = 1 << 20;
 
@@ -525,14 +528,15 @@ impl PlannerService {
     }
 
     async fn import_model_inner(&self, mut stream: Streaming<pb::ImportModelChunk>) -> Result<Response<pb::CreateSessionResponse>, Status> {
-        // The file is priced by its size before it is read: no larger than a session may be.
-        let max_bytes = usize::try_from(self.limits.max_session_bytes).unwrap_or(usize::MAX);
+        // The file is bounded as it arrives: no larger than a session may be, nor than
+        // MAX_MODEL_FILE (a 2,048-unit model is about 200 MiB).
+        let max_bytes = usize::try_from(self.limits.max_session_bytes).unwrap_or(usize::MAX).min(MAX_MODEL_FILE);
         let (mut name, mut bytes) = (None, Vec::new());
         while let Some(chunk) = stream.next().await {
             let chunk = chunk?;
             name.get_or_insert(chunk.name);
             if bytes.len() + chunk.data.len() > max_bytes {
-                return Err(Status::invalid_argument(format!("data: the model file exceeds limits.max_session_bytes = {max_bytes}")));
+                return Err(Status::invalid_argument(format!("data: the model file exceeds {max_bytes} bytes (limits.max_session_bytes, at most {MAX_MODEL_FILE})")));
             }
             bytes.extend_from_slice(&chunk.data);
         }
