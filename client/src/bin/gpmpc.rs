@@ -442,7 +442,20 @@ fn status_text(s: &SessionStatus) -> String {
         ("plans served", s.plans_served.to_string()),
         ("plan latency p50", fmt_us(s.plan_latency_p50_us)),
         ("plan latency p99", fmt_us(s.plan_latency_p99_us)),
+        ("plans cut short", s.plans_cut_short.to_string()),
     ];
+    if let Some(h) = &s.held_out {
+        let e = |p: &Option<gpmpc_client::proto::PredictionError>| match p {
+            Some(p) => format!("state {:.3e} / {:.3e}, reward {:.3e} / {:.3e}", p.state_mse_1, p.state_mse_h, p.reward_mse_1, p.reward_mse_h),
+            None => "-".into(),
+        };
+        rows.push((
+            "held-out episode",
+            format!("{} ({} transitions, model version {}; MSE 1-step / {}-step)", h.episodes, h.transitions, h.model_version, h.horizon),
+        ));
+        rows.push(("  MLP", e(&h.mlp)));
+        rows.push(("  MLP + GP", e(&h.corrected)));
+    }
     // Only a server with a data directory keeps sessions on disk.
     if !s.durability.is_empty() {
         rows.push(("latest checkpoint", format!("model version {}, {} updates", s.checkpoint_model_version, s.checkpoint_updates)));
@@ -469,6 +482,13 @@ fn status_json(s: &SessionStatus) -> serde_json::Value {
         "plan_latency_p50_us": s.plan_latency_p50_us,
         "plan_latency_p99_us": s.plan_latency_p99_us,
         "plans_served": s.plans_served,
+        "plans_cut_short": s.plans_cut_short,
+        "held_out": s.held_out.as_ref().map(|h| {
+            let e = |p: &Option<gpmpc_client::proto::PredictionError>| p.as_ref().map(|p| serde_json::json!({
+                "state_mse_1": p.state_mse_1, "reward_mse_1": p.reward_mse_1, "state_mse_h": p.state_mse_h, "reward_mse_h": p.reward_mse_h,
+            }));
+            serde_json::json!({"episodes": h.episodes, "transitions": h.transitions, "horizon": h.horizon, "model_version": h.model_version, "mlp": e(&h.mlp), "corrected": e(&h.corrected)})
+        }),
         "mode": mode_name(s.mode),
         "observation_dim": s.observation_dim,
         "action_dim": s.action_dim,

@@ -536,7 +536,9 @@ impl PlannerService {
             let chunk = chunk?;
             name.get_or_insert(chunk.name);
             if bytes.len() + chunk.data.len() > max_bytes {
-                return Err(Status::invalid_argument(format!("data: the model file exceeds {max_bytes} bytes (limits.max_session_bytes, at most {MAX_MODEL_FILE})")));
+                return Err(Status::invalid_argument(format!(
+                    "data: the model file exceeds {max_bytes} bytes (limits.max_session_bytes, at most {MAX_MODEL_FILE})"
+                )));
             }
             bytes.extend_from_slice(&chunk.data);
         }
