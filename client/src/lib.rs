@@ -390,7 +390,8 @@ impl GpmpcClient {
 
     /// Creates a session named `name` serving the exported model file `bytes` (frozen).
     pub async fn import_model(&mut self, name: &str, bytes: &[u8]) -> Result<CreatedSession, Status> {
-        const CHUNK: usize = 1 << 20;
+        // Well under the server's message limit (1 MiB by default, limits.max_message_bytes).
+        const CHUNK: usize = 64 << 10;
         let mut chunks: Vec<proto::ImportModelChunk> = bytes.chunks(CHUNK).map(|c| proto::ImportModelChunk { name: String::new(), data: c.to_vec() }).collect();
         if chunks.is_empty() {
             chunks.push(proto::ImportModelChunk::default());

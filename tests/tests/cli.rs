@@ -170,6 +170,21 @@ async fn cli_creates_and_deletes_sessions() {
     assert_fails_with(&bad, &["INVALID_ARGUMENT", "action_low[0]"]);
     let bad = gpmpc(&server.url, &["create", "--name", "bad", "--obs-dim", "3", "--low", "-1", "--high", "1", "--kernel", "sm99"]).await;
     assert_fails_with(&bad, &["INVALID_ARGUMENT", "config.gp.kernel"]);
+    // Runtime settings, then the model out to a file and into a new session, frozen.
+    let o = gpmpc(&server.url, &["update", "--session", &id, "--mode", "frozen", "--iterations", "3"]).await;
+    assert!(o.status.success() && stdout(&o).contains("mode MODE_FROZEN, iterations 3"), "{}", text(&o));
+    assert_fails_with(&gpmpc(&server.url, &["update", "--session", &id, "--num-samples", "0"]).await, &["INVALID_ARGUMENT", "config.planner.num_samples"]);
+    let dir = common::TempDir::new("cli-export");
+    let file = dir.join("model.safetensors");
+    let o = gpmpc(&server.url, &["export", "--session", &id, "--out", file.to_str().unwrap()]).await;
+    assert!(o.status.success(), "{}", text(&o));
+    let o = gpmpc(&server.url, &["import", "--in", file.to_str().unwrap(), "--name", "cli-imported"]).await;
+    assert!(o.status.success(), "{}", text(&o));
+    let imported = stdout(&o).trim().to_string();
+    let st = c.status(&imported).await.unwrap();
+    assert_eq!((st.name.as_str(), st.mode), ("cli-imported", proto::Mode::Frozen as i32));
+    std::fs::write(&file, b"not a model").unwrap();
+    assert_fails_with(&gpmpc(&server.url, &["import", "--in", file.to_str().unwrap(), "--name", "cli-bad"]).await, &["INVALID_ARGUMENT", "data"]);
     let o = gpmpc(&server.url, &["delete", "--session", &id]).await;
     assert!(o.status.success(), "{}", text(&o));
     assert_eq!(c.status(&id).await.unwrap_err().code(), Code::NotFound);

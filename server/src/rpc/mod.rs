@@ -76,8 +76,8 @@ const MAX_BATCH: usize = 1024;
 /// The largest model file ImportModel reads.
 const MAX_MODEL_FILE: usize = 512 << 20;
 
-/// Bytes per message of an exported model file.
-const MODEL_CHUNK: usize = 1 << 20;
+/// Bytes per message of an exported model file (well under the 1 MiB message limit).
+const MODEL_CHUNK: usize = 256 << 10;
 
 /// How long before the deadline a best-effort plan stops: the time its answer needs to be
 /// handed back, encoded and sent.
@@ -523,7 +523,9 @@ impl PlannerService {
             .await
             .map_err(|e| Status::internal(format!("export panicked: {e}")))?
             .map_err(|e| Status::failed_precondition(format!("session_id: {e}")))?;
-        let chunks: Vec<_> = bytes.chunks(MODEL_CHUNK).map(|c| Ok(pb::ExportModelChunk { data: c.to_vec() })).collect();
+        // Half the message limit leaves room for the message's own bytes.
+        let chunk = MODEL_CHUNK.min(self.limits.max_message_bytes / 2);
+        let chunks: Vec<_> = bytes.chunks(chunk).map(|c| Ok(pb::ExportModelChunk { data: c.to_vec() })).collect();
         Ok(Response::new(tokio_stream::iter(chunks)))
     }
 

@@ -419,7 +419,7 @@ class Client:
 
     def import_model(self, name: str, data: bytes, timeout: Optional[float] = None) -> CreatedSession:
         """Creates a session named `name` serving the exported model file `data` (frozen)."""
-        chunk = 1 << 20
+        chunk = 64 << 10  # well under the server's message limit (1 MiB by default)
 
         def requests() -> Iterator[pb.ImportModelChunk]:
             yield pb.ImportModelChunk(name=name, data=data[:chunk])
