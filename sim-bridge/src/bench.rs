@@ -31,6 +31,8 @@ struct Figures {
     bare_matmul_one_thread_gflops: f64,
     in_process_median_ms: f64,
     in_process_p99_ms: f64,
+    /// The same plan on a one-thread pool (plan_threads = 1).
+    in_process_one_thread_median_ms: f64,
     grpc_median_ms: f64,
     grpc_p99_ms: f64,
 }
@@ -241,6 +243,11 @@ pub async fn run(iters: usize, json: Option<PathBuf>, gp_only: bool) -> anyhow::
                 session.plan(&obs, false, true, Default::default()).expect("no deadline");
             })
         });
+        let inproc1 = pool1.install(|| {
+            time_n(iters, || {
+                session.plan(&obs, false, true, Default::default()).expect("no deadline");
+            })
+        });
         if ds == 3 {
             let single = percentile(&inproc, 0.5);
             for n in [1usize, 8, 32] {
@@ -310,14 +317,16 @@ pub async fn run(iters: usize, json: Option<PathBuf>, gp_only: bool) -> anyhow::
             bare_matmul_one_thread_gflops: flops / 1e9 / (percentile(&bare1, 0.5) / 1e3),
             in_process_median_ms: percentile(&inproc, 0.5),
             in_process_p99_ms: percentile(&inproc, 0.99),
+            in_process_one_thread_median_ms: percentile(&inproc1, 0.5),
             grpc_median_ms: percentile(&grpc, 0.5),
             grpc_p99_ms: percentile(&grpc, 0.99),
         };
         outln!(
-            "{:<18} obs {:>2} act {}: matmuls {:.2} GFLOP/plan; bare products {:.2} ms on 2 threads ({:.0} GFLOP/s), {:.2} ms on 1 ({:.0} GFLOP/s) | in-process median {:.2} ms p99 {:.2} ms | gRPC median {:.2} ms p99 {:.2} ms",
+            "{:<18} obs {:>2} act {}: matmuls {:.2} GFLOP/plan; bare products {:.2} ms on 2 threads ({:.0} GFLOP/s), {:.2} ms on 1 ({:.0} GFLOP/s) | in-process median {:.2} ms ({:.2}x the products) p99 {:.2} ms, on 1 thread {:.2} ms ({:.2}x) | gRPC median {:.2} ms p99 {:.2} ms",
             f.shape, ds, da, f.matmul_gflop_per_plan, f.bare_matmul_median_ms, f.bare_matmul_gflops,
             f.bare_matmul_one_thread_median_ms, f.bare_matmul_one_thread_gflops,
-            f.in_process_median_ms, f.in_process_p99_ms, f.grpc_median_ms, f.grpc_p99_ms
+            f.in_process_median_ms, f.in_process_median_ms / f.bare_matmul_median_ms, f.in_process_p99_ms,
+            f.in_process_one_thread_median_ms, f.in_process_one_thread_median_ms / f.bare_matmul_one_thread_median_ms, f.grpc_median_ms, f.grpc_p99_ms
         );
         all.push(f);
     }
