@@ -459,7 +459,18 @@ impl PlannerService {
         for (i, o) in r.observations.iter().enumerate() {
             validate::finite_vector(&format!("observations[{i}]"), &o.values, session.spec.obs_dim)?;
         }
-        let flops = session.plan_flops() * r.observations.len() as f64;
+        let (plan_flops, plan_bytes) = session.plan_cost();
+        let (flops, bytes) = (plan_flops * r.observations.len() as f64, plan_bytes * r.observations.len() as f64);
+        if bytes > self.limits.max_session_bytes as f64 {
+            return Err(validate::invalid(
+                "observations",
+                format!(
+                    "{} plans need {bytes:.3e} bytes of workspace, over limits.max_session_bytes = {}; send fewer at once",
+                    r.observations.len(),
+                    self.limits.max_session_bytes
+                ),
+            ));
+        }
         if flops > self.limits.max_plan_flops {
             return Err(validate::invalid(
                 "observations",

@@ -409,10 +409,11 @@ impl Session {
         }
     }
 
-    /// What one plan of this session costs in the products of its rollouts (the budget a
-    /// batch is checked against, per observation).
-    pub fn plan_flops(&self) -> f64 {
-        crate::cost::SessionCost::of(self.spec.obs_dim, self.spec.act_dim, &self.config(), 1).plan_flops
+    /// What one plan of this session costs: the products of its rollouts (flops) and its
+    /// workspace (bytes), what a batch is checked against per observation.
+    pub fn plan_cost(&self) -> (f64, f64) {
+        let c = crate::cost::SessionCost::of(self.spec.obs_dim, self.spec.act_dim, &self.config(), 1);
+        (c.plan_flops, c.plan_bytes)
     }
 
     /// What one MPPI iteration of this session has been taking (none before its first plan).
