@@ -200,6 +200,10 @@ pub struct GpConfig {
     pub learning_rate: f64,
     pub hyper_steps_per_update: u32,
     pub per_output_inducing: bool,
+    /// Start each input's ARD lengthscale at that input's standard deviation in the first
+    /// hyperparameter step's subsample (false: GPyTorch's 0.693 for every input, the
+    /// reference's, which on raw inputs of unequal scales starts far from any fit).
+    pub lengthscales_from_data: bool,
 }
 
 impl Default for GpConfig {
@@ -214,6 +218,7 @@ impl Default for GpConfig {
             learning_rate: 1e-3,
             hyper_steps_per_update: 1,
             per_output_inducing: false,
+            lengthscales_from_data: false,
         }
     }
 }

@@ -72,6 +72,7 @@ pub struct GpFitter {
     steps_per_update: usize,
     rng: Pcg64,
     obs_dim: usize,
+    lengthscales_from_data: bool,
     /// Mean MLL of the latest step whose outputs all succeeded.
     pub last_mll: Option<f64>,
     /// Per-output hyperparameter steps that failed, reported in [`GpStatus::hyper_steps_failed`].
@@ -104,6 +105,7 @@ impl GpFitter {
             steps_per_update: cfg.hyper_steps_per_update as usize,
             rng: Pcg64::seed_from_u64(seed ^ 0x6770_6669_7474),
             obs_dim,
+            lengthscales_from_data: cfg.lengthscales_from_data,
             last_mll: None,
             failed_steps: 0,
         }
@@ -175,12 +177,41 @@ impl GpFitter {
             let (next, reward) = model.predict(&x32);
             let y = self.residuals(&y32, &next, &reward);
             let x = to_f64(&x32);
+            if self.lengthscales_from_data && self.model.adams[0].moments().2 == 0 {
+                self.set_lengthscales_from(x.as_ref());
+            }
             let results = self.model.adam_step(x.as_ref(), y.as_ref(), true);
             let ok: Vec<f64> = results.iter().filter_map(|r| r.as_ref().ok().copied()).collect();
             self.failed_steps += (results.len() - ok.len()) as u64;
             if ok.len() == results.len() {
                 self.last_mll = Some(ok.iter().sum::<f64>() / ok.len() as f64);
             }
+        }
+    }
+
+    /// Before the first step: every output's ARD lengthscales to the inputs' standard
+    /// deviations in `x` (a constant input keeps the default).
+    fn set_lengthscales_from(&mut self, x: faer::MatRef<'_, f64>) {
+        let n = x.nrows() as f64;
+        let log_std: Vec<Option<f64>> = (0..x.ncols())
+            .map(|k| {
+                let col: Vec<f64> = (0..x.nrows()).map(|i| x[(i, k)]).collect();
+                let mean = col.iter().sum::<f64>() / n;
+                let sd = (col.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n).sqrt();
+                (sd.is_finite() && sd > 1e-6).then(|| sd.ln())
+            })
+            .collect();
+        for gp in &mut self.model.gps {
+            if gp.kernel.lengthscales().is_none() {
+                continue;
+            }
+            let mut p = gp.kernel.params().to_vec();
+            for (k, l) in log_std.iter().enumerate() {
+                if let Some(l) = l {
+                    p[1 + k] = *l;
+                }
+            }
+            gp.kernel.set_params(&p);
         }
     }
 
@@ -239,5 +270,29 @@ impl GpFitter {
         }
         report.total_s = started.elapsed().as_secs_f64();
         Ok((correction, report, stored))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::GpConfig;
+
+    /// Inputs of scales 0.1 and 10: the lengthscales start there, for every output; a
+    /// constant input keeps GPyTorch's default.
+    #[test]
+    fn lengthscales_from_data_start_at_each_inputs_spread() {
+        let cfg = GpConfig { kernel: "matern32".into(), lengthscales_from_data: true, ..GpConfig::default() };
+        let mut f = GpFitter::new(KernelKind::Matern32, 2, 1, &cfg, 1);
+        let x = faer::Mat::from_fn(400, 3, |i, k| match k {
+            0 => 0.1 * if i % 2 == 0 { 1.0 } else { -1.0 },
+            1 => 10.0 * if i % 4 < 2 { 1.0 } else { -1.0 },
+            _ => 3.0,
+        });
+        f.set_lengthscales_from(x.as_ref());
+        for gp in &f.model.gps {
+            let l = gp.kernel.lengthscales().unwrap();
+            assert!((l[0] - 0.1).abs() < 1e-12 && (l[1] - 10.0).abs() < 1e-9 && (l[2] - std::f64::consts::LN_2).abs() < 1e-12, "{l:?}");
+        }
     }
 }
