@@ -145,6 +145,21 @@ class PlanResult:
     iterations: int = 0
     cut_short: bool = False
 
+    @classmethod
+    def from_proto(cls, r: pb.PlanResponse) -> "PlanResult":
+        return cls(
+            action=list(r.action),
+            model_version=r.model_version,
+            planning_time_us=r.planning_time_us,
+            value_estimate=r.value_estimate,
+            random=r.random,
+            action_sequence=list(r.action_sequence),
+            predicted_states=list(r.predicted_states),
+            predicted_rewards=list(r.predicted_rewards),
+            iterations=r.iterations,
+            cut_short=r.cut_short,
+        )
+
 
 @dataclass
 class Transition:
@@ -461,40 +476,13 @@ class Client:
         )
         if wait_for_transitions is not None:
             req.wait_for_transitions = int(wait_for_transitions)
-        r = self.stub.Plan(req, timeout=timeout)
-        return PlanResult(
-            action=list(r.action),
-            model_version=r.model_version,
-            planning_time_us=r.planning_time_us,
-            value_estimate=r.value_estimate,
-            random=r.random,
-            action_sequence=list(r.action_sequence),
-            predicted_states=list(r.predicted_states),
-            predicted_rewards=list(r.predicted_rewards),
-            iterations=r.iterations,
-            cut_short=r.cut_short,
-        )
+        return PlanResult.from_proto(self.stub.Plan(req, timeout=timeout))
 
     def plan_batch(self, session_id: str, observations: Iterable[Any], explore: bool = True, timeout: Optional[float] = None) -> List[PlanResult]:
         """One plan per (flattened) observation, computed together on the session's model;
         each as an episode start (no warm start)."""
         req = pb.PlanBatchRequest(session_id=session_id, observations=[pb.Observation(values=_floats(o)) for o in observations], explore=bool(explore))
-        r = self.stub.PlanBatch(req, timeout=timeout)
-        return [
-            PlanResult(
-                action=list(p.action),
-                model_version=p.model_version,
-                planning_time_us=p.planning_time_us,
-                value_estimate=p.value_estimate,
-                random=p.random,
-                action_sequence=list(p.action_sequence),
-                predicted_states=list(p.predicted_states),
-                predicted_rewards=list(p.predicted_rewards),
-                iterations=p.iterations,
-                cut_short=p.cut_short,
-            )
-            for p in r.plans
-        ]
+        return [PlanResult.from_proto(p) for p in self.stub.PlanBatch(req, timeout=timeout).plans]
 
     def stream_transitions(
         self, transitions: Iterable[TransitionLike], timeout: Optional[float] = None
