@@ -152,13 +152,7 @@ impl PlannerService {
                 }
                 Ok(Response::new(pb::CreateSessionResponse { session_id: session.id.clone(), created, config: Some(session.config().to_effective()) }))
             }
-            Err(RegistryError::AlreadyExists(name)) => Err(Status::already_exists(format!("name: a session named {name:?} exists with a different spec"))),
-            Err(RegistryError::Full(n)) => Err(Status::resource_exhausted(format!("sessions: the server holds its maximum of {n}"))),
-            Err(RegistryError::BeingCreated(name)) => Err(Status::unavailable(format!("name: a session named {name:?} is being created; retry"))),
-            Err(RegistryError::OverBudget(e)) if e.total => Err(Status::resource_exhausted(e.to_string())),
-            Err(RegistryError::OverBudget(e)) => Err(Status::invalid_argument(e.to_string())),
-            Err(RegistryError::ShuttingDown) => Err(Status::unavailable("the server is shutting down")),
-            Err(e @ RegistryError::Start(_)) => Err(Status::internal(e.to_string())),
+            Err(e) => Err(registry_status(e, "exists with a different spec")),
         }
     }
 
@@ -441,9 +435,7 @@ impl PlannerService {
                 Ok(Response::new(pb::UpdateSessionResponse { config: Some(session.config().to_effective()) }))
             }
             Ok(None) => Err(Status::not_found("session_id: no such session")),
-            Err(RegistryError::OverBudget(e)) if e.total => Err(Status::resource_exhausted(e.to_string())),
-            Err(RegistryError::OverBudget(e)) => Err(Status::invalid_argument(e.to_string())),
-            Err(e) => Err(Status::internal(e.to_string())),
+            Err(e) => Err(registry_status(e, "exists")),
         }
     }
 
@@ -565,15 +557,7 @@ impl PlannerService {
                 crate::session::model_file::ModelFileError::Invalid(_) => Status::invalid_argument(format!("data: {e}")),
             })?;
             validate::spec_within_limits(&file.spec, &limits)?;
-            registry.import(name, file, &bytes).map_err(|e| match e {
-                RegistryError::AlreadyExists(name) => Status::already_exists(format!("name: a session named {name:?} exists")),
-                RegistryError::Full(n) => Status::resource_exhausted(format!("sessions: the server holds its maximum of {n}")),
-                RegistryError::BeingCreated(name) => Status::unavailable(format!("name: a session named {name:?} is being created; retry")),
-                RegistryError::OverBudget(e) if e.total => Status::resource_exhausted(e.to_string()),
-                RegistryError::OverBudget(e) => Status::invalid_argument(e.to_string()),
-                RegistryError::ShuttingDown => Status::unavailable("the server is shutting down"),
-                e @ RegistryError::Start(_) => Status::internal(e.to_string()),
-            })
+            registry.import(name, file, &bytes).map_err(|e| registry_status(e, "exists"))
         })
         .await
         .map_err(|e| Status::internal(format!("import panicked: {e}")))??;
@@ -614,5 +598,18 @@ fn plan_response(p: crate::session::PlanResult) -> pb::PlanResponse {
         predicted_rewards: p.predicted_rewards,
         iterations: p.iterations,
         cut_short: p.cut_short,
+    }
+}
+
+/// The status a registry refusal answers; `taken` says how a name already in use is taken.
+fn registry_status(e: RegistryError, taken: &str) -> Status {
+    match e {
+        RegistryError::AlreadyExists(name) => Status::already_exists(format!("name: a session named {name:?} {taken}")),
+        RegistryError::Full(n) => Status::resource_exhausted(format!("sessions: the server holds its maximum of {n}")),
+        RegistryError::BeingCreated(name) => Status::unavailable(format!("name: a session named {name:?} is being created; retry")),
+        RegistryError::OverBudget(e) if e.total => Status::resource_exhausted(e.to_string()),
+        RegistryError::OverBudget(e) => Status::invalid_argument(e.to_string()),
+        RegistryError::ShuttingDown => Status::unavailable("the server is shutting down"),
+        e @ RegistryError::Start(_) => Status::internal(e.to_string()),
     }
 }
