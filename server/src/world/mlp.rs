@@ -6,7 +6,7 @@
 //! products per layer, written out below and checked against finite differences in the tests.
 
 use faer::linalg::matmul::matmul;
-use faer::{Accum, Mat, MatRef, Par};
+use faer::{Accum, Mat, MatMut, MatRef, Par};
 use rand::Rng;
 use rand_distr::StandardNormal;
 
@@ -40,6 +40,13 @@ impl Params {
             b: [0, 1, 2].map(|i| vec![0.0; p.b[i].len()]),
             gamma: vec![0.0; p.gamma.len()],
             beta: vec![0.0; p.beta.len()],
+        }
+    }
+
+    /// Sets every gradient to zero, keeping the buffers.
+    pub fn fill_zero(&mut self) {
+        for sl in self.slices_mut() {
+            sl.fill(0.0);
         }
     }
 
@@ -184,8 +191,11 @@ fn orthogonal(rows: usize, cols: usize, rng: &mut impl Rng) -> Vec<f32> {
     out
 }
 
-/// Activations kept by a forward pass for its backward pass.
+/// Activations a forward pass keeps for its backward pass, and the backward pass's scratch.
+/// The caller owns it and reuses it from one update to the next: once the shapes are known a
+/// training step allocates nothing (faer's rule: workspaces passed in, none on hot paths).
 pub struct Tape {
+    /// The input rows; callers write them with [`Tape::input`].
     x: Mat<f32>,
     /// Q only: normalised pre-activations and per-row inverse std of layer 0.
     xhat: Mat<f32>,
@@ -194,6 +204,35 @@ pub struct Tape {
     h2: Mat<f32>,
     /// Network output (after the final tanh for a policy).
     pub y: Mat<f32>,
+    dh2: Mat<f32>,
+    dh1: Mat<f32>,
+    /// Q only: the LayerNorm backward's two row means.
+    m1: Vec<f32>,
+    m2: Vec<f32>,
+}
+
+impl Default for Tape {
+    fn default() -> Self {
+        let e = || Mat::zeros(0, 0);
+        Self { x: e(), xhat: e(), rstd: Vec::new(), h1: e(), h2: e(), y: e(), dh2: e(), dh1: e(), m1: Vec::new(), m2: Vec::new() }
+    }
+}
+
+impl Tape {
+    /// The input buffer, shaped `rows × cols`, for the caller to fill before [`Net::forward`].
+    pub fn input(&mut self, rows: usize, cols: usize) -> &mut Mat<f32> {
+        shape(&mut self.x, rows, cols);
+        &mut self.x
+    }
+
+    /// Copies `x` in as the input.
+    pub fn set_input(&mut self, x: MatRef<'_, f32>) {
+        self.input(x.nrows(), x.ncols()).copy_from(x);
+    }
+
+    pub fn x(&self) -> &Mat<f32> {
+        &self.x
+    }
 }
 
 #[derive(Clone, Debug)]
@@ -202,21 +241,90 @@ pub struct Net {
     pub p: Params,
 }
 
-fn product(a: MatRef<'_, f32>, b: MatRef<'_, f32>) -> Mat<f32> {
-    let mut c = Mat::zeros(a.nrows(), b.ncols());
-    matmul(c.as_mut(), Accum::Replace, a, b, 1.0f32, Par::Seq);
-    simd::clear_upper_state();
-    c
+/// Gives `m` the shape `rows × cols`, keeping its buffer when the shape is already right
+/// (its contents are then whatever the last use left: every caller overwrites them).
+pub fn shape(m: &mut Mat<f32>, rows: usize, cols: usize) {
+    if m.nrows() != rows || m.ncols() != cols {
+        *m = Mat::zeros(rows, cols);
+    }
 }
 
+/// `c ← c + a·b` (`accum` Add) or `c ← a·b` (Replace), on every thread of the current rayon
+/// pool: the output is cut into one block of rows (or of columns, when it is wide and short, as
+/// a weight gradient is) per thread, each a sequential faer product. Cutting the output never
+/// changes the order of any entry's sum, so the bits do not depend on the thread count (the
+/// tests check it); faer's own parallel product does change them, and at these shapes (a few
+/// hundred rows, k ≤ 1,536) it gains only ~1.2× on two threads against ~1.9× for the blocks.
+fn matmul_blocks(c: MatMut<'_, f32>, accum: Accum, a: MatRef<'_, f32>, b: MatRef<'_, f32>, threads: usize) {
+    /// Below this many multiply-adds a product is not worth a hand-off between threads.
+    const MIN_SPLIT: usize = 1 << 21;
+    let (m, k, n) = (c.nrows(), a.ncols(), c.ncols());
+    if threads < 2 || m * k * n < MIN_SPLIT {
+        matmul(c, accum, a, b, 1.0f32, Par::Seq);
+        return;
+    }
+    let left = threads / 2;
+    if m >= n {
+        // Blocks of whole SIMD rows (16 f32).
+        let mid = (m * left / threads).next_multiple_of(16).min(m);
+        let (c0, c1) = c.split_at_row_mut(mid);
+        let (a0, a1) = a.split_at_row(mid);
+        rayon::join(|| matmul_blocks(c0, accum, a0, b, left), || matmul_blocks(c1, accum, a1, b, threads - left));
+    } else {
+        let mid = n * left / threads;
+        let (c0, c1) = c.split_at_col_mut(mid);
+        let (b0, b1) = b.split_at_col(mid);
+        rayon::join(|| matmul_blocks(c0, accum, a, b0, left), || matmul_blocks(c1, accum, a, b1, threads - left));
+    }
+    simd::clear_upper_state();
+}
+
+/// `c ← a·b`.
+fn product_into(c: &mut Mat<f32>, a: MatRef<'_, f32>, b: MatRef<'_, f32>) {
+    shape(c, a.nrows(), b.ncols());
+    matmul_blocks(c.as_mut(), Accum::Replace, a, b, rayon::current_num_threads());
+    simd::clear_upper_state();
+}
+
+/// `c ← c + a·b`.
 fn accumulate(c: &mut Mat<f32>, a: MatRef<'_, f32>, b: MatRef<'_, f32>) {
-    matmul(c.as_mut(), Accum::Add, a, b, 1.0f32, Par::Seq);
+    matmul_blocks(c.as_mut(), Accum::Add, a, b, rayon::current_num_threads());
     simd::clear_upper_state();
 }
 
+/// Columns summed together by [`add_col_sums`] and [`add_col_dots`].
+const COLS_AT_ONCE: usize = 8;
+
+/// `acc[j] += Σ_i m[i, j]`. Each column is summed in row order from −0.0, exactly as
+/// `Iterator::sum` does (so the bits are those of the plain loop), but eight columns at a
+/// time: eight independent chains of additions instead of one, which the plain loop is
+/// bound by (float addition cannot be reordered, so it cannot be vectorised within a column).
 fn add_col_sums(acc: &mut [f32], m: &Mat<f32>) {
-    for (j, a) in acc.iter_mut().enumerate() {
-        *a += m.col_as_slice(j).iter().sum::<f32>();
+    for (c, acc) in acc.chunks_mut(COLS_AT_ONCE).enumerate() {
+        let j0 = c * COLS_AT_ONCE;
+        let cols: Vec<&[f32]> = (0..acc.len()).map(|k| m.col_as_slice(j0 + k)).collect();
+        let mut s = [-0.0f32; COLS_AT_ONCE];
+        for i in 0..m.nrows() {
+            for (s, col) in s.iter_mut().zip(&cols) {
+                *s += col[i];
+            }
+        }
+        acc.iter_mut().zip(s).for_each(|(a, s)| *a += s);
+    }
+}
+
+/// `acc[j] += Σ_i a[i, j]·b[i, j]`, in the same order as [`add_col_sums`].
+fn add_col_dots(acc: &mut [f32], a: &Mat<f32>, b: &Mat<f32>) {
+    for (c, acc) in acc.chunks_mut(COLS_AT_ONCE).enumerate() {
+        let j0 = c * COLS_AT_ONCE;
+        let cols: Vec<(&[f32], &[f32])> = (0..acc.len()).map(|k| (a.col_as_slice(j0 + k), b.col_as_slice(j0 + k))).collect();
+        let mut s = [-0.0f32; COLS_AT_ONCE];
+        for i in 0..a.nrows() {
+            for (s, (x, y)) in s.iter_mut().zip(&cols) {
+                *s += x[i] * y[i];
+            }
+        }
+        acc.iter_mut().zip(s).for_each(|(a, s)| *a += s);
     }
 }
 
@@ -260,22 +368,18 @@ impl Net {
         self.p.w[0].nrows()
     }
 
-    fn affine(&self, l: usize, x: MatRef<'_, f32>) -> Mat<f32> {
-        product(x, self.p.w[l].as_ref())
-    }
-
-    /// Forward pass keeping what the backward pass needs.
-    pub fn forward(&self, x: Mat<f32>) -> Tape {
-        let mut u0 = self.affine(0, x.as_ref());
+    /// Forward pass over the tape's input, keeping what the backward pass needs.
+    pub fn forward(&self, tape: &mut Tape) {
+        let Tape { x, xhat, rstd, h1, h2, y, .. } = tape;
+        product_into(h1, x.as_ref(), self.p.w[0].as_ref());
         let rows = x.nrows();
-        let (mut xhat, mut rstd) = (Mat::zeros(0, 0), Vec::new());
-        let h1 = match self.kind {
+        match self.kind {
             Kind::Q => {
-                let hidden = u0.ncols();
+                let hidden = h1.ncols();
                 let mut mean = vec![0.0f32; rows];
                 for j in 0..hidden {
                     let b = self.p.b[0][j];
-                    for (m, v) in mean.iter_mut().zip(u0.col_as_slice_mut(j)) {
+                    for (m, v) in mean.iter_mut().zip(h1.col_as_slice_mut(j)) {
                         *v += b;
                         *m += *v;
                     }
@@ -283,38 +387,38 @@ impl Net {
                 mean.iter_mut().for_each(|m| *m /= hidden as f32);
                 let mut var = vec![0.0f32; rows];
                 for j in 0..hidden {
-                    for ((s, v), m) in var.iter_mut().zip(u0.col_as_slice(j)).zip(&mean) {
+                    for ((s, v), m) in var.iter_mut().zip(h1.col_as_slice(j)).zip(&mean) {
                         *s += (v - m) * (v - m);
                     }
                 }
                 // Biased variance and eps 1e-5, as torch.nn.LayerNorm.
-                rstd = var.iter().map(|s| 1.0 / (s / hidden as f32 + 1e-5).sqrt()).collect();
+                rstd.clear();
+                rstd.extend(var.iter().map(|s| 1.0 / (s / hidden as f32 + 1e-5).sqrt()));
                 for j in 0..hidden {
-                    for ((v, m), r) in u0.col_as_slice_mut(j).iter_mut().zip(&mean).zip(&rstd) {
+                    for ((v, m), r) in h1.col_as_slice_mut(j).iter_mut().zip(&mean).zip(rstd.iter()) {
                         *v = (*v - m) * r;
                     }
                 }
-                xhat = u0.clone();
+                shape(xhat, rows, hidden);
+                xhat.copy_from(&*h1);
                 for j in 0..hidden {
                     let g = self.p.gamma[j];
-                    let col = u0.col_as_slice_mut(j);
+                    let col = h1.col_as_slice_mut(j);
                     col.iter_mut().for_each(|v| *v *= g);
                     simd::bias_tanh(col, self.p.beta[j]);
                 }
-                u0
             }
             _ => {
-                for j in 0..u0.ncols() {
-                    simd::bias_elu(u0.col_as_slice_mut(j), self.p.b[0][j]);
+                for j in 0..h1.ncols() {
+                    simd::bias_elu(h1.col_as_slice_mut(j), self.p.b[0][j]);
                 }
-                u0
             }
-        };
-        let mut h2 = self.affine(1, h1.as_ref());
+        }
+        product_into(h2, h1.as_ref(), self.p.w[1].as_ref());
         for j in 0..h2.ncols() {
             simd::bias_elu(h2.col_as_slice_mut(j), self.p.b[1][j]);
         }
-        let mut y = self.affine(2, h2.as_ref());
+        product_into(y, h2.as_ref(), self.p.w[2].as_ref());
         for j in 0..y.ncols() {
             if self.kind == Kind::Policy {
                 simd::bias_tanh(y.col_as_slice_mut(j), self.p.b[2][j]);
@@ -322,70 +426,68 @@ impl Net {
                 simd::bias_identity(y.col_as_slice_mut(j), self.p.b[2][j]);
             }
         }
-        Tape { x, xhat, rstd, h1, h2, y }
     }
 
-    /// Backward pass from `dy` (gradient of the loss with respect to the output). Adds the
-    /// parameter gradients to `grads` when given, and returns the gradient with respect to the
-    /// input when `want_input` is set.
-    pub fn backward(&self, tape: &Tape, mut dy: Mat<f32>, grads: Option<&mut Params>, want_input: bool) -> Option<Mat<f32>> {
+    /// Backward pass from `dy` (gradient of the loss with respect to the output; used as
+    /// scratch). Adds the parameter gradients to `grads` when given, and writes the gradient
+    /// with respect to the input into `dx` when given.
+    pub fn backward(&self, tape: &mut Tape, dy: &mut Mat<f32>, grads: Option<&mut Params>, dx: Option<&mut Mat<f32>>) {
+        let Tape { x, xhat, rstd, h1, h2, y, dh2, dh1, m1, m2 } = tape;
         if self.kind == Kind::Policy {
-            tanh_backward(&mut dy, &tape.y);
+            tanh_backward(dy, y);
         }
         let mut grads = grads;
         if let Some(g) = grads.as_deref_mut() {
-            accumulate(&mut g.w[2], tape.h2.as_ref().transpose(), dy.as_ref());
-            add_col_sums(&mut g.b[2], &dy);
+            accumulate(&mut g.w[2], h2.as_ref().transpose(), dy.as_ref());
+            add_col_sums(&mut g.b[2], dy);
         }
-        let mut dh2 = product(dy.as_ref(), self.p.w[2].as_ref().transpose());
-        elu_backward(&mut dh2, &tape.h2);
+        product_into(dh2, dy.as_ref(), self.p.w[2].as_ref().transpose());
+        elu_backward(dh2, h2);
         if let Some(g) = grads.as_deref_mut() {
-            accumulate(&mut g.w[1], tape.h1.as_ref().transpose(), dh2.as_ref());
-            add_col_sums(&mut g.b[1], &dh2);
+            accumulate(&mut g.w[1], h1.as_ref().transpose(), dh2.as_ref());
+            add_col_sums(&mut g.b[1], dh2);
         }
-        let mut dh1 = product(dh2.as_ref(), self.p.w[1].as_ref().transpose());
-        let du0 = match self.kind {
+        product_into(dh1, dh2.as_ref(), self.p.w[1].as_ref().transpose());
+        match self.kind {
             Kind::Q => {
-                tanh_backward(&mut dh1, &tape.h1);
+                tanh_backward(dh1, h1);
                 let (rows, hidden) = (dh1.nrows(), dh1.ncols());
                 if let Some(g) = grads.as_deref_mut() {
-                    for j in 0..hidden {
-                        let (dv, xh) = (dh1.col_as_slice(j), tape.xhat.col_as_slice(j));
-                        g.gamma[j] += dv.iter().zip(xh).map(|(a, b)| a * b).sum::<f32>();
-                        g.beta[j] += dv.iter().sum::<f32>();
-                    }
+                    add_col_dots(&mut g.gamma, dh1, xhat);
+                    add_col_sums(&mut g.beta, dh1);
                 }
                 // dxhat = dv·γ; du = rstd·(dxhat − mean(dxhat) − xhat·mean(dxhat·xhat)).
-                let mut m1 = vec![0.0f32; rows];
-                let mut m2 = vec![0.0f32; rows];
+                m1.clear();
+                m1.resize(rows, 0.0);
+                m2.clear();
+                m2.resize(rows, 0.0);
+                // Zipped rather than indexed, so the loops vectorise.
                 for j in 0..hidden {
                     let g = self.p.gamma[j];
-                    let xh = tape.xhat.col_as_slice(j);
-                    for (i, v) in dh1.col_as_slice_mut(j).iter_mut().enumerate() {
+                    let rows = dh1.col_as_slice_mut(j).iter_mut().zip(xhat.col_as_slice(j)).zip(m1.iter_mut().zip(m2.iter_mut()));
+                    for ((v, xh), (a, b)) in rows {
                         *v *= g;
-                        m1[i] += *v;
-                        m2[i] += *v * xh[i];
+                        *a += *v;
+                        *b += *v * xh;
                     }
                 }
                 let inv = 1.0 / hidden as f32;
                 for j in 0..hidden {
-                    let xh = tape.xhat.col_as_slice(j);
-                    for (i, v) in dh1.col_as_slice_mut(j).iter_mut().enumerate() {
-                        *v = tape.rstd[i] * (*v - m1[i] * inv - xh[i] * m2[i] * inv);
+                    let rows = dh1.col_as_slice_mut(j).iter_mut().zip(xhat.col_as_slice(j)).zip(rstd.iter().zip(m1.iter().zip(m2.iter())));
+                    for ((v, xh), (r, (a, b))) in rows {
+                        *v = r * (*v - a * inv - xh * b * inv);
                     }
                 }
-                dh1
             }
-            _ => {
-                elu_backward(&mut dh1, &tape.h1);
-                dh1
-            }
-        };
-        if let Some(g) = grads {
-            accumulate(&mut g.w[0], tape.x.as_ref().transpose(), du0.as_ref());
-            add_col_sums(&mut g.b[0], &du0);
+            _ => elu_backward(dh1, h1),
         }
-        want_input.then(|| product(du0.as_ref(), self.p.w[0].as_ref().transpose()))
+        if let Some(g) = grads {
+            accumulate(&mut g.w[0], x.as_ref().transpose(), dh1.as_ref());
+            add_col_sums(&mut g.b[0], dh1);
+        }
+        if let Some(dx) = dx {
+            product_into(dx, dh1.as_ref(), self.p.w[0].as_ref().transpose());
+        }
     }
 
     pub fn zero_grads(&self) -> Params {
@@ -401,6 +503,66 @@ impl Net {
         let layer = |l: usize, post: Post| DenseLayer { weight_t: self.p.w[l].clone(), bias: self.p.b[l].clone(), post };
         InferenceMlp { layers: vec![layer(0, post0), layer(1, Post::Elu), layer(2, post2)] }
     }
+}
+
+/// One matrix product of a training step: `c (m × n) ← / += a (m × k) · b (k × n)`, with the
+/// operands laid out as the step has them (a transposed view reads a column-major matrix by
+/// rows).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Product {
+    pub m: usize,
+    pub k: usize,
+    pub n: usize,
+    pub a_transposed: bool,
+    pub b_transposed: bool,
+    pub accumulate: bool,
+}
+
+impl Product {
+    pub fn flops(&self) -> f64 {
+        2.0 * (self.m * self.k * self.n) as f64
+    }
+}
+
+impl Net {
+    /// The products of a forward pass over `rows` rows, then (when `backward`) of the backward
+    /// pass, with the weight gradients when `grads` and the input gradient when `input_grad`,
+    /// in the order [`Net::forward`] and [`Net::backward`] run them.
+    pub fn products(&self, rows: usize, backward: bool, grads: bool, input_grad: bool) -> Vec<Product> {
+        let dims: [(usize, usize); 3] = [0, 1, 2].map(|l| (self.p.w[l].nrows(), self.p.w[l].ncols()));
+        let p = |m, k, n, a_transposed, b_transposed, accumulate| Product { m, k, n, a_transposed, b_transposed, accumulate };
+        let mut v: Vec<Product> = dims.iter().map(|&(i, o)| p(rows, i, o, false, false, false)).collect();
+        if backward {
+            for l in (0..3).rev() {
+                let (i, o) = dims[l];
+                if grads {
+                    v.push(p(i, rows, o, true, false, true));
+                }
+                if l > 0 || input_grad {
+                    v.push(p(rows, o, i, false, true, false));
+                }
+            }
+        }
+        v
+    }
+}
+
+/// Runs only `products`, one after another, each on every thread of the current pool as a
+/// training step runs them, on buffers allocated once: the floor under a training step.
+pub fn run_products(products: &[Product]) {
+    let side = |f: fn(&Product) -> usize| products.iter().map(f).max().unwrap_or(0);
+    let rows = side(|p| p.m.max(p.k)).max(1);
+    let cols = side(|p| p.k.max(p.n)).max(1);
+    let (a, b) = (Mat::<f32>::zeros(rows, cols), Mat::<f32>::zeros(rows, cols));
+    let mut c = Mat::<f32>::zeros(side(|p| p.m).max(1), side(|p| p.n).max(1));
+    for p in products {
+        let a = if p.a_transposed { a.as_ref().submatrix(0, 0, p.k, p.m).transpose() } else { a.as_ref().submatrix(0, 0, p.m, p.k) };
+        let b = if p.b_transposed { b.as_ref().submatrix(0, 0, p.n, p.k).transpose() } else { b.as_ref().submatrix(0, 0, p.k, p.n) };
+        let accum = if p.accumulate { Accum::Add } else { Accum::Replace };
+        matmul_blocks(c.as_mut().submatrix_mut(0, 0, p.m, p.n), accum, a, b, rayon::current_num_threads());
+    }
+    simd::clear_upper_state();
+    std::hint::black_box(&c);
 }
 
 /// Adam (torch defaults: β = (0.9, 0.999), ε = 1e-8, no weight decay).
@@ -460,7 +622,10 @@ mod tests {
 
     /// Loss = Σ c_ij · y_ij for fixed c: its gradient wrt y is c.
     fn loss(net: &Net, x: &Mat<f32>, c: &Mat<f32>) -> f64 {
-        let y = net.forward(x.clone()).y;
+        let mut tape = Tape::default();
+        tape.set_input(x.as_ref());
+        net.forward(&mut tape);
+        let y = tape.y;
         (0..y.nrows()).flat_map(|i| (0..y.ncols()).map(move |j| (i, j))).map(|(i, j)| (y[(i, j)] * c[(i, j)]) as f64).sum()
     }
 
@@ -485,9 +650,12 @@ mod tests {
             }
             let x = Mat::from_fn(rows, i, |_, _| rng.sample::<f32, _>(StandardNormal));
             let c = Mat::from_fn(rows, o, |_, _| rng.sample::<f32, _>(StandardNormal));
-            let tape = net.forward(x.clone());
+            let mut tape = Tape::default();
+            tape.set_input(x.as_ref());
+            net.forward(&mut tape);
             let mut grads = net.zero_grads();
-            let dx = net.backward(&tape, c.clone(), Some(&mut grads), true).unwrap();
+            let mut dx = Mat::zeros(0, 0);
+            net.backward(&mut tape, &mut c.clone(), Some(&mut grads), Some(&mut dx));
 
             let eps = 1e-2f32;
             let mut worst = 0.0f64;
@@ -539,7 +707,10 @@ mod tests {
             let mut net = Net::new(kind, 5, 16, 2, &mut rng);
             net.p.w[2].col_as_slice_mut(0).iter_mut().for_each(|v| *v = 0.1);
             let x = Mat::from_fn(7, 5, |i, j| ((i * 5 + j) as f32 * 0.21).sin());
-            let want = net.forward(x.clone()).y;
+            let mut tape = Tape::default();
+            tape.set_input(x.as_ref());
+            net.forward(&mut tape);
+            let want = tape.y;
             let got = net.to_inference().forward(x.as_ref(), &mut Default::default());
             for i in 0..7 {
                 for j in 0..2 {

@@ -4,8 +4,8 @@ use faer::Mat;
 use rand::Rng;
 use rand_distr::StandardNormal;
 
-use super::infer::state_action;
-use super::mlp::{clip_grad_norm, Adam, Kind, NamedTensor, Net, Params, Tape};
+use super::infer::state_action_into;
+use super::mlp::{clip_grad_norm, shape, Adam, Kind, NamedTensor, Net, Params, Product, Tape};
 use super::Snapshot;
 use crate::config::{AgentConfig, TrainingConfig};
 
@@ -62,17 +62,87 @@ pub struct ModelState {
 struct Trained {
     net: Net,
     opt: Adam,
+    /// The gradient of the update in progress (zeroed at its start).
+    grads: Params,
 }
 
 impl Trained {
     fn new(net: Net, lr: f32) -> Self {
         let opt = Adam::new(&net, lr);
-        Self { net, opt }
+        let grads = net.zero_grads();
+        Self { net, opt, grads }
     }
 
-    fn step(&mut self, mut grads: Params, clip: f32) {
-        clip_grad_norm(&mut grads, clip);
-        self.opt.step(&mut self.net, &grads);
+    fn step(&mut self, clip: f32) {
+        clip_grad_norm(&mut self.grads, clip);
+        self.opt.step(&mut self.net, &self.grads);
+    }
+}
+
+/// The buffers of one update, kept from one update to the next so that a step allocates
+/// nothing once its shapes are known ([`Tape`]).
+struct UpdateWork {
+    /// `[t]`: observation t of every sequence (`batch × obs`), and action t.
+    obs: Vec<Mat<f32>>,
+    act: Vec<Mat<f32>>,
+    /// The TD targets: the policy at every next observation, its noisy actions, the target Qs.
+    target_pi: Tape,
+    target_a: Mat<f32>,
+    target_pass: Mat<f32>,
+    target_q: [Tape; 2],
+    /// `[t]`: the dynamics at step t of the latent rollout; its output is z_{t+1}.
+    dyn_tapes: Vec<Tape>,
+    /// Reward, Q1, Q2 over every step's (z_t, a_t); their output and input gradients.
+    heads: [Tape; 3],
+    d_heads: [Mat<f32>; 3],
+    dx_heads: [Mat<f32>; 3],
+    /// dL/dz_{t+1} and the dynamics' input gradient at step t + 1.
+    dz: Mat<f32>,
+    dx_dyn: Mat<f32>,
+    /// The policy step: π over every z_t, its noisy actions and clamp mask, the twin Qs there.
+    pi: Tape,
+    pi_a: Mat<f32>,
+    pi_pass: Mat<f32>,
+    pi_q: [Tape; 2],
+    pi_d: [Mat<f32>; 2],
+    pi_dx: [Mat<f32>; 2],
+    d_a: Mat<f32>,
+}
+
+impl Default for UpdateWork {
+    fn default() -> Self {
+        let e = || Mat::zeros(0, 0);
+        Self {
+            obs: Vec::new(),
+            act: Vec::new(),
+            target_pi: Tape::default(),
+            target_a: e(),
+            target_pass: e(),
+            target_q: Default::default(),
+            dyn_tapes: Vec::new(),
+            heads: Default::default(),
+            d_heads: [e(), e(), e()],
+            dx_heads: [e(), e(), e()],
+            dz: e(),
+            dx_dyn: e(),
+            pi: Tape::default(),
+            pi_a: e(),
+            pi_pass: e(),
+            pi_q: Default::default(),
+            pi_d: [e(), e()],
+            pi_dx: [e(), e()],
+            d_a: e(),
+        }
+    }
+}
+
+/// Fills the `rows × cols` matrix `m` from row-major `data`.
+fn fill_rows(m: &mut Mat<f32>, data: &[f32]) {
+    let cols = m.ncols();
+    for j in 0..cols {
+        for (i, v) in m.col_as_slice_mut(j).iter_mut().enumerate() {
+            *v = data[i * cols + j];
+        }
     }
 }
 
@@ -89,21 +159,7 @@ pub struct WorldModel {
     q1_target: Net,
     q2_target: Net,
     policy: Trained,
-}
-
-/// Stacks matrices with the same columns on top of each other.
-fn vstack(parts: &[&Mat<f32>]) -> Mat<f32> {
-    let rows: usize = parts.iter().map(|m| m.nrows()).sum();
-    let cols = parts[0].ncols();
-    let mut out = Mat::zeros(rows, cols);
-    let mut r0 = 0;
-    for p in parts {
-        for j in 0..cols {
-            out.col_as_slice_mut(j)[r0..r0 + p.nrows()].copy_from_slice(p.col_as_slice(j));
-        }
-        r0 += p.nrows();
-    }
-    out
+    work: UpdateWork,
 }
 
 impl WorldModel {
@@ -129,6 +185,7 @@ impl WorldModel {
             q1,
             q2,
             policy,
+            work: UpdateWork::default(),
         })
     }
 
@@ -159,7 +216,13 @@ impl WorldModel {
     /// The dynamics' and reward's predictions for state-action rows `x` with the current
     /// training weights (the GP's residual targets between publications).
     pub fn predict(&self, x: &Mat<f32>) -> (Mat<f32>, Mat<f32>) {
-        (self.dynamics.net.forward(x.clone()).y, self.reward.net.forward(x.clone()).y)
+        let run = |net: &Net| {
+            let mut tape = Tape::default();
+            tape.set_input(x.as_ref());
+            net.forward(&mut tape);
+            tape.y
+        };
+        (run(&self.dynamics.net), run(&self.reward.net))
     }
 
     /// Everything training continues from: each network's weights (`dynamics.0.weight`, ...),
@@ -216,12 +279,13 @@ impl WorldModel {
         [&mut self.dynamics, &mut self.reward, &mut self.q1, &mut self.q2, &mut self.policy]
     }
 
-    /// π(z) plus clipped Gaussian noise, clamped to [-1, 1]; also returns the pass-through
-    /// mask of the clamp (1 where the gradient flows).
-    fn noisy_policy(&self, z: &Mat<f32>, rng: &mut impl Rng) -> (Tape, Mat<f32>, Mat<f32>) {
-        let tape = self.policy.net.forward(z.clone());
-        let mut a = tape.y.clone();
-        let mut pass = Mat::zeros(a.nrows(), a.ncols());
+    /// π(z) plus clipped Gaussian noise, clamped to [-1, 1], for the rows of `tape`'s input,
+    /// into `a`; `pass` gets the clamp's pass-through mask (1 where the gradient flows).
+    fn noisy_policy(&self, tape: &mut Tape, a: &mut Mat<f32>, pass: &mut Mat<f32>, rng: &mut impl Rng) {
+        self.policy.net.forward(tape);
+        shape(a, tape.y.nrows(), tape.y.ncols());
+        a.copy_from(&tape.y);
+        shape(pass, a.nrows(), a.ncols());
         for j in 0..a.ncols() {
             for (i, v) in a.col_as_slice_mut(j).iter_mut().enumerate() {
                 let noise = (rng.sample::<f32, _>(StandardNormal) * self.policy_noise_std).clamp(-POLICY_NOISE_CLIP, POLICY_NOISE_CLIP);
@@ -230,53 +294,114 @@ impl WorldModel {
                 pass[(i, j)] = if (-1.0..=1.0).contains(&raw) { 1.0 } else { 0.0 };
             }
         }
-        (tape, a, pass)
+    }
+
+    /// The products of one [`Self::update`] on `batch` sequences of `horizon` steps, in its
+    /// order (for its floor, [`super::mlp::run_products`]).
+    pub fn update_products(&self, horizon: usize, batch: usize) -> Vec<Product> {
+        let (h, n) = (horizon, batch);
+        let mut v = Vec::new();
+        let fwd = |net: &Net, rows| net.products(rows, false, false, false);
+        v.extend(fwd(&self.policy.net, h * n));
+        v.extend(fwd(&self.q1_target, h * n));
+        v.extend(fwd(&self.q2_target, h * n));
+        for _ in 0..h {
+            v.extend(fwd(&self.dynamics.net, n));
+        }
+        for net in [&self.reward.net, &self.q1.net, &self.q2.net] {
+            v.extend(fwd(net, h * n));
+        }
+        for net in [&self.reward.net, &self.q1.net, &self.q2.net] {
+            v.extend(net.products(h * n, true, true, true).split_off(3));
+        }
+        for t in (0..h).rev() {
+            v.extend(self.dynamics.net.products(n, true, true, t > 0).split_off(3));
+        }
+        let rows = (h + 1) * n;
+        v.extend(fwd(&self.policy.net, rows));
+        for net in [&self.q1.net, &self.q2.net] {
+            v.extend(fwd(net, rows));
+        }
+        for net in [&self.q1.net, &self.q2.net] {
+            v.extend(net.products(rows, true, false, true).split_off(3));
+        }
+        v.extend(self.policy.net.products(rows, true, true, false).split_off(3));
+        v
     }
 
     /// One TD-MPC gradient step on the world model, one on the policy, one Polyak step of the
-    /// target Qs.
+    /// target Qs. Its products run on every thread of the calling rayon pool.
     pub fn update(&mut self, b: &Batch, rng: &mut impl Rng) -> anyhow::Result<UpdateOutcome> {
+        let mut w = std::mem::take(&mut self.work);
+        let outcome = self.update_with(b, rng, &mut w);
+        self.work = w;
+        Ok(outcome)
+    }
+
+    fn update_with(&mut self, b: &Batch, rng: &mut impl Rng, w: &mut UpdateWork) -> UpdateOutcome {
         let (h, n, ds, da) = (b.horizon, b.batch, self.obs_dim, self.act_dim);
         let c = self.training.clone();
         let rho = c.rho;
-        let obs: Vec<Mat<f32>> = (0..=h).map(|t| Mat::from_fn(n, ds, |i, d| b.obs[(t * n + i) * ds + d])).collect();
-        let act: Vec<Mat<f32>> = (0..h).map(|t| Mat::from_fn(n, da, |i, k| b.actions[(t * n + i) * da + k])).collect();
+        w.obs.resize_with(h + 1, || Mat::zeros(0, 0));
+        w.act.resize_with(h, || Mat::zeros(0, 0));
+        w.dyn_tapes.resize_with(h, Default::default);
+        for (t, o) in w.obs.iter_mut().enumerate() {
+            shape(o, n, ds);
+            fill_rows(o, &b.obs[t * n * ds..(t + 1) * n * ds]);
+        }
+        for (t, a) in w.act.iter_mut().enumerate() {
+            shape(a, n, da);
+            fill_rows(a, &b.actions[t * n * da..(t + 1) * n * da]);
+        }
         let rho_t: Vec<f32> = (0..=h).map(|t| rho.powi(t as i32)).collect();
+        for t in self.trained_mut() {
+            t.grads.fill_zero();
+        }
 
         // TD targets from the true next observations, batched over the horizon, no gradient.
-        let next = vstack(&obs[1..].iter().collect::<Vec<_>>());
-        let (_, next_a, _) = self.noisy_policy(&next, rng);
-        let next_sa = state_action(next.as_ref(), next_a.as_ref());
-        let (t1, t2) = rayon::join(|| self.q1_target.forward(next_sa.clone()).y, || self.q2_target.forward(next_sa.clone()).y);
+        fill_rows(w.target_pi.input(h * n, ds), &b.obs[n * ds..(h + 1) * n * ds]);
+        self.noisy_policy(&mut w.target_pi, &mut w.target_a, &mut w.target_pass, rng);
+        state_action_into(w.target_pi.x().as_ref(), w.target_a.as_ref(), w.target_q[0].input(h * n, ds + da));
+        let [tq1, tq2] = &mut w.target_q;
+        tq2.set_input(tq1.x().as_ref());
+        rayon::join(|| self.q1_target.forward(tq1), || self.q2_target.forward(tq2));
+        let (t1, t2) = (&w.target_q[0].y, &w.target_q[1].y);
         let target: Vec<f32> = (0..h * n).map(|r| b.rewards[r] + b.continues[r] * self.discount * t1[(r, 0)].min(t2[(r, 0)])).collect();
 
         // Latent rollout z_{t+1} = M(z_t, a_t) from z_0 = s_0, not teacher-forced.
-        let mut zs = vec![obs[0].clone()];
-        let mut dyn_tapes = Vec::with_capacity(h);
         let mut consistency = vec![0.0f32; n];
         for t in 0..h {
-            let tape = self.dynamics.net.forward(state_action(zs[t].as_ref(), act[t].as_ref()));
+            let (done, rest) = w.dyn_tapes.split_at_mut(t);
+            let z = if t == 0 { &w.obs[0] } else { &done[t - 1].y };
+            let tape = &mut rest[0];
+            state_action_into(z.as_ref(), w.act[t].as_ref(), tape.input(n, ds + da));
+            self.dynamics.net.forward(tape);
             for d in 0..ds {
-                let (zc, oc) = (tape.y.col_as_slice(d), obs[t + 1].col_as_slice(d));
+                let (zc, oc) = (tape.y.col_as_slice(d), w.obs[t + 1].col_as_slice(d));
                 for i in 0..n {
                     let e = zc[i] - oc[i];
                     consistency[i] += rho_t[t] * e * e / ds as f32;
                 }
             }
-            zs.push(tape.y.clone());
-            dyn_tapes.push(tape);
         }
-        let sa = vstack(&(0..h).map(|t| state_action(zs[t].as_ref(), act[t].as_ref())).collect::<Vec<_>>().iter().collect::<Vec<_>>());
-        let (r_tape, (q1_tape, q2_tape)) =
-            rayon::join(|| self.reward.net.forward(sa.clone()), || rayon::join(|| self.q1.net.forward(sa.clone()), || self.q2.net.forward(sa.clone())));
+        // The heads see every step's (z_t, a_t): the dynamics' own inputs, stacked.
+        let sa = w.heads[0].input(h * n, ds + da);
+        for (t, tape) in w.dyn_tapes.iter().enumerate() {
+            sa.as_mut().subrows_mut(t * n, n).copy_from(tape.x());
+        }
+        let [r_tape, q1_tape, q2_tape] = &mut w.heads;
+        q1_tape.set_input(r_tape.x().as_ref());
+        q2_tape.set_input(r_tape.x().as_ref());
+        rayon::join(|| self.reward.net.forward(r_tape), || rayon::join(|| self.q1.net.forward(q1_tape), || self.q2.net.forward(q2_tape)));
+        let (ry, q1y, q2y) = (&w.heads[0].y, &w.heads[1].y, &w.heads[2].y);
         let mut reward_loss = vec![0.0f32; n];
         let mut value_loss = vec![0.0f32; n];
         let mut priorities = vec![0.0f32; n];
         for t in 0..h {
             for i in 0..n {
                 let r = t * n + i;
-                let er = r_tape.y[(r, 0)] - b.rewards[r];
-                let (e1, e2) = (q1_tape.y[(r, 0)] - target[r], q2_tape.y[(r, 0)] - target[r]);
+                let er = ry[(r, 0)] - b.rewards[r];
+                let (e1, e2) = (q1y[(r, 0)] - target[r], q2y[(r, 0)] - target[r]);
                 reward_loss[i] += rho_t[t] * er * er;
                 value_loss[i] += rho_t[t] * (e1 * e1 + e2 * e2);
                 priorities[i] += rho_t[t] * (e1.abs() + e2.abs());
@@ -289,77 +414,101 @@ impl WorldModel {
         let g_rew: Vec<f32> = (0..n).map(|i| gate(reward_loss[i], c.reward_coef, b.weights[i])).collect();
         let g_val: Vec<f32> = (0..n).map(|i| gate(value_loss[i], c.value_coef, b.weights[i])).collect();
 
-        let d_r = Mat::from_fn(h * n, 1, |r, _| g_rew[r % n] * rho_t[r / n] * 2.0 * (r_tape.y[(r, 0)] - b.rewards[r]));
-        let d_q1 = Mat::from_fn(h * n, 1, |r, _| g_val[r % n] * rho_t[r / n] * 2.0 * (q1_tape.y[(r, 0)] - target[r]));
-        let d_q2 = Mat::from_fn(h * n, 1, |r, _| g_val[r % n] * rho_t[r / n] * 2.0 * (q2_tape.y[(r, 0)] - target[r]));
-        let (mut g_r, mut g_q1, mut g_q2) = (self.reward.net.zero_grads(), self.q1.net.zero_grads(), self.q2.net.zero_grads());
-        let (dx_r, (dx_q1, dx_q2)) = rayon::join(
-            || self.reward.net.backward(&r_tape, d_r, Some(&mut g_r), true).expect("input gradient"),
+        let heads_grad = |d: &mut Mat<f32>, y: &Mat<f32>, gate: &[f32], goal: &[f32]| {
+            shape(d, h * n, 1);
+            for r in 0..h * n {
+                d[(r, 0)] = gate[r % n] * rho_t[r / n] * 2.0 * (y[(r, 0)] - goal[r]);
+            }
+        };
+        let [d_r, d_q1, d_q2] = &mut w.d_heads;
+        heads_grad(d_r, ry, &g_rew, &b.rewards);
+        heads_grad(d_q1, q1y, &g_val, &target);
+        heads_grad(d_q2, q2y, &g_val, &target);
+        let [r_tape, q1_tape, q2_tape] = &mut w.heads;
+        let [dx_r, dx_q1, dx_q2] = &mut w.dx_heads;
+        let (reward, q1, q2) = (&mut self.reward, &mut self.q1, &mut self.q2);
+        rayon::join(
+            || reward.net.backward(r_tape, d_r, Some(&mut reward.grads), Some(dx_r)),
             || {
                 rayon::join(
-                    || self.q1.net.backward(&q1_tape, d_q1, Some(&mut g_q1), true).expect("input gradient"),
-                    || self.q2.net.backward(&q2_tape, d_q2, Some(&mut g_q2), true).expect("input gradient"),
+                    || q1.net.backward(q1_tape, d_q1, Some(&mut q1.grads), Some(dx_q1)),
+                    || q2.net.backward(q2_tape, d_q2, Some(&mut q2.grads), Some(dx_q2)),
                 )
             },
         );
-        // Gradient reaching z_t (t ≥ 1) through the reward and value heads.
-        let dz_heads = |t: usize| Mat::from_fn(n, ds, |i, d| dx_r[(t * n + i, d)] + dx_q1[(t * n + i, d)] + dx_q2[(t * n + i, d)]);
 
         // Backpropagation through time of the dynamics.
-        let mut g_dyn = self.dynamics.net.zero_grads();
-        let mut dz_next_from_dyn: Option<Mat<f32>> = None;
+        let [dx_r, dx_q1, dx_q2] = &w.dx_heads;
+        shape(&mut w.dz, n, ds);
         for t in (0..h).rev() {
             // dL/dz_{t+1}: consistency at t, plus heads and dynamics at t+1 when t+1 < H.
-            let mut dz = Mat::from_fn(n, ds, |i, d| g_cons[i] * rho_t[t] * 2.0 / ds as f32 * (zs[t + 1][(i, d)] - obs[t + 1][(i, d)]));
-            if t + 1 < h {
-                dz += dz_heads(t + 1);
-                if let Some(g) = &dz_next_from_dyn {
-                    dz += g;
+            let z_next = &w.dyn_tapes[t].y;
+            for d in 0..ds {
+                for i in 0..n {
+                    let mut g = g_cons[i] * rho_t[t] * 2.0 / ds as f32 * (z_next[(i, d)] - w.obs[t + 1][(i, d)]);
+                    if t + 1 < h {
+                        let r = (t + 1) * n + i;
+                        g += dx_r[(r, d)] + dx_q1[(r, d)] + dx_q2[(r, d)];
+                        g += w.dx_dyn[(i, d)];
+                    }
+                    w.dz[(i, d)] = g;
                 }
             }
-            let dx = self.dynamics.net.backward(&dyn_tapes[t], dz, Some(&mut g_dyn), t > 0);
-            dz_next_from_dyn = dx.map(|dx| dx.as_ref().subcols(0, ds).to_owned());
+            let dx = if t > 0 { Some(&mut w.dx_dyn) } else { None };
+            self.dynamics.net.backward(&mut w.dyn_tapes[t], &mut w.dz, Some(&mut self.dynamics.grads), dx);
         }
         let clip = c.grad_clip_norm;
-        self.dynamics.step(g_dyn, clip);
-        self.reward.step(g_r, clip);
-        self.q1.step(g_q1, clip);
-        self.q2.step(g_q2, clip);
+        self.dynamics.step(clip);
+        self.reward.step(clip);
+        self.q1.step(clip);
+        self.q2.step(clip);
 
         // Policy: maximise the (updated, frozen) twin-Q minimum along the detached rollout.
-        let z_all = vstack(&zs.iter().collect::<Vec<_>>());
-        let rows = z_all.nrows();
-        let (pi_tape, a, pass) = self.noisy_policy(&z_all, rng);
-        let za = state_action(z_all.as_ref(), a.as_ref());
-        let (p1, p2) = rayon::join(|| self.q1.net.forward(za.clone()), || self.q2.net.forward(za.clone()));
+        let rows = (h + 1) * n;
+        let z_all = w.pi.input(rows, ds);
+        z_all.as_mut().subrows_mut(0, n).copy_from(&w.obs[0]);
+        for (t, tape) in w.dyn_tapes.iter().enumerate() {
+            z_all.as_mut().subrows_mut((t + 1) * n, n).copy_from(&tape.y);
+        }
+        self.noisy_policy(&mut w.pi, &mut w.pi_a, &mut w.pi_pass, rng);
+        state_action_into(w.pi.x().as_ref(), w.pi_a.as_ref(), w.pi_q[0].input(rows, ds + da));
+        let [p1, p2] = &mut w.pi_q;
+        p2.set_input(p1.x().as_ref());
+        rayon::join(|| self.q1.net.forward(p1), || self.q2.net.forward(p2));
         let mut policy_loss = 0.0f32;
-        let mut d1 = Mat::zeros(rows, 1);
-        let mut d2 = Mat::zeros(rows, 1);
+        let [d1, d2] = &mut w.pi_d;
+        shape(d1, rows, 1);
+        shape(d2, rows, 1);
+        d1.fill(0.0);
+        d2.fill(0.0);
         for r in 0..rows {
-            let w = rho_t[r / n] / n as f32;
-            let (v1, v2) = (p1.y[(r, 0)], p2.y[(r, 0)]);
-            policy_loss -= w * v1.min(v2);
+            let wr = rho_t[r / n] / n as f32;
+            let (v1, v2) = (w.pi_q[0].y[(r, 0)], w.pi_q[1].y[(r, 0)]);
+            policy_loss -= wr * v1.min(v2);
             if v1 <= v2 {
-                d1[(r, 0)] = -w;
+                d1[(r, 0)] = -wr;
             } else {
-                d2[(r, 0)] = -w;
+                d2[(r, 0)] = -wr;
             }
         }
-        let (dx1, dx2) = rayon::join(
-            || self.q1.net.backward(&p1, d1, None, true).expect("input gradient"),
-            || self.q2.net.backward(&p2, d2, None, true).expect("input gradient"),
-        );
-        let d_a = Mat::from_fn(rows, da, |r, k| (dx1[(r, ds + k)] + dx2[(r, ds + k)]) * pass[(r, k)]);
-        let mut g_pi = self.policy.net.zero_grads();
-        self.policy.net.backward(&pi_tape, d_a, Some(&mut g_pi), false);
-        self.policy.step(g_pi, clip);
+        let [p1, p2] = &mut w.pi_q;
+        let [dx1, dx2] = &mut w.pi_dx;
+        rayon::join(|| self.q1.net.backward(p1, d1, None, Some(dx1)), || self.q2.net.backward(p2, d2, None, Some(dx2)));
+        shape(&mut w.d_a, rows, da);
+        for k in 0..da {
+            for r in 0..rows {
+                w.d_a[(r, k)] = (dx1[(r, ds + k)] + dx2[(r, ds + k)]) * w.pi_pass[(r, k)];
+            }
+        }
+        self.policy.net.backward(&mut w.pi, &mut w.d_a, Some(&mut self.policy.grads), None);
+        self.policy.step(clip);
 
         self.q1_target.p.polyak_from(&self.q1.net.p, c.tau);
         self.q2_target.p.polyak_from(&self.q2.net.p, c.tau);
 
         let mean = |v: &[f32]| v.iter().sum::<f32>() / v.len() as f32;
         let losses = Losses { reward: mean(&reward_loss), value: mean(&value_loss), dynamics: mean(&consistency), policy: policy_loss };
-        Ok(UpdateOutcome { losses, priorities })
+        UpdateOutcome { losses, priorities }
     }
 }
 
@@ -409,6 +558,57 @@ mod tests {
         assert!(last.dynamics < 0.2 * first.dynamics, "dynamics {first:?} -> {last:?}");
         assert!(last.reward < 0.2 * first.reward, "reward {first:?} -> {last:?}");
         assert!(wm.snapshot(1, 301).unwrap().is_finite());
+    }
+
+    #[test]
+    fn an_update_is_the_same_on_any_number_of_threads() {
+        // Large enough that the products are cut into per-thread blocks.
+        let cfg = AgentConfig::default();
+        let (ds, da) = (3, 2);
+        let run = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            pool.install(|| {
+                let mut rng = rand_pcg::Pcg64::seed_from_u64(21);
+                let mut wm = WorldModel::new(ds, da, &cfg, &mut rng).unwrap();
+                let mut priorities = Vec::new();
+                for _ in 0..3 {
+                    priorities.extend(wm.update(&batch(5, 256, ds, da, &mut rng), &mut rng).unwrap().priorities);
+                }
+                (wm.export_state(), priorities.iter().map(|p| p.to_bits()).collect::<Vec<_>>())
+            })
+        };
+        let one = run(1);
+        for threads in [2, 3] {
+            let other = run(threads);
+            assert!(one.1 == other.1, "priorities differ on {threads} threads");
+            assert!(one.0 == other.0, "the trained state differs on {threads} threads");
+        }
+    }
+
+    #[test]
+    fn the_update_products_are_the_flops_of_its_networks() {
+        // Multiply-adds per row: a forward pass Σ in·out over the layers; a backward pass the
+        // same for the weight gradients and again for the input gradients, less the first
+        // layer's input gradient where none is wanted.
+        let cfg = AgentConfig::default();
+        let (ds, da, hd, h, n) = (3usize, 1usize, cfg.model.hidden_dim as usize, 5usize, 256usize);
+        let wm = WorldModel::new(ds, da, &cfg, &mut rand_pcg::Pcg64::seed_from_u64(1)).unwrap();
+        let mac = |i: usize, o: usize| (i * hd + hd * hd + hd * o) as f64;
+        let (sa, dyn_, rew, q, pi) = (ds + da, mac(ds + da, ds), mac(ds + da, 1), mac(ds + da, 1), mac(ds, da));
+        let (rn, rp) = ((h * n) as f64, ((h + 1) * n) as f64);
+        let first = |i: usize| (i * hd) as f64;
+        let (hn, dyn_steps) = (h as f64, (h * n) as f64);
+        let want = 2.0
+            * (rn * (pi + 2.0 * q)
+                + dyn_steps * dyn_
+                + rn * (rew + 2.0 * q)
+                + 2.0 * rn * (rew + 2.0 * q)
+                + (2.0 * hn * n as f64 * dyn_ - n as f64 * first(sa))
+                + rp * (pi + 2.0 * q)
+                + rp * 2.0 * q
+                + rp * (2.0 * pi - first(ds)));
+        let got: f64 = wm.update_products(h, n).iter().map(|p| p.flops()).sum();
+        assert_eq!(got, want);
     }
 
     #[test]
