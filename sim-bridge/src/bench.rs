@@ -93,8 +93,36 @@ struct BatchFigures {
     ratio_to_single: f64,
 }
 
+/// One gradient update beside the matrix products it performs, run alone on the same threads;
+/// and the GP-TD-MPC update (the same plus one MLL hyperparameter step per output on the
+/// 256-row subsample) beside those products plus its dense factorisations alone.
+#[derive(Serialize)]
+struct UpdateFigures {
+    shape: String,
+    obs_dim: usize,
+    act_dim: usize,
+    products: usize,
+    matmul_gflop_per_update: f64,
+    update_median_ms: f64,
+    products_median_ms: f64,
+    products_gflops: f64,
+    ratio: f64,
+    update_one_thread_median_ms: f64,
+    products_one_thread_median_ms: f64,
+    ratio_one_thread: f64,
+    gp_kernel: String,
+    gp_outputs: usize,
+    gp_subsample: usize,
+    gp_update_median_ms: f64,
+    /// The products above plus, per output, the Cholesky and inverse of the subsample's
+    /// kernel matrix (what the MLL gradient needs), alone.
+    gp_floor_median_ms: f64,
+    gp_ratio: f64,
+}
+
 #[derive(Serialize)]
 struct AllFigures {
+    updates: Vec<UpdateFigures>,
     plans: Vec<Figures>,
     batches: Vec<BatchFigures>,
     best_effort: Vec<BestEffortFigures>,
@@ -208,18 +236,145 @@ fn time_n(n: usize, mut f: impl FnMut()) -> Vec<Duration> {
     v
 }
 
-pub async fn run(iters: usize, json: Option<PathBuf>, gp_only: bool) -> anyhow::Result<()> {
+/// Median milliseconds of `rounds` rounds of `calls` calls each (after one unmeasured round).
+fn median_ms(rounds: usize, calls: usize, f: &mut dyn FnMut()) -> f64 {
+    let mut v: Vec<f64> = (0..=rounds)
+        .map(|_| {
+            let t = Instant::now();
+            for _ in 0..calls {
+                f();
+            }
+            t.elapsed().as_secs_f64() * 1e3 / calls as f64
+        })
+        .skip(1)
+        .collect();
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+/// The update figures of one shape; the update, its products and the GP step interleave
+/// round by round, so a change of machine speed during the bench touches all of them alike.
+fn update_figures(label: &str, ds: usize, da: usize, iters: usize, pool: &rayon::ThreadPool, pool1: &rayon::ThreadPool) -> anyhow::Result<UpdateFigures> {
+    use gpmpc_server::world::{mlp::run_products, Batch, WorldModel};
+    let cfg = AgentConfig::default();
+    let mut rng = rand_pcg::Pcg64::seed_from_u64(1);
+    let mut wm = WorldModel::new(ds, da, &cfg, &mut rng)?;
+    let (h, n) = (cfg.planner.horizon as usize, cfg.training.batch_size as usize);
+    let mut r = |len: usize| (0..len).map(|_| rng.random_range(-1.0f32..1.0)).collect::<Vec<f32>>();
+    let batch = Batch {
+        horizon: h,
+        batch: n,
+        obs: r((h + 1) * n * ds),
+        actions: r(h * n * da),
+        rewards: r(h * n),
+        continues: vec![1.0; h * n],
+        weights: vec![1.0; n],
+    };
+    let products = wm.update_products(h, n);
+    let flops: f64 = products.iter().map(|p| p.flops()).sum();
+    // The hyperparameter step of an RBF correction on the default subsample.
+    let (sub, outputs, d) = (cfg.gp.mll_subsample as usize, ds + 1, ds + da);
+    let mut grng = rand_pcg::Pcg64::seed_from_u64(2);
+    let gx = Mat::<f64>::from_fn(sub, d, |_, _| grng.random_range(-1.0..1.0));
+    let gy = Mat::<f64>::from_fn(sub, outputs, |i, b| (gx[(i, b % d)] * 2.0).sin() * 0.1);
+    let mut gp = MultiOutputGp::new(Kernel::new(KernelKind::Rbf, d), outputs, 0.05);
+    let spd = {
+        let b = Mat::<f64>::from_fn(sub, sub, |_, _| grng.random_range(-1.0..1.0));
+        let mut a = &b * b.transpose() * (1.0 / sub as f64);
+        for i in 0..sub {
+            a[(i, i)] += 1.0;
+        }
+        a
+    };
+    let ladder = gpmpc_server::gp::JitterLadder::default();
+    let factorisations = || {
+        use rayon::prelude::*;
+        (0..outputs).into_par_iter().for_each(|_| {
+            let chol = gpmpc_server::gp::psd_safe_cholesky(spd.as_ref(), &ladder, faer::Par::Seq, "bench").expect("SPD");
+            std::hint::black_box(chol.inverse(faer::Par::Seq));
+        });
+    };
+    let mut trng = rand_pcg::Pcg64::seed_from_u64(3);
+    let calls = 5;
+    let rounds = (iters / calls).clamp(3, 20);
+    let (mut u, mut f, mut u1, mut f1, mut g, mut gf) = (vec![], vec![], vec![], vec![], vec![], vec![]);
+    for _ in 0..rounds {
+        u.push(pool.install(|| median_ms(1, calls, &mut || drop(wm.update(&batch, &mut trng).expect("update")))));
+        f.push(pool.install(|| median_ms(1, calls, &mut || run_products(&products))));
+        u1.push(pool1.install(|| median_ms(1, calls, &mut || drop(wm.update(&batch, &mut trng).expect("update")))));
+        f1.push(pool1.install(|| median_ms(1, calls, &mut || run_products(&products))));
+        g.push(pool.install(|| {
+            median_ms(1, calls, &mut || {
+                wm.update(&batch, &mut trng).expect("update");
+                gp.adam_step(gx.as_ref(), gy.as_ref(), true);
+            })
+        }));
+        gf.push(pool.install(|| {
+            median_ms(1, calls, &mut || {
+                run_products(&products);
+                factorisations();
+            })
+        }));
+    }
+    let med = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let (u, f, u1, f1, g, gf) = (med(u), med(f), med(u1), med(f1), med(g), med(gf));
+    Ok(UpdateFigures {
+        shape: label.into(),
+        obs_dim: ds,
+        act_dim: da,
+        products: products.len(),
+        matmul_gflop_per_update: flops / 1e9,
+        update_median_ms: u,
+        products_median_ms: f,
+        products_gflops: flops / 1e6 / f,
+        ratio: u / f,
+        update_one_thread_median_ms: u1,
+        products_one_thread_median_ms: f1,
+        ratio_one_thread: u1 / f1,
+        gp_kernel: "Rbf".into(),
+        gp_outputs: outputs,
+        gp_subsample: sub,
+        gp_update_median_ms: g,
+        gp_floor_median_ms: gf,
+        gp_ratio: g / gf,
+    })
+}
+
+/// A part of the bench that `--only` selects.
+#[derive(Clone, Copy, PartialEq, Eq, Debug, clap::ValueEnum)]
+pub enum Part {
+    Updates,
+    Plans,
+    Gp,
+}
+
+pub async fn run(iters: usize, json: Option<PathBuf>, only: Option<Part>) -> anyhow::Result<()> {
+    let runs = |part: Part| only.is_none_or(|o| o == part);
     anyhow::ensure!(iters >= 1, "--iters must be at least 1");
     let shapes = [("Pendulum-v1", 3usize, 1usize), ("HalfCheetah shape", 17, 6)];
     let make_pool = |n| rayon::ThreadPoolBuilder::new().num_threads(n).start_handler(|_| gpmpc_server::simd::flush_denormals()).build();
     let pool = make_pool(2)?;
     let pool1 = make_pool(1)?;
+    let mut updates = Vec::new();
+    for (label, ds, da) in shapes.into_iter().filter(|_| runs(Part::Updates)) {
+        let u = update_figures(label, ds, da, iters, &pool, &pool1)?;
+        outln!(
+            "{:<18} update (batch 256, horizon 5): {} products, {:.2} GFLOP | 2 threads {:.2} ms, products alone {:.2} ms ({:.0} GFLOP/s): {:.2}x | 1 thread {:.2} ms, products {:.2} ms: {:.2}x | with the RBF MLL step ({} outputs, {} rows) {:.2} ms, floor {:.2} ms: {:.2}x",
+            u.shape, u.products, u.matmul_gflop_per_update, u.update_median_ms, u.products_median_ms, u.products_gflops, u.ratio,
+            u.update_one_thread_median_ms, u.products_one_thread_median_ms, u.ratio_one_thread,
+            u.gp_outputs, u.gp_subsample, u.gp_update_median_ms, u.gp_floor_median_ms, u.gp_ratio
+        );
+        updates.push(u);
+    }
     let running = server::start(ServerConfig { listen: ([127, 0, 0, 1], 0).into(), ..Default::default() }).await?;
     let mut client = GpmpcClient::connect(format!("http://{}", running.addr)).await?;
     let mut all = Vec::new();
     let mut best_effort = Vec::new();
     let mut batches = Vec::new();
-    for (label, ds, da) in shapes.into_iter().filter(|_| !gp_only) {
+    for (label, ds, da) in shapes.into_iter().filter(|_| runs(Part::Plans)) {
         let mut cfg = AgentConfig::default();
         // No seeding phase: every timed call runs the full MPPI.
         cfg.training.seed_steps = 0;
@@ -334,7 +489,7 @@ pub async fn run(iters: usize, json: Option<PathBuf>, gp_only: bool) -> anyhow::
 
     // The GP correction: the same in-process plan with and without it.
     let mut corrected_plans = Vec::new();
-    for (label, ds, da) in shapes {
+    for (label, ds, da) in shapes.into_iter().filter(|_| runs(Part::Gp)) {
         let mut cfg = AgentConfig::default();
         cfg.training.seed_steps = 0;
         let spec = CoreSpec {
@@ -405,7 +560,7 @@ pub async fn run(iters: usize, json: Option<PathBuf>, gp_only: bool) -> anyhow::
     // Full refits: one MLL step + inducing points + caches, on the 2-thread pool.
     let mut refits = Vec::new();
     for (label, n, d, b, m, fps) in
-        [("Pendulum n=3,200 m=256", 3200usize, 4usize, 4usize, 256usize, 0usize), ("Swimmer n=15,000 m=1,024 (4,096 FPS)", 15_000, 10, 9, 1024, 4096)]
+        [("Pendulum n=3,200 m=256", 3200usize, 4usize, 4usize, 256usize, 0usize), ("Swimmer n=15,000 m=1,024 (4,096 FPS)", 15_000, 10, 9, 1024, 4096)].into_iter().filter(|_| runs(Part::Gp))
     {
         let cpu0 = process_cpu_seconds();
         let (_, rep) = pool.install(|| timed_refit(KernelKind::Rbf, n, d, b, m, fps))?;
@@ -440,7 +595,7 @@ pub async fn run(iters: usize, json: Option<PathBuf>, gp_only: bool) -> anyhow::
         refits.push(r);
     }
     if let Some(p) = json {
-        std::fs::write(&p, serde_json::to_string_pretty(&AllFigures { plans: all, batches, best_effort, corrected_plans, refits })?)?;
+        std::fs::write(&p, serde_json::to_string_pretty(&AllFigures { updates, plans: all, batches, best_effort, corrected_plans, refits })?)?;
         outln!("figures: {}", p.display());
     }
     Ok(())

@@ -119,7 +119,8 @@ enum Command {
         #[arg(long)]
         json: Option<PathBuf>,
     },
-    /// Time one Plan in-process and over loopback gRPC, beside its bare matrix products.
+    /// Time one gradient update and one Plan (in-process and over loopback gRPC), the GP
+    /// correction's plans and refits, each beside its bare matrix products.
     Bench {
         /// Plans timed per configuration.
         #[arg(long, default_value_t = 200)]
@@ -127,9 +128,10 @@ enum Command {
         /// Also print the figures as JSON to this file.
         #[arg(long)]
         json: Option<PathBuf>,
-        /// Only the GP-correction figures (corrected plans and refits).
-        #[arg(long)]
-        gp_only: bool,
+        /// Only one part: the updates, the plans (with PlanBatch and best effort), or the GP
+        /// correction (corrected plans and refits).
+        #[arg(long, value_enum)]
+        only: Option<bench::Part>,
     },
 }
 
@@ -270,7 +272,7 @@ fn main() -> anyhow::Result<()> {
                 }
             }
         }
-        Command::Bench { iters, json, gp_only } => runtime.block_on(bench::run(iters, json, gp_only)),
+        Command::Bench { iters, json, only } => runtime.block_on(bench::run(iters, json, only)),
         Command::Rollout { env, seed, actions, out } => rollout::run(&env, seed, &actions, &out),
         Command::BenchEnvs { steps, envs, json } => bench_envs::run(steps, &envs, json.as_deref()),
     }
