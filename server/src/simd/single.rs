@@ -72,6 +72,73 @@ multiversion! {
     }
 }
 
+multiversion! {
+    /// `g ← g · elu'(u)`, from the ELU's output h = elu(u): 1 where h > 0, else h + 1.
+    pub fn elu_grad(g: &mut [f32], h: &[f32]) {
+        for (gv, hv) in g.iter_mut().zip(h) {
+            *gv *= if *hv > 0.0 { 1.0 } else { hv + 1.0 };
+        }
+    }
+}
+
+multiversion! {
+    /// `g ← g · (1 − y²)` for y = tanh(u).
+    pub fn tanh_grad(g: &mut [f32], y: &[f32]) {
+        for (gv, yv) in g.iter_mut().zip(y) {
+            *gv *= 1.0 - yv * yv;
+        }
+    }
+}
+
+multiversion! {
+    /// LayerNorm forward over one column: adds `bias`, and the result to the row sums `sum`.
+    pub fn add_bias_and_sum(v: &mut [f32], bias: f32, sum: &mut [f32]) {
+        for (x, s) in v.iter_mut().zip(sum.iter_mut()) {
+            *x += bias;
+            *s += *x;
+        }
+    }
+}
+
+multiversion! {
+    /// LayerNorm forward over one column: `ss += (v − mean)²` per row.
+    pub fn add_squared_deviations(v: &[f32], mean: &[f32], ss: &mut [f32]) {
+        for ((x, m), s) in v.iter().zip(mean).zip(ss.iter_mut()) {
+            *s += (x - m) * (x - m);
+        }
+    }
+}
+
+multiversion! {
+    /// LayerNorm forward over one column: `v ← (v − mean)·rstd` per row.
+    pub fn normalise(v: &mut [f32], mean: &[f32], rstd: &[f32]) {
+        for ((x, m), r) in v.iter_mut().zip(mean).zip(rstd) {
+            *x = (*x - m) * r;
+        }
+    }
+}
+
+multiversion! {
+    /// LayerNorm backward over one column, first pass: `v ← v·γ`, then `m1 += v`,
+    /// `m2 += v·xhat` per row.
+    pub fn scale_and_sum_with(v: &mut [f32], xhat: &[f32], gamma: f32, m1: &mut [f32], m2: &mut [f32]) {
+        for ((x, xh), (a, b)) in v.iter_mut().zip(xhat).zip(m1.iter_mut().zip(m2.iter_mut())) {
+            *x *= gamma;
+            *a += *x;
+            *b += *x * xh;
+        }
+    }
+}
+
+multiversion! {
+    /// LayerNorm backward over one column, second pass: `v ← rstd·(v − m1·inv − xhat·m2·inv)`.
+    pub fn layer_norm_grad(v: &mut [f32], xhat: &[f32], rstd: &[f32], m1: &[f32], m2: &[f32], inv: f32) {
+        for ((x, xh), (r, (a, b))) in v.iter_mut().zip(xhat).zip(rstd.iter().zip(m1.iter().zip(m2))) {
+            *x = r * (*x - a * inv - xh * b * inv);
+        }
+    }
+}
+
 /// Radial profile of a stationary kernel with unit output scale, as a function of the squared
 /// lengthscale-scaled distance r².
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -6,6 +6,7 @@
 //! products per layer, written out below and checked against finite differences in the tests.
 
 use faer::linalg::matmul::matmul;
+use faer::prelude::{Reborrow, ReborrowMut};
 use faer::{Accum, Mat, MatMut, MatRef, Par};
 use rand::Rng;
 use rand_distr::StandardNormal;
@@ -191,22 +192,27 @@ fn orthogonal(rows: usize, cols: usize, rng: &mut impl Rng) -> Vec<f32> {
     out
 }
 
-/// Activations a forward pass keeps for its backward pass, and the backward pass's scratch.
+/// Activations a forward pass keeps for its backward pass, and the backward pass's buffers.
 /// The caller owns it and reuses it from one update to the next: once the shapes are known a
 /// training step allocates nothing (faer's rule: workspaces passed in, none on hot paths).
 pub struct Tape {
     /// The input rows; callers write them with [`Tape::input`].
     x: Mat<f32>,
-    /// Q only: normalised pre-activations and per-row inverse std of layer 0.
+    /// Q only (else no columns): normalised pre-activations and per-row inverse std of layer 0.
     xhat: Mat<f32>,
     rstd: Vec<f32>,
     h1: Mat<f32>,
     h2: Mat<f32>,
     /// Network output (after the final tanh for a policy).
     pub y: Mat<f32>,
+    /// dL/dy, which the caller writes ([`Tape::output_grad`]) before the backward pass; a
+    /// policy's becomes dL/d(pre-tanh) in it.
+    dy: Mat<f32>,
+    /// Q only: dL/d(LayerNorm output), kept for the γ and β gradients.
+    dv: Mat<f32>,
     dh2: Mat<f32>,
     dh1: Mat<f32>,
-    /// Q only: the LayerNorm backward's two row means.
+    /// Per-row scratch (the LayerNorm's means).
     m1: Vec<f32>,
     m2: Vec<f32>,
 }
@@ -214,7 +220,7 @@ pub struct Tape {
 impl Default for Tape {
     fn default() -> Self {
         let e = || Mat::zeros(0, 0);
-        Self { x: e(), xhat: e(), rstd: Vec::new(), h1: e(), h2: e(), y: e(), dh2: e(), dh1: e(), m1: Vec::new(), m2: Vec::new() }
+        Self { x: e(), xhat: e(), rstd: Vec::new(), h1: e(), h2: e(), y: e(), dy: e(), dv: e(), dh2: e(), dh1: e(), m1: Vec::new(), m2: Vec::new() }
     }
 }
 
@@ -233,6 +239,104 @@ impl Tape {
     pub fn x(&self) -> &Mat<f32> {
         &self.x
     }
+
+    /// dL/dy for [`Net::backward`], shaped as the output of the last forward pass.
+    pub fn output_grad(&mut self) -> &mut Mat<f32> {
+        &mut self.dy
+    }
+
+    /// The output of the last forward pass, and its gradient to fill.
+    pub fn output_and_grad(&mut self) -> (&Mat<f32>, &mut Mat<f32>) {
+        (&self.y, &mut self.dy)
+    }
+
+    /// Views of every per-row buffer.
+    fn rows(&mut self) -> Rows<'_> {
+        Rows {
+            x: self.x.as_ref(),
+            xhat: self.xhat.as_mut(),
+            rstd: &mut self.rstd,
+            h1: self.h1.as_mut(),
+            h2: self.h2.as_mut(),
+            y: self.y.as_mut(),
+            dy: self.dy.as_mut(),
+            dv: self.dv.as_mut(),
+            dh2: self.dh2.as_mut(),
+            dh1: self.dh1.as_mut(),
+            m1: &mut self.m1,
+            m2: &mut self.m2,
+        }
+    }
+}
+
+/// One block of a tape's rows: each row of a pass depends on its own input row only (the
+/// LayerNorm normalises within a row), so blocks run on separate threads with nothing shared.
+struct Rows<'a> {
+    x: MatRef<'a, f32>,
+    xhat: MatMut<'a, f32>,
+    rstd: &'a mut [f32],
+    h1: MatMut<'a, f32>,
+    h2: MatMut<'a, f32>,
+    y: MatMut<'a, f32>,
+    dy: MatMut<'a, f32>,
+    dv: MatMut<'a, f32>,
+    dh2: MatMut<'a, f32>,
+    dh1: MatMut<'a, f32>,
+    m1: &'a mut [f32],
+    m2: &'a mut [f32],
+}
+
+impl<'a> Rows<'a> {
+    fn len(&self) -> usize {
+        self.x.nrows()
+    }
+
+    fn split(self, mid: usize) -> (Rows<'a>, Rows<'a>) {
+        let (x0, x1) = self.x.split_at_row(mid);
+        let (xhat0, xhat1) = self.xhat.split_at_row_mut(mid);
+        let (rstd0, rstd1) = self.rstd.split_at_mut(mid);
+        let (h10, h11) = self.h1.split_at_row_mut(mid);
+        let (h20, h21) = self.h2.split_at_row_mut(mid);
+        let (y0, y1) = self.y.split_at_row_mut(mid);
+        let (dy0, dy1) = self.dy.split_at_row_mut(mid);
+        let (dv0, dv1) = self.dv.split_at_row_mut(mid);
+        let (dh20, dh21) = self.dh2.split_at_row_mut(mid);
+        let (dh10, dh11) = self.dh1.split_at_row_mut(mid);
+        let (m10, m11) = self.m1.split_at_mut(mid);
+        let (m20, m21) = self.m2.split_at_mut(mid);
+        (
+            Rows { x: x0, xhat: xhat0, rstd: rstd0, h1: h10, h2: h20, y: y0, dy: dy0, dv: dv0, dh2: dh20, dh1: dh10, m1: m10, m2: m20 },
+            Rows { x: x1, xhat: xhat1, rstd: rstd1, h1: h11, h2: h21, y: y1, dy: dy1, dv: dv1, dh2: dh21, dh1: dh11, m1: m11, m2: m21 },
+        )
+    }
+}
+
+/// Fewer rows than this per thread are not worth a hand-off.
+const MIN_BLOCK_ROWS: usize = 64;
+
+/// Runs `f` on one block of `rows` (and of `dx`, when given) per thread of the current rayon
+/// pool, blocks of whole 16-row SIMD groups. A block's products are sequential faer products
+/// over its rows; cutting rows never changes the order of any entry's sum, so the bits do not
+/// depend on the thread count (the tests check it). faer's own parallel product does change
+/// them, and at these shapes gains ~1.3× on two threads, against ~1.9× for independent blocks
+/// that hand off once per pass instead of once per product.
+fn in_row_blocks(rows: Rows<'_>, dx: Option<MatMut<'_, f32>>, threads: usize, f: &(dyn Fn(Rows<'_>, Option<MatMut<'_, f32>>) + Sync)) {
+    let n = rows.len();
+    if threads < 2 || n < 2 * MIN_BLOCK_ROWS {
+        f(rows, dx);
+        return;
+    }
+    let left = threads / 2;
+    let mid = (n * left / threads).next_multiple_of(16).min(n);
+    let (r0, r1) = rows.split(mid);
+    let (d0, d1) = match dx {
+        Some(d) => {
+            let (a, b) = d.split_at_row_mut(mid);
+            (Some(a), Some(b))
+        }
+        None => (None, None),
+    };
+    rayon::join(|| in_row_blocks(r0, d0, left, f), || in_row_blocks(r1, d1, threads - left, f));
 }
 
 #[derive(Clone, Debug)]
@@ -249,12 +353,10 @@ pub fn shape(m: &mut Mat<f32>, rows: usize, cols: usize) {
     }
 }
 
-/// `c ← c + a·b` (`accum` Add) or `c ← a·b` (Replace), on every thread of the current rayon
-/// pool: the output is cut into one block of rows (or of columns, when it is wide and short, as
-/// a weight gradient is) per thread, each a sequential faer product. Cutting the output never
-/// changes the order of any entry's sum, so the bits do not depend on the thread count (the
-/// tests check it); faer's own parallel product does change them, and at these shapes (a few
-/// hundred rows, k ≤ 1,536) it gains only ~1.2× on two threads against ~1.9× for the blocks.
+/// `c ← c + a·b` (`accum` Add) or `c ← a·b` (Replace) on every thread of the current rayon
+/// pool: the output cut into one block of rows (or of columns, when it is wide and short) per
+/// thread, each a sequential faer product; as [`in_row_blocks`], the bits do not depend on the
+/// thread count. For the weight gradients, whose inner dimension is the batch.
 fn matmul_blocks(c: MatMut<'_, f32>, accum: Accum, a: MatRef<'_, f32>, b: MatRef<'_, f32>, threads: usize) {
     /// Below this many multiply-adds a product is not worth a hand-off between threads.
     const MIN_SPLIT: usize = 1 << 21;
@@ -265,7 +367,6 @@ fn matmul_blocks(c: MatMut<'_, f32>, accum: Accum, a: MatRef<'_, f32>, b: MatRef
     }
     let left = threads / 2;
     if m >= n {
-        // Blocks of whole SIMD rows (16 f32).
         let mid = (m * left / threads).next_multiple_of(16).min(m);
         let (c0, c1) = c.split_at_row_mut(mid);
         let (a0, a1) = a.split_at_row(mid);
@@ -279,17 +380,25 @@ fn matmul_blocks(c: MatMut<'_, f32>, accum: Accum, a: MatRef<'_, f32>, b: MatRef
     simd::clear_upper_state();
 }
 
-/// `c ← a·b`.
-fn product_into(c: &mut Mat<f32>, a: MatRef<'_, f32>, b: MatRef<'_, f32>) {
-    shape(c, a.nrows(), b.ncols());
-    matmul_blocks(c.as_mut(), Accum::Replace, a, b, rayon::current_num_threads());
+/// `c ← a·b` within one block of rows.
+fn product(c: MatMut<'_, f32>, a: MatRef<'_, f32>, b: MatRef<'_, f32>) {
+    matmul(c, Accum::Replace, a, b, 1.0f32, Par::Seq);
     simd::clear_upper_state();
 }
 
-/// `c ← c + a·b`.
+/// `c ← c + a·b` over the whole batch.
 fn accumulate(c: &mut Mat<f32>, a: MatRef<'_, f32>, b: MatRef<'_, f32>) {
     matmul_blocks(c.as_mut(), Accum::Add, a, b, rayon::current_num_threads());
     simd::clear_upper_state();
+}
+
+/// Column `j` of a column-major view, as a slice.
+fn col_mut<'a>(m: &'a mut MatMut<'_, f32>, j: usize) -> &'a mut [f32] {
+    m.rb_mut().col_mut(j).try_as_col_major_mut().expect("column-major").as_slice_mut()
+}
+
+fn col<'a>(m: &'a MatMut<'_, f32>, j: usize) -> &'a [f32] {
+    m.rb().col(j).try_as_col_major().expect("column-major").as_slice()
 }
 
 /// Columns summed together by [`add_col_sums`] and [`add_col_dots`].
@@ -329,20 +438,16 @@ fn add_col_dots(acc: &mut [f32], a: &Mat<f32>, b: &Mat<f32>) {
 }
 
 /// In place: `g ← g · elu'(u)`, with elu'(u) computed from the ELU output h = elu(u).
-fn elu_backward(g: &mut Mat<f32>, h: &Mat<f32>) {
+fn elu_backward(g: &mut MatMut<'_, f32>, h: &MatMut<'_, f32>) {
     for j in 0..g.ncols() {
-        for (gv, hv) in g.col_as_slice_mut(j).iter_mut().zip(h.col_as_slice(j)) {
-            *gv *= if *hv > 0.0 { 1.0 } else { hv + 1.0 };
-        }
+        simd::elu_grad(col_mut(g, j), col(h, j));
     }
 }
 
 /// In place: `g ← g · (1 − y²)` for y = tanh(u).
-fn tanh_backward(g: &mut Mat<f32>, y: &Mat<f32>) {
+fn tanh_backward(g: &mut MatMut<'_, f32>, y: &MatMut<'_, f32>) {
     for j in 0..g.ncols() {
-        for (gv, yv) in g.col_as_slice_mut(j).iter_mut().zip(y.col_as_slice(j)) {
-            *gv *= 1.0 - yv * yv;
-        }
+        simd::tanh_grad(col_mut(g, j), col(y, j));
     }
 }
 
@@ -368,126 +473,141 @@ impl Net {
         self.p.w[0].nrows()
     }
 
-    /// Forward pass over the tape's input, keeping what the backward pass needs.
+    /// Shapes every buffer of `tape` for its input's rows.
+    fn prepare(&self, tape: &mut Tape) {
+        let (rows, hidden, out) = (tape.x.nrows(), self.p.w[0].ncols(), self.p.w[2].ncols());
+        let q_cols = if self.kind == Kind::Q { hidden } else { 0 };
+        for (m, cols) in [(&mut tape.h1, hidden), (&mut tape.h2, hidden), (&mut tape.dh1, hidden), (&mut tape.dh2, hidden), (&mut tape.xhat, q_cols), (&mut tape.dv, q_cols)] {
+            shape(m, rows, cols);
+        }
+        shape(&mut tape.y, rows, out);
+        shape(&mut tape.dy, rows, out);
+        for v in [&mut tape.rstd, &mut tape.m1, &mut tape.m2] {
+            v.resize(rows, 0.0);
+        }
+    }
+
+    /// Forward pass over the tape's input, keeping what the backward pass needs; blocks of
+    /// rows on every thread of the current pool.
     pub fn forward(&self, tape: &mut Tape) {
-        let Tape { x, xhat, rstd, h1, h2, y, .. } = tape;
-        product_into(h1, x.as_ref(), self.p.w[0].as_ref());
-        let rows = x.nrows();
+        self.prepare(tape);
+        in_row_blocks(tape.rows(), None, rayon::current_num_threads(), &|r, _| self.forward_rows(r));
+    }
+
+    fn forward_rows(&self, r: Rows<'_>) {
+        let Rows { x, mut xhat, rstd, mut h1, mut h2, mut y, m1: mean, m2: var, .. } = r;
+        product(h1.rb_mut(), x, self.p.w[0].as_ref());
+        let hidden = h1.ncols();
         match self.kind {
             Kind::Q => {
-                let hidden = h1.ncols();
-                let mut mean = vec![0.0f32; rows];
+                mean.fill(0.0);
                 for j in 0..hidden {
-                    let b = self.p.b[0][j];
-                    for (m, v) in mean.iter_mut().zip(h1.col_as_slice_mut(j)) {
-                        *v += b;
-                        *m += *v;
-                    }
+                    simd::add_bias_and_sum(col_mut(&mut h1, j), self.p.b[0][j], mean);
                 }
                 mean.iter_mut().for_each(|m| *m /= hidden as f32);
-                let mut var = vec![0.0f32; rows];
+                var.fill(0.0);
                 for j in 0..hidden {
-                    for ((s, v), m) in var.iter_mut().zip(h1.col_as_slice(j)).zip(&mean) {
-                        *s += (v - m) * (v - m);
-                    }
+                    simd::add_squared_deviations(col(&h1, j), mean, var);
                 }
                 // Biased variance and eps 1e-5, as torch.nn.LayerNorm.
-                rstd.clear();
-                rstd.extend(var.iter().map(|s| 1.0 / (s / hidden as f32 + 1e-5).sqrt()));
-                for j in 0..hidden {
-                    for ((v, m), r) in h1.col_as_slice_mut(j).iter_mut().zip(&mean).zip(rstd.iter()) {
-                        *v = (*v - m) * r;
-                    }
+                for (r, s) in rstd.iter_mut().zip(var.iter()) {
+                    *r = 1.0 / (s / hidden as f32 + 1e-5).sqrt();
                 }
-                shape(xhat, rows, hidden);
-                xhat.copy_from(&*h1);
+                for j in 0..hidden {
+                    simd::normalise(col_mut(&mut h1, j), mean, rstd);
+                }
+                xhat.copy_from(h1.rb());
                 for j in 0..hidden {
                     let g = self.p.gamma[j];
-                    let col = h1.col_as_slice_mut(j);
-                    col.iter_mut().for_each(|v| *v *= g);
-                    simd::bias_tanh(col, self.p.beta[j]);
+                    let c = col_mut(&mut h1, j);
+                    c.iter_mut().for_each(|v| *v *= g);
+                    simd::bias_tanh(c, self.p.beta[j]);
                 }
             }
             _ => {
-                for j in 0..h1.ncols() {
-                    simd::bias_elu(h1.col_as_slice_mut(j), self.p.b[0][j]);
+                for j in 0..hidden {
+                    simd::bias_elu(col_mut(&mut h1, j), self.p.b[0][j]);
                 }
             }
         }
-        product_into(h2, h1.as_ref(), self.p.w[1].as_ref());
+        product(h2.rb_mut(), h1.rb(), self.p.w[1].as_ref());
         for j in 0..h2.ncols() {
-            simd::bias_elu(h2.col_as_slice_mut(j), self.p.b[1][j]);
+            simd::bias_elu(col_mut(&mut h2, j), self.p.b[1][j]);
         }
-        product_into(y, h2.as_ref(), self.p.w[2].as_ref());
+        product(y.rb_mut(), h2.rb(), self.p.w[2].as_ref());
         for j in 0..y.ncols() {
             if self.kind == Kind::Policy {
-                simd::bias_tanh(y.col_as_slice_mut(j), self.p.b[2][j]);
+                simd::bias_tanh(col_mut(&mut y, j), self.p.b[2][j]);
             } else {
-                simd::bias_identity(y.col_as_slice_mut(j), self.p.b[2][j]);
+                simd::bias_identity(col_mut(&mut y, j), self.p.b[2][j]);
             }
         }
     }
 
-    /// Backward pass from `dy` (gradient of the loss with respect to the output; used as
-    /// scratch). Adds the parameter gradients to `grads` when given, and writes the gradient
-    /// with respect to the input into `dx` when given.
-    pub fn backward(&self, tape: &mut Tape, dy: &mut Mat<f32>, grads: Option<&mut Params>, dx: Option<&mut Mat<f32>>) {
-        let Tape { x, xhat, rstd, h1, h2, y, dh2, dh1, m1, m2 } = tape;
+    /// Backward pass from the tape's [`Tape::output_grad`]: adds the parameter gradients to
+    /// `grads` when given, and writes the gradient with respect to the input into `dx` when
+    /// given. [`Self::backward_inputs`] then [`Self::add_weight_grads`].
+    pub fn backward(&self, tape: &mut Tape, grads: Option<&mut Params>, dx: Option<&mut Mat<f32>>) {
+        self.backward_inputs(tape, dx);
+        if let Some(g) = grads {
+            self.add_weight_grads(tape, g);
+        }
+    }
+
+    /// The per-row part of the backward pass, in blocks of rows on every thread: the
+    /// gradients with respect to each layer's output, and the input gradient into `dx`.
+    pub fn backward_inputs(&self, tape: &mut Tape, dx: Option<&mut Mat<f32>>) {
+        let dx = dx.map(|dx| {
+            shape(dx, tape.x.nrows(), tape.x.ncols());
+            dx.as_mut()
+        });
+        in_row_blocks(tape.rows(), dx, rayon::current_num_threads(), &|r, dx| self.backward_rows(r, dx));
+    }
+
+    fn backward_rows(&self, r: Rows<'_>, dx: Option<MatMut<'_, f32>>) {
+        let Rows { xhat, rstd, h1, h2, y, mut dy, mut dv, mut dh2, mut dh1, m1, m2, .. } = r;
         if self.kind == Kind::Policy {
-            tanh_backward(dy, y);
+            tanh_backward(&mut dy, &y);
         }
-        let mut grads = grads;
-        if let Some(g) = grads.as_deref_mut() {
-            accumulate(&mut g.w[2], h2.as_ref().transpose(), dy.as_ref());
-            add_col_sums(&mut g.b[2], dy);
-        }
-        product_into(dh2, dy.as_ref(), self.p.w[2].as_ref().transpose());
-        elu_backward(dh2, h2);
-        if let Some(g) = grads.as_deref_mut() {
-            accumulate(&mut g.w[1], h1.as_ref().transpose(), dh2.as_ref());
-            add_col_sums(&mut g.b[1], dh2);
-        }
-        product_into(dh1, dh2.as_ref(), self.p.w[1].as_ref().transpose());
+        product(dh2.rb_mut(), dy.rb(), self.p.w[2].as_ref().transpose());
+        elu_backward(&mut dh2, &h2);
+        product(dh1.rb_mut(), dh2.rb(), self.p.w[1].as_ref().transpose());
         match self.kind {
             Kind::Q => {
-                tanh_backward(dh1, h1);
-                let (rows, hidden) = (dh1.nrows(), dh1.ncols());
-                if let Some(g) = grads.as_deref_mut() {
-                    add_col_dots(&mut g.gamma, dh1, xhat);
-                    add_col_sums(&mut g.beta, dh1);
-                }
+                tanh_backward(&mut dh1, &h1);
+                dv.copy_from(dh1.rb());
                 // dxhat = dv·γ; du = rstd·(dxhat − mean(dxhat) − xhat·mean(dxhat·xhat)).
-                m1.clear();
-                m1.resize(rows, 0.0);
-                m2.clear();
-                m2.resize(rows, 0.0);
-                // Zipped rather than indexed, so the loops vectorise.
+                let hidden = dh1.ncols();
+                m1.fill(0.0);
+                m2.fill(0.0);
                 for j in 0..hidden {
-                    let g = self.p.gamma[j];
-                    let rows = dh1.col_as_slice_mut(j).iter_mut().zip(xhat.col_as_slice(j)).zip(m1.iter_mut().zip(m2.iter_mut()));
-                    for ((v, xh), (a, b)) in rows {
-                        *v *= g;
-                        *a += *v;
-                        *b += *v * xh;
-                    }
+                    simd::scale_and_sum_with(col_mut(&mut dh1, j), col(&xhat, j), self.p.gamma[j], m1, m2);
                 }
                 let inv = 1.0 / hidden as f32;
                 for j in 0..hidden {
-                    let rows = dh1.col_as_slice_mut(j).iter_mut().zip(xhat.col_as_slice(j)).zip(rstd.iter().zip(m1.iter().zip(m2.iter())));
-                    for ((v, xh), (r, (a, b))) in rows {
-                        *v = r * (*v - a * inv - xh * b * inv);
-                    }
+                    simd::layer_norm_grad(col_mut(&mut dh1, j), col(&xhat, j), rstd, m1, m2, inv);
                 }
             }
-            _ => elu_backward(dh1, h1),
-        }
-        if let Some(g) = grads {
-            accumulate(&mut g.w[0], x.as_ref().transpose(), dh1.as_ref());
-            add_col_sums(&mut g.b[0], dh1);
+            _ => elu_backward(&mut dh1, &h1),
         }
         if let Some(dx) = dx {
-            product_into(dx, dh1.as_ref(), self.p.w[0].as_ref().transpose());
+            product(dx, dh1.rb(), self.p.w[0].as_ref().transpose());
         }
+    }
+
+    /// Adds the weight, bias (and LayerNorm) gradients of the last [`Self::backward_inputs`]
+    /// to `g`: sums over the whole batch, so per output block rather than per row block.
+    pub fn add_weight_grads(&self, tape: &Tape, g: &mut Params) {
+        accumulate(&mut g.w[2], tape.h2.as_ref().transpose(), tape.dy.as_ref());
+        add_col_sums(&mut g.b[2], &tape.dy);
+        accumulate(&mut g.w[1], tape.h1.as_ref().transpose(), tape.dh2.as_ref());
+        add_col_sums(&mut g.b[1], &tape.dh2);
+        if self.kind == Kind::Q {
+            add_col_dots(&mut g.gamma, &tape.dv, &tape.xhat);
+            add_col_sums(&mut g.beta, &tape.dv);
+        }
+        accumulate(&mut g.w[0], tape.x.as_ref().transpose(), tape.dh1.as_ref());
+        add_col_sums(&mut g.b[0], &tape.dh1);
     }
 
     pub fn zero_grads(&self) -> Params {
@@ -547,22 +667,40 @@ impl Net {
     }
 }
 
-/// Runs only `products`, one after another, each on every thread of the current pool as a
-/// training step runs them, on buffers allocated once: the floor under a training step.
+/// Runs only `products` on buffers allocated once, on every thread of the current pool with a
+/// single hand-off: each thread computes its block of every product in turn (rows of the
+/// output, or columns of a wide, short one). The floor under a training step: the same
+/// products at the rate this machine reaches when nothing else is done between them.
 pub fn run_products(products: &[Product]) {
     let side = |f: fn(&Product) -> usize| products.iter().map(f).max().unwrap_or(0);
-    let rows = side(|p| p.m.max(p.k)).max(1);
-    let cols = side(|p| p.k.max(p.n)).max(1);
-    let (a, b) = (Mat::<f32>::zeros(rows, cols), Mat::<f32>::zeros(rows, cols));
-    let mut c = Mat::<f32>::zeros(side(|p| p.m).max(1), side(|p| p.n).max(1));
-    for p in products {
-        let a = if p.a_transposed { a.as_ref().submatrix(0, 0, p.k, p.m).transpose() } else { a.as_ref().submatrix(0, 0, p.m, p.k) };
-        let b = if p.b_transposed { b.as_ref().submatrix(0, 0, p.n, p.k).transpose() } else { b.as_ref().submatrix(0, 0, p.k, p.n) };
-        let accum = if p.accumulate { Accum::Add } else { Accum::Replace };
-        matmul_blocks(c.as_mut().submatrix_mut(0, 0, p.m, p.n), accum, a, b, rayon::current_num_threads());
-    }
-    simd::clear_upper_state();
-    std::hint::black_box(&c);
+    let (a, b) = {
+        let (rows, cols) = (side(|p| p.m.max(p.k)).max(1), side(|p| p.k.max(p.n)).max(1));
+        (Mat::<f32>::zeros(rows, cols), Mat::<f32>::zeros(rows, cols))
+    };
+    let threads = rayon::current_num_threads();
+    let block = |t: usize| {
+        let mut c = Mat::<f32>::zeros(side(|p| p.m).max(1), side(|p| p.n).max(1));
+        for p in products {
+            // This thread's block of the output: rows, or columns of a wide, short output.
+            let cut = |len: usize| {
+                let per = len.div_ceil(threads).next_multiple_of(16);
+                ((t * per).min(len), ((t + 1) * per).min(len))
+            };
+            let (rows, cols) = if p.m >= p.n { (cut(p.m), (0, p.n)) } else { ((0, p.m), cut(p.n)) };
+            let (m, n) = (rows.1 - rows.0, cols.1 - cols.0);
+            if m == 0 || n == 0 {
+                continue;
+            }
+            let a = if p.a_transposed { a.as_ref().submatrix(0, rows.0, p.k, m).transpose() } else { a.as_ref().submatrix(rows.0, 0, m, p.k) };
+            let b = if p.b_transposed { b.as_ref().submatrix(cols.0, 0, n, p.k).transpose() } else { b.as_ref().submatrix(0, cols.0, p.k, n) };
+            let accum = if p.accumulate { Accum::Add } else { Accum::Replace };
+            matmul(c.as_mut().submatrix_mut(0, 0, m, n), accum, a, b, 1.0f32, Par::Seq);
+        }
+        simd::clear_upper_state();
+        std::hint::black_box(&c);
+    };
+    use rayon::prelude::*;
+    (0..threads).into_par_iter().for_each(block);
 }
 
 /// Adam (torch defaults: β = (0.9, 0.999), ε = 1e-8, no weight decay).
@@ -655,7 +793,8 @@ mod tests {
             net.forward(&mut tape);
             let mut grads = net.zero_grads();
             let mut dx = Mat::zeros(0, 0);
-            net.backward(&mut tape, &mut c.clone(), Some(&mut grads), Some(&mut dx));
+            tape.output_grad().copy_from(&c);
+            net.backward(&mut tape, Some(&mut grads), Some(&mut dx));
 
             let eps = 1e-2f32;
             let mut worst = 0.0f64;

@@ -94,19 +94,15 @@ struct UpdateWork {
     dyn_tapes: Vec<Tape>,
     /// Reward, Q1, Q2 over every step's (z_t, a_t); their output and input gradients.
     heads: [Tape; 3],
-    d_heads: [Mat<f32>; 3],
     dx_heads: [Mat<f32>; 3],
-    /// dL/dz_{t+1} and the dynamics' input gradient at step t + 1.
-    dz: Mat<f32>,
+    /// The dynamics' input gradient at step t + 1.
     dx_dyn: Mat<f32>,
     /// The policy step: π over every z_t, its noisy actions and clamp mask, the twin Qs there.
     pi: Tape,
     pi_a: Mat<f32>,
     pi_pass: Mat<f32>,
     pi_q: [Tape; 2],
-    pi_d: [Mat<f32>; 2],
     pi_dx: [Mat<f32>; 2],
-    d_a: Mat<f32>,
 }
 
 impl Default for UpdateWork {
@@ -121,17 +117,13 @@ impl Default for UpdateWork {
             target_q: Default::default(),
             dyn_tapes: Vec::new(),
             heads: Default::default(),
-            d_heads: [e(), e(), e()],
             dx_heads: [e(), e(), e()],
-            dz: e(),
             dx_dyn: e(),
             pi: Tape::default(),
             pi_a: e(),
             pi_pass: e(),
             pi_q: Default::default(),
-            pi_d: [e(), e()],
             pi_dx: [e(), e()],
-            d_a: e(),
         }
     }
 }
@@ -414,35 +406,28 @@ impl WorldModel {
         let g_rew: Vec<f32> = (0..n).map(|i| gate(reward_loss[i], c.reward_coef, b.weights[i])).collect();
         let g_val: Vec<f32> = (0..n).map(|i| gate(value_loss[i], c.value_coef, b.weights[i])).collect();
 
-        let heads_grad = |d: &mut Mat<f32>, y: &Mat<f32>, gate: &[f32], goal: &[f32]| {
-            shape(d, h * n, 1);
+        let heads_grad = |tape: &mut Tape, gate: &[f32], goal: &[f32]| {
+            let (y, d) = tape.output_and_grad();
             for r in 0..h * n {
                 d[(r, 0)] = gate[r % n] * rho_t[r / n] * 2.0 * (y[(r, 0)] - goal[r]);
             }
         };
-        let [d_r, d_q1, d_q2] = &mut w.d_heads;
-        heads_grad(d_r, ry, &g_rew, &b.rewards);
-        heads_grad(d_q1, q1y, &g_val, &target);
-        heads_grad(d_q2, q2y, &g_val, &target);
         let [r_tape, q1_tape, q2_tape] = &mut w.heads;
+        heads_grad(r_tape, &g_rew, &b.rewards);
+        heads_grad(q1_tape, &g_val, &target);
+        heads_grad(q2_tape, &g_val, &target);
         let [dx_r, dx_q1, dx_q2] = &mut w.dx_heads;
         let (reward, q1, q2) = (&mut self.reward, &mut self.q1, &mut self.q2);
         rayon::join(
-            || reward.net.backward(r_tape, d_r, Some(&mut reward.grads), Some(dx_r)),
-            || {
-                rayon::join(
-                    || q1.net.backward(q1_tape, d_q1, Some(&mut q1.grads), Some(dx_q1)),
-                    || q2.net.backward(q2_tape, d_q2, Some(&mut q2.grads), Some(dx_q2)),
-                )
-            },
+            || reward.net.backward(r_tape, Some(&mut reward.grads), Some(dx_r)),
+            || rayon::join(|| q1.net.backward(q1_tape, Some(&mut q1.grads), Some(dx_q1)), || q2.net.backward(q2_tape, Some(&mut q2.grads), Some(dx_q2))),
         );
 
         // Backpropagation through time of the dynamics.
         let [dx_r, dx_q1, dx_q2] = &w.dx_heads;
-        shape(&mut w.dz, n, ds);
         for t in (0..h).rev() {
             // dL/dz_{t+1}: consistency at t, plus heads and dynamics at t+1 when t+1 < H.
-            let z_next = &w.dyn_tapes[t].y;
+            let (z_next, dz) = w.dyn_tapes[t].output_and_grad();
             for d in 0..ds {
                 for i in 0..n {
                     let mut g = g_cons[i] * rho_t[t] * 2.0 / ds as f32 * (z_next[(i, d)] - w.obs[t + 1][(i, d)]);
@@ -451,11 +436,11 @@ impl WorldModel {
                         g += dx_r[(r, d)] + dx_q1[(r, d)] + dx_q2[(r, d)];
                         g += w.dx_dyn[(i, d)];
                     }
-                    w.dz[(i, d)] = g;
+                    dz[(i, d)] = g;
                 }
             }
             let dx = if t > 0 { Some(&mut w.dx_dyn) } else { None };
-            self.dynamics.net.backward(&mut w.dyn_tapes[t], &mut w.dz, Some(&mut self.dynamics.grads), dx);
+            self.dynamics.net.backward(&mut w.dyn_tapes[t], Some(&mut self.dynamics.grads), dx);
         }
         let clip = c.grad_clip_norm;
         self.dynamics.step(clip);
@@ -476,14 +461,13 @@ impl WorldModel {
         p2.set_input(p1.x().as_ref());
         rayon::join(|| self.q1.net.forward(p1), || self.q2.net.forward(p2));
         let mut policy_loss = 0.0f32;
-        let [d1, d2] = &mut w.pi_d;
-        shape(d1, rows, 1);
-        shape(d2, rows, 1);
+        let [p1, p2] = &mut w.pi_q;
+        let ((v1s, d1), (v2s, d2)) = (p1.output_and_grad(), p2.output_and_grad());
         d1.fill(0.0);
         d2.fill(0.0);
         for r in 0..rows {
             let wr = rho_t[r / n] / n as f32;
-            let (v1, v2) = (w.pi_q[0].y[(r, 0)], w.pi_q[1].y[(r, 0)]);
+            let (v1, v2) = (v1s[(r, 0)], v2s[(r, 0)]);
             policy_loss -= wr * v1.min(v2);
             if v1 <= v2 {
                 d1[(r, 0)] = -wr;
@@ -491,16 +475,15 @@ impl WorldModel {
                 d2[(r, 0)] = -wr;
             }
         }
-        let [p1, p2] = &mut w.pi_q;
         let [dx1, dx2] = &mut w.pi_dx;
-        rayon::join(|| self.q1.net.backward(p1, d1, None, Some(dx1)), || self.q2.net.backward(p2, d2, None, Some(dx2)));
-        shape(&mut w.d_a, rows, da);
+        rayon::join(|| self.q1.net.backward(p1, None, Some(dx1)), || self.q2.net.backward(p2, None, Some(dx2)));
+        let d_a = w.pi.output_grad();
         for k in 0..da {
             for r in 0..rows {
-                w.d_a[(r, k)] = (dx1[(r, ds + k)] + dx2[(r, ds + k)]) * w.pi_pass[(r, k)];
+                d_a[(r, k)] = (dx1[(r, ds + k)] + dx2[(r, ds + k)]) * w.pi_pass[(r, k)];
             }
         }
-        self.policy.net.backward(&mut w.pi, &mut w.d_a, Some(&mut self.policy.grads), None);
+        self.policy.net.backward(&mut w.pi, Some(&mut self.policy.grads), None);
         self.policy.step(clip);
 
         self.q1_target.p.polyak_from(&self.q1.net.p, c.tau);
