@@ -120,8 +120,18 @@ struct UpdateFigures {
     gp_ratio: f64,
 }
 
+/// One figure beside the Python reference's same figure, measured in the same sitting.
+#[derive(Serialize)]
+struct AgainstReference {
+    figure: String,
+    gpmpc_ms: f64,
+    reference_ms: f64,
+    ratio: f64,
+}
+
 #[derive(Serialize)]
 struct AllFigures {
+    against_reference: Vec<AgainstReference>,
     updates: Vec<UpdateFigures>,
     plans: Vec<Figures>,
     batches: Vec<BatchFigures>,
@@ -351,7 +361,37 @@ pub enum Part {
     Gp,
 }
 
-pub async fn run(iters: usize, json: Option<PathBuf>, only: Option<Part>) -> anyhow::Result<()> {
+/// The figures both benches have: (label, ours, the key of `ref_bench.py`'s `summary_ms`).
+fn against_reference(path: &std::path::Path, all: &AllFigures) -> anyhow::Result<Vec<AgainstReference>> {
+    let text = std::fs::read_to_string(path).map_err(|e| anyhow::anyhow!("--reference {}: {e}", path.display()))?;
+    let json: serde_json::Value = serde_json::from_str(&text).map_err(|e| anyhow::anyhow!("--reference {}: {e}", path.display()))?;
+    let summary = json.get("summary_ms").ok_or_else(|| anyhow::anyhow!("--reference {}: no summary_ms (not a ref_bench.py report)", path.display()))?;
+    let mut ours: Vec<(String, f64, &str)> = Vec::new();
+    for (shape, key) in [("Pendulum-v1", "pendulum"), ("HalfCheetah shape", "halfcheetah")] {
+        if let Some(p) = all.plans.iter().find(|p| p.shape == shape) {
+            ours.push((format!("{shape}: TD-MPC plan"), p.in_process_median_ms, if key == "pendulum" { "pendulum_tdmpc_plan_median" } else { "halfcheetah_tdmpc_plan_median" }));
+        }
+        if let Some(u) = all.updates.iter().find(|u| u.shape == shape) {
+            ours.push((format!("{shape}: TD-MPC update"), u.update_median_ms, if key == "pendulum" { "pendulum_tdmpc_update_median" } else { "halfcheetah_tdmpc_update_median" }));
+            ours.push((format!("{shape}: RBF update"), u.gp_update_median_ms, if key == "pendulum" { "pendulum_rbf_update_median" } else { "halfcheetah_rbf_update_median" }));
+        }
+        if let Some(c) = all.corrected_plans.iter().find(|c| c.shape == shape && c.kernel == "Rbf" && c.inducing_points == 256) {
+            ours.push((format!("{shape}: RBF plan, m = 256"), c.corrected_median_ms, if key == "pendulum" { "pendulum_rbf_plan_median" } else { "halfcheetah_rbf_plan_median" }));
+        }
+        if let Some(r) = all.refits.iter().find(|r| r.label.starts_with(if key == "pendulum" { "Pendulum" } else { "HalfCheetah" })) {
+            ours.push((format!("{shape}: RBF refit (n = 3,200, m = 256)"), r.total_s * 1e3, if key == "pendulum" { "pendulum_rbf_cache" } else { "halfcheetah_rbf_cache" }));
+        }
+    }
+    Ok(ours
+        .into_iter()
+        .filter_map(|(figure, gpmpc_ms, key)| {
+            let reference_ms = summary.get(key)?.as_f64()?;
+            Some(AgainstReference { figure, gpmpc_ms, reference_ms, ratio: gpmpc_ms / reference_ms })
+        })
+        .collect())
+}
+
+pub async fn run(iters: usize, json: Option<PathBuf>, only: Option<Part>, reference: Option<PathBuf>) -> anyhow::Result<()> {
     let runs = |part: Part| only.is_none_or(|o| o == part);
     anyhow::ensure!(iters >= 1, "--iters must be at least 1");
     let shapes = [("Pendulum-v1", 3usize, 1usize), ("HalfCheetah shape", 17, 6)];
@@ -560,7 +600,11 @@ pub async fn run(iters: usize, json: Option<PathBuf>, only: Option<Part>) -> any
     // Full refits: one MLL step + inducing points + caches, on the 2-thread pool.
     let mut refits = Vec::new();
     for (label, n, d, b, m, fps) in
-        [("Pendulum n=3,200 m=256", 3200usize, 4usize, 4usize, 256usize, 0usize), ("Swimmer n=15,000 m=1,024 (4,096 FPS)", 15_000, 10, 9, 1024, 4096)].into_iter().filter(|_| runs(Part::Gp))
+        [
+            ("Pendulum n=3,200 m=256", 3200usize, 4usize, 4usize, 256usize, 0usize),
+            ("HalfCheetah n=3,200 m=256 (4,096 FPS)", 3200, 23, 18, 256, 4096),
+            ("Swimmer n=15,000 m=1,024 (4,096 FPS)", 15_000, 10, 9, 1024, 4096),
+        ].into_iter().filter(|_| runs(Part::Gp))
     {
         let cpu0 = process_cpu_seconds();
         let (_, rep) = pool.install(|| timed_refit(KernelKind::Rbf, n, d, b, m, fps))?;
@@ -594,8 +638,15 @@ pub async fn run(iters: usize, json: Option<PathBuf>, only: Option<Part>) -> any
         );
         refits.push(r);
     }
+    let mut figures = AllFigures { against_reference: Vec::new(), updates, plans: all, batches, best_effort, corrected_plans, refits };
+    if let Some(path) = reference {
+        figures.against_reference = against_reference(&path, &figures)?;
+        for a in &figures.against_reference {
+            outln!("{:<48} gpmpc {:>9.2} ms | reference {:>9.2} ms | {:.2}x", a.figure, a.gpmpc_ms, a.reference_ms, a.ratio);
+        }
+    }
     if let Some(p) = json {
-        std::fs::write(&p, serde_json::to_string_pretty(&AllFigures { updates, plans: all, batches, best_effort, corrected_plans, refits })?)?;
+        std::fs::write(&p, serde_json::to_string_pretty(&figures)?)?;
         outln!("figures: {}", p.display());
     }
     Ok(())

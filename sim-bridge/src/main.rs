@@ -132,6 +132,10 @@ enum Command {
         /// correction (corrected plans and refits).
         #[arg(long, value_enum)]
         only: Option<bench::Part>,
+        /// The Python reference's figures from the same sitting (`ref_bench.py --json`): print
+        /// and record the gpmpc/reference ratio of every figure both have.
+        #[arg(long)]
+        reference: Option<PathBuf>,
     },
 }
 
@@ -272,7 +276,7 @@ fn main() -> anyhow::Result<()> {
                 }
             }
         }
-        Command::Bench { iters, json, only } => runtime.block_on(bench::run(iters, json, only)),
+        Command::Bench { iters, json, only, reference } => runtime.block_on(bench::run(iters, json, only, reference)),
         Command::Rollout { env, seed, actions, out } => rollout::run(&env, seed, &actions, &out),
         Command::BenchEnvs { steps, envs, json } => bench_envs::run(steps, &envs, json.as_deref()),
     }

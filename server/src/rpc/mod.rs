@@ -87,6 +87,16 @@ fn deadline_exceeded(what: &str) -> Status {
     Status::deadline_exceeded(format!("{what} could not finish before the request deadline"))
 }
 
+/// The status of a planning job's answer (see `spawn_planning`).
+fn planning_outcome<T>(outcome: Result<Result<T, PlanError>, tokio::sync::oneshot::error::RecvError>, what: &str) -> Result<T, Status> {
+    match outcome {
+        Ok(Ok(t)) => Ok(t),
+        Ok(Err(PlanError::DeadlineExceeded | PlanError::Abandoned | PlanError::OutOfTime)) => Err(deadline_exceeded(what)),
+        Ok(Err(PlanError::Panicked(why))) => Err(Status::internal(format!("the planner failed: {why}"))),
+        Err(_) => Err(Status::internal("the planner dropped the request")),
+    }
+}
+
 #[tonic::async_trait]
 impl Planner for PlannerService {
     async fn create_session(&self, request: Request<pb::CreateSessionRequest>) -> Result<Response<pb::CreateSessionResponse>, Status> {
@@ -209,40 +219,12 @@ impl PlannerService {
             }
         }
         let pool_permit = self.admission.enter_pool()?;
-        let (tx, rx) = tokio::sync::oneshot::channel();
-        let job_session = session.clone();
         let obs = r.observation.clone();
         let (episode_start, explore) = (r.episode_start, r.explore);
-        let admitted = Instant::now();
         let abandoned = Arc::new(AtomicBool::new(false));
         let _abandon_on_drop = AbandonOnDrop(abandoned.clone());
-        self.pool.spawn(move || {
-            // The pool's place leaves with the job: a plan whose caller gave up still holds it
-            // until the pool has dropped the job, so the bound is the pool's true queue. The
-            // session's place stays with the call (released when it is answered or abandoned).
-            let permits = pool_permit;
-            metrics().plan_queue_wait.observe(admitted.elapsed().as_secs_f64());
-            if tx.is_closed() {
-                return; // the caller went away (deadline or cancel) while this waited
-            }
-            metrics().plans_running.inc();
-            let running = GaugeGuard(&metrics().plans_running);
-            // A panic is caught here, at the pool's edge: the caller gets INTERNAL and every
-            // other session keeps its planner.
-            let limits = PlanLimits { deadline, best_effort_by, abandoned: Some(&abandoned) };
-            let result =
-                std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| job_session.plan(&obs, episode_start, explore, limits))).unwrap_or_else(|p| {
-                    metrics().panics_caught.inc();
-                    let why = crate::panic_message(&*p);
-                    tracing::error!(session = %job_session.id, panic = %why, "a plan panicked");
-                    Err(PlanError::Panicked(why))
-                });
-            if matches!(result, Err(PlanError::Abandoned)) {
-                metrics().plans_abandoned.inc();
-            }
-            // Released before the answer leaves, so the caller's next plan finds its place free.
-            drop((running, permits));
-            let _ = tx.send(result);
+        let rx = self.spawn_planning(pool_permit, session.clone(), "a plan", move |s| {
+            s.plan(&obs, episode_start, explore, PlanLimits { deadline, best_effort_by, abandoned: Some(&abandoned) })
         });
         let _session_place = session_permit;
         let outcome = match (best_effort_by, deadline) {
@@ -258,18 +240,51 @@ impl PlannerService {
             },
             (None, None) => rx.await,
         };
-        match outcome {
-            Ok(Ok(p)) => {
-                if p.cut_short {
-                    metrics().plans_cut_short.inc();
-                    session.count_cut_short();
-                }
-                Ok(Response::new(plan_response(p)))
-            }
-            Ok(Err(PlanError::DeadlineExceeded | PlanError::Abandoned | PlanError::OutOfTime)) => Err(deadline_exceeded("the plan")),
-            Ok(Err(PlanError::Panicked(why))) => Err(Status::internal(format!("the planner failed: {why}"))),
-            Err(_) => Err(Status::internal("the planner dropped the request")),
+        let p = planning_outcome(outcome, "the plan")?;
+        if p.cut_short {
+            metrics().plans_cut_short.inc();
+            session.count_cut_short();
         }
+        Ok(Response::new(plan_response(p)))
+    }
+
+    /// Runs `job` on the planning pool for one call and returns where its result arrives. The
+    /// pool's place leaves with the job: a plan whose caller gave up still holds it until the
+    /// pool has dropped the job, so the bound is the pool's true queue (the session's place
+    /// stays with the call). A job whose caller went away while it waited never starts, and a
+    /// panic is caught at the pool's edge: the caller gets INTERNAL and every other session
+    /// keeps its planner.
+    fn spawn_planning<T: Send + 'static>(
+        &self,
+        pool_permit: admission::PoolPermit,
+        session: Arc<Session>,
+        what: &'static str,
+        job: impl FnOnce(&Session) -> Result<T, PlanError> + Send + 'static,
+    ) -> tokio::sync::oneshot::Receiver<Result<T, PlanError>> {
+        let (tx, rx) = tokio::sync::oneshot::channel();
+        let admitted = Instant::now();
+        self.pool.spawn(move || {
+            let permits = pool_permit;
+            metrics().plan_queue_wait.observe(admitted.elapsed().as_secs_f64());
+            if tx.is_closed() {
+                return; // the caller went away (deadline or cancel) while this waited
+            }
+            metrics().plans_running.inc();
+            let running = GaugeGuard(&metrics().plans_running);
+            let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| job(&session))).unwrap_or_else(|p| {
+                metrics().panics_caught.inc();
+                let why = crate::panic_message(&*p);
+                tracing::error!(session = %session.id, panic = %why, "{what} panicked");
+                Err(PlanError::Panicked(why))
+            });
+            if matches!(result, Err(PlanError::Abandoned)) {
+                metrics().plans_abandoned.inc();
+            }
+            // Released before the answer leaves, so the caller's next plan finds its place free.
+            drop((running, permits));
+            let _ = tx.send(result);
+        });
+        rx
     }
 
     async fn stream_transitions_inner(&self, request: Request<Streaming<pb::Transition>>) -> Result<Response<pb::StreamTransitionsResponse>, Status> {
@@ -483,40 +498,20 @@ impl PlannerService {
             }
         }
         let pool_permit = self.admission.enter_pool()?;
-        let (tx, rx) = tokio::sync::oneshot::channel();
-        let job_session = session.clone();
         let observations: Vec<Vec<f32>> = r.observations.into_iter().map(|o| o.values).collect();
         let explore = r.explore;
         let abandoned = Arc::new(AtomicBool::new(false));
         let _abandon_on_drop = AbandonOnDrop(abandoned.clone());
-        let job_abandoned = abandoned.clone();
-        self.pool.spawn(move || {
-            let permits = pool_permit;
-            if tx.is_closed() {
-                return;
-            }
-            let limits = PlanLimits { deadline, best_effort_by: None, abandoned: Some(&job_abandoned) };
-            let result =
-                std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| job_session.plan_batch(&observations, explore, limits))).unwrap_or_else(|p| {
-                    metrics().panics_caught.inc();
-                    let why = crate::panic_message(&*p);
-                    tracing::error!(session = %job_session.id, panic = %why, "a plan batch panicked");
-                    Err(PlanError::Panicked(why))
-                });
-            drop(permits);
-            let _ = tx.send(result);
+        let rx = self.spawn_planning(pool_permit, session.clone(), "a plan batch", move |s| {
+            s.plan_batch(&observations, explore, PlanLimits { deadline, best_effort_by: None, abandoned: Some(&abandoned) })
         });
         let _session_place = session_permit;
         let outcome = match deadline {
             Some(d) => tokio::time::timeout_at(d.into(), rx).await.map_err(|_| deadline_exceeded("the plan batch"))?,
             None => rx.await,
         };
-        match outcome {
-            Ok(Ok(plans)) => Ok(Response::new(pb::PlanBatchResponse { plans: plans.into_iter().map(plan_response).collect() })),
-            Ok(Err(PlanError::DeadlineExceeded | PlanError::Abandoned | PlanError::OutOfTime)) => Err(deadline_exceeded("the plan batch")),
-            Ok(Err(PlanError::Panicked(why))) => Err(Status::internal(format!("the planner failed: {why}"))),
-            Err(_) => Err(Status::internal("the planner dropped the request")),
-        }
+        let plans = planning_outcome(outcome, "the plan batch")?;
+        Ok(Response::new(pb::PlanBatchResponse { plans: plans.into_iter().map(plan_response).collect() }))
     }
 
     async fn export_model_inner(&self, r: pb::ExportModelRequest) -> Result<Response<<Self as Planner>::ExportModelStream>, Status> {
