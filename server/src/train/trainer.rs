@@ -64,9 +64,11 @@ struct Trainer {
     model: WorldModel,
     rng: rand_pcg::Pcg64,
     checkpointing: Option<Checkpointing>,
-    /// The GP fitter and the session's own threads for its parallel work: refits never queue
-    /// in front of plans on the planning pool; the OS shares the cores.
-    gp: Option<(GpFitter, rayon::ThreadPool)>,
+    /// The session's own threads for its updates' row blocks and the GP's parallel work, at
+    /// the trainer thread's nice value: training never queues in front of plans on the
+    /// planning pool nor waits behind another session's refit.
+    pool: rayon::ThreadPool,
+    gp: Option<GpFitter>,
     /// Version of the latest published snapshot.
     version: u64,
     /// Whether a correction is live: then new weights reach the planner only with the refit
@@ -94,29 +96,33 @@ impl Trainer {
             Some(r) => (Some(r.fitter), r.published),
             None => (None, None),
         };
-        let gp = match cfg.gp.kernel_kind() {
-            None => None,
-            Some(kind) => {
-                let pool = rayon::ThreadPoolBuilder::new()
-                    .num_threads(std::thread::available_parallelism().map_or(2, |n| n.get()))
-                    .thread_name(|i| format!("gp-refit-{i}"))
-                    .start_handler(|_| crate::simd::flush_denormals())
-                    .build();
-                match pool {
-                    Ok(pool) => {
-                        let mut fitter = restored_fitter.unwrap_or_else(|| GpFitter::new(kind, model.obs_dim(), model.act_dim(), &cfg.gp, seed));
-                        fitter.cancel_on(shared.shutdown.clone());
-                        Some((fitter, pool))
-                    }
-                    Err(e) => {
-                        *shared.state.lock() = TrainerState::Failed(format!("could not start the refit threads: {e}"));
-                        return None;
-                    }
+        // As the trainer's own thread: a lockstep plan waits for its trainer, so only real-time
+        // sessions' training runs below planning.
+        let lockstep = cfg.mode == crate::config::Mode::Lockstep;
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(std::thread::available_parallelism().map_or(2, |n| n.get()))
+            .thread_name(|i| format!("trainer-{i}"))
+            .start_handler(move |_| {
+                crate::simd::flush_denormals();
+                if !lockstep {
+                    crate::sched::enter_trainer_thread();
                 }
+            })
+            .build();
+        let pool = match pool {
+            Ok(pool) => pool,
+            Err(e) => {
+                *shared.state.lock() = TrainerState::Failed(format!("could not start the training threads: {e}"));
+                return None;
             }
         };
+        let gp = cfg.gp.kernel_kind().map(|kind| {
+            let mut fitter = restored_fitter.unwrap_or_else(|| GpFitter::new(kind, model.obs_dim(), model.act_dim(), &cfg.gp, seed));
+            fitter.cancel_on(shared.shutdown.clone());
+            fitter
+        });
         let gp_published = gp_checkpoint.is_some();
-        Some(Self { shared, cfg, model, rng, checkpointing, gp, version, gp_published, gp_checkpoint, refit_trigger: None })
+        Some(Self { shared, cfg, model, rng, checkpointing, pool, gp, version, gp_published, gp_checkpoint, refit_trigger: None })
     }
 
     fn run(mut self) {
@@ -202,7 +208,8 @@ impl Trainer {
     /// Refits the GP on the residuals of the current weights and publishes weights and
     /// correction together; a failed or non-finite refit is reported and never published.
     fn refit_and_publish(&mut self, done: u64, refits_due: u64) {
-        let Some((fitter, pool)) = self.gp.as_mut() else { return };
+        let Some(fitter) = self.gp.as_mut() else { return };
+        let pool = &self.pool;
         let shared = &self.shared;
         let snap = self.model.snapshot(self.version + 1, done);
         let failing = shared.take_fault(Fault::FailingCholesky);
@@ -269,7 +276,7 @@ impl Trainer {
         if shared.take_fault(Fault::Panic) {
             panic!("injected fault: a training step panicked");
         }
-        let outcome = match self.model.update(&batch, &mut self.rng) {
+        let outcome = match self.pool.install(|| self.model.update(&batch, &mut self.rng)) {
             Ok(o) => o,
             Err(e) => {
                 tracing::error!(error = %e, "training step failed; the trainer stops");
@@ -279,8 +286,8 @@ impl Trainer {
         };
         shared.replay.lock().update_priorities(&slots, &outcome.priorities);
         *shared.losses.lock() = outcome.losses;
-        if let Some((fitter, pool)) = self.gp.as_mut() {
-            pool.install(|| fitter.hyper_steps(&shared.replay, &self.model));
+        if let Some(fitter) = self.gp.as_mut() {
+            self.pool.install(|| fitter.hyper_steps(&shared.replay, &self.model));
         }
         let done = done + 1;
         shared.updates_done.store(done, Ordering::SeqCst);
