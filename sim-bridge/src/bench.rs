@@ -271,15 +271,8 @@ fn update_figures(label: &str, ds: usize, da: usize, iters: usize, pool: &rayon:
     let mut wm = WorldModel::new(ds, da, &cfg, &mut rng)?;
     let (h, n) = (cfg.planner.horizon as usize, cfg.training.batch_size as usize);
     let mut r = |len: usize| (0..len).map(|_| rng.random_range(-1.0f32..1.0)).collect::<Vec<f32>>();
-    let batch = Batch {
-        horizon: h,
-        batch: n,
-        obs: r((h + 1) * n * ds),
-        actions: r(h * n * da),
-        rewards: r(h * n),
-        continues: vec![1.0; h * n],
-        weights: vec![1.0; n],
-    };
+    let batch =
+        Batch { horizon: h, batch: n, obs: r((h + 1) * n * ds), actions: r(h * n * da), rewards: r(h * n), continues: vec![1.0; h * n], weights: vec![1.0; n] };
     let products = wm.update_products(h, n);
     let flops: f64 = products.iter().map(|p| p.flops()).sum();
     // The hyperparameter step of an RBF correction on the default subsample.
@@ -369,17 +362,37 @@ fn against_reference(path: &std::path::Path, all: &AllFigures) -> anyhow::Result
     let mut ours: Vec<(String, f64, &str)> = Vec::new();
     for (shape, key) in [("Pendulum-v1", "pendulum"), ("HalfCheetah shape", "halfcheetah")] {
         if let Some(p) = all.plans.iter().find(|p| p.shape == shape) {
-            ours.push((format!("{shape}: TD-MPC plan"), p.in_process_median_ms, if key == "pendulum" { "pendulum_tdmpc_plan_median" } else { "halfcheetah_tdmpc_plan_median" }));
+            ours.push((
+                format!("{shape}: TD-MPC plan"),
+                p.in_process_median_ms,
+                if key == "pendulum" { "pendulum_tdmpc_plan_median" } else { "halfcheetah_tdmpc_plan_median" },
+            ));
         }
         if let Some(u) = all.updates.iter().find(|u| u.shape == shape) {
-            ours.push((format!("{shape}: TD-MPC update"), u.update_median_ms, if key == "pendulum" { "pendulum_tdmpc_update_median" } else { "halfcheetah_tdmpc_update_median" }));
-            ours.push((format!("{shape}: RBF update"), u.gp_update_median_ms, if key == "pendulum" { "pendulum_rbf_update_median" } else { "halfcheetah_rbf_update_median" }));
+            ours.push((
+                format!("{shape}: TD-MPC update"),
+                u.update_median_ms,
+                if key == "pendulum" { "pendulum_tdmpc_update_median" } else { "halfcheetah_tdmpc_update_median" },
+            ));
+            ours.push((
+                format!("{shape}: RBF update"),
+                u.gp_update_median_ms,
+                if key == "pendulum" { "pendulum_rbf_update_median" } else { "halfcheetah_rbf_update_median" },
+            ));
         }
         if let Some(c) = all.corrected_plans.iter().find(|c| c.shape == shape && c.kernel == "Rbf" && c.inducing_points == 256) {
-            ours.push((format!("{shape}: RBF plan, m = 256"), c.corrected_median_ms, if key == "pendulum" { "pendulum_rbf_plan_median" } else { "halfcheetah_rbf_plan_median" }));
+            ours.push((
+                format!("{shape}: RBF plan, m = 256"),
+                c.corrected_median_ms,
+                if key == "pendulum" { "pendulum_rbf_plan_median" } else { "halfcheetah_rbf_plan_median" },
+            ));
         }
         if let Some(r) = all.refits.iter().find(|r| r.label.starts_with(if key == "pendulum" { "Pendulum" } else { "HalfCheetah" })) {
-            ours.push((format!("{shape}: RBF refit (n = 3,200, m = 256)"), r.total_s * 1e3, if key == "pendulum" { "pendulum_rbf_cache" } else { "halfcheetah_rbf_cache" }));
+            ours.push((
+                format!("{shape}: RBF refit (n = 3,200, m = 256)"),
+                r.total_s * 1e3,
+                if key == "pendulum" { "pendulum_rbf_cache" } else { "halfcheetah_rbf_cache" },
+            ));
         }
     }
     Ok(ours
@@ -599,12 +612,13 @@ pub async fn run(iters: usize, json: Option<PathBuf>, only: Option<Part>, refere
 
     // Full refits: one MLL step + inducing points + caches, on the 2-thread pool.
     let mut refits = Vec::new();
-    for (label, n, d, b, m, fps) in
-        [
-            ("Pendulum n=3,200 m=256", 3200usize, 4usize, 4usize, 256usize, 0usize),
-            ("HalfCheetah n=3,200 m=256 (4,096 FPS)", 3200, 23, 18, 256, 4096),
-            ("Swimmer n=15,000 m=1,024 (4,096 FPS)", 15_000, 10, 9, 1024, 4096),
-        ].into_iter().filter(|_| runs(Part::Gp))
+    for (label, n, d, b, m, fps) in [
+        ("Pendulum n=3,200 m=256", 3200usize, 4usize, 4usize, 256usize, 0usize),
+        ("HalfCheetah n=3,200 m=256 (4,096 FPS)", 3200, 23, 18, 256, 4096),
+        ("Swimmer n=15,000 m=1,024 (4,096 FPS)", 15_000, 10, 9, 1024, 4096),
+    ]
+    .into_iter()
+    .filter(|_| runs(Part::Gp))
     {
         let cpu0 = process_cpu_seconds();
         let (_, rep) = pool.install(|| timed_refit(KernelKind::Rbf, n, d, b, m, fps))?;

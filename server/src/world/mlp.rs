@@ -477,7 +477,9 @@ impl Net {
     fn prepare(&self, tape: &mut Tape) {
         let (rows, hidden, out) = (tape.x.nrows(), self.p.w[0].ncols(), self.p.w[2].ncols());
         let q_cols = if self.kind == Kind::Q { hidden } else { 0 };
-        for (m, cols) in [(&mut tape.h1, hidden), (&mut tape.h2, hidden), (&mut tape.dh1, hidden), (&mut tape.dh2, hidden), (&mut tape.xhat, q_cols), (&mut tape.dv, q_cols)] {
+        for (m, cols) in
+            [(&mut tape.h1, hidden), (&mut tape.h2, hidden), (&mut tape.dh1, hidden), (&mut tape.dh2, hidden), (&mut tape.xhat, q_cols), (&mut tape.dv, q_cols)]
+        {
             shape(m, rows, cols);
         }
         shape(&mut tape.y, rows, out);
