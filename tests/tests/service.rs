@@ -1,8 +1,8 @@
 //! The service's protection and visibility against the real `gpmpc-server` binary on loopback:
 //! TLS with a certificate made here and bearer tokens; overload answered with
 //! RESOURCE_EXHAUSTED within 10 ms; one session's flood not starving another; a deleted
-//! session releasing its lockstep waiters; and the Prometheus `/metrics` endpoint scraped
-//! over a real socket.
+//! session releasing its lockstep waiters; the Prometheus `/metrics` endpoint scraped over a
+//! real socket; and training threads running below planning where plans do not wait for them.
 
 mod common;
 
@@ -518,4 +518,48 @@ fn streamed_arbitrary_transitions_reach_the_replay_only_when_valid() {
             Ok(())
         })
         .unwrap();
+}
+
+/// The nice value of every thread of process `pid` whose name starts with `prefix`.
+fn thread_nices(pid: u32, prefix: &str) -> Vec<i64> {
+    let mut nices = Vec::new();
+    for task in std::fs::read_dir(format!("/proc/{pid}/task")).expect("the server's threads") {
+        let dir = task.expect("a thread").path();
+        let name = std::fs::read_to_string(dir.join("comm")).unwrap_or_default();
+        if !name.trim().starts_with(prefix) {
+            continue;
+        }
+        let stat = std::fs::read_to_string(dir.join("stat")).expect("thread stat");
+        // Fields after the parenthesised name start at field 3 (state); nice is field 19.
+        let after = stat.rsplit(')').next().expect("stat fields");
+        nices.push(after.split_whitespace().nth(16).expect("nice field").parse().expect("a number"));
+    }
+    nices
+}
+
+/// A real-time session's training (its updates' row blocks and GP work on its own pool) runs
+/// below the planning pool, so it never slows plans; a lockstep session's does not, since its
+/// plans wait for it.
+#[cfg(target_os = "linux")]
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn training_threads_run_below_planning_unless_plans_wait_for_them() {
+    let _one = ONE_AT_A_TIME.lock().await;
+    for (mode, want) in [(proto::Mode::Realtime, 15), (proto::Mode::Lockstep, 0)] {
+        let server = common::ServerProcess::start(&[]);
+        let mut c = server.client().await;
+        c.create_session(pendulum_spec("nice", small_config(mode, 100))).await.unwrap();
+        let pid = server.child.id();
+        let mut pool = Vec::new();
+        for _ in 0..50 {
+            pool = thread_nices(pid, "train-pool-");
+            if pool.len() >= 2 {
+                break;
+            }
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+        assert!(pool.len() >= 2, "{mode:?}: the session's training pool has threads: {pool:?}");
+        assert!(pool.iter().all(|&n| n == want), "{mode:?}: training threads at nice {pool:?}, want {want}");
+        let planning = thread_nices(pid, "plan-");
+        assert!(!planning.is_empty() && planning.iter().all(|&n| n == 5), "planning threads at nice {planning:?}, want 5");
+    }
 }

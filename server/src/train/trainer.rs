@@ -101,7 +101,7 @@ impl Trainer {
         let lockstep = cfg.mode == crate::config::Mode::Lockstep;
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(std::thread::available_parallelism().map_or(2, |n| n.get()))
-            .thread_name(|i| format!("trainer-{i}"))
+            .thread_name(|i| format!("train-pool-{i}"))
             .start_handler(move |_| {
                 crate::simd::flush_denormals();
                 if !lockstep {
