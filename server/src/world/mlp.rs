@@ -401,40 +401,34 @@ fn col<'a>(m: &'a MatMut<'_, f32>, j: usize) -> &'a [f32] {
     m.rb().col(j).try_as_col_major().expect("column-major").as_slice()
 }
 
-/// Columns summed together by [`add_col_sums`] and [`add_col_dots`].
+/// Columns reduced together by [`add_col_sums`] and [`add_col_dots`].
 const COLS_AT_ONCE: usize = 8;
 
-/// `acc[j] += Σ_i m[i, j]`. Each column is summed in row order from −0.0, exactly as
-/// `Iterator::sum` does (so the bits are those of the plain loop), but eight columns at a
-/// time: eight independent chains of additions instead of one, which the plain loop is
-/// bound by (float addition cannot be reordered, so it cannot be vectorised within a column).
-fn add_col_sums(acc: &mut [f32], m: &Mat<f32>) {
+/// `acc[j] += Σ_i a[i, j]` (or `Σ_i a[i, j]·b[i, j]` with `DOT`). Each column is summed in row
+/// order from −0.0, exactly as `Iterator::sum` does (so the bits are those of the plain loop),
+/// but eight columns at a time: eight independent chains of additions instead of one, which
+/// the plain loop is bound by (float addition cannot be reordered, so it cannot be vectorised
+/// within a column).
+fn add_col_reductions<const DOT: bool>(acc: &mut [f32], a: &Mat<f32>, b: &Mat<f32>) {
     for (c, acc) in acc.chunks_mut(COLS_AT_ONCE).enumerate() {
         let j0 = c * COLS_AT_ONCE;
-        let cols: Vec<&[f32]> = (0..acc.len()).map(|k| m.col_as_slice(j0 + k)).collect();
+        let cols: Vec<(&[f32], &[f32])> = (0..acc.len()).map(|k| (a.col_as_slice(j0 + k), if DOT { b.col_as_slice(j0 + k) } else { &[] })).collect();
         let mut s = [-0.0f32; COLS_AT_ONCE];
-        for i in 0..m.nrows() {
-            for (s, col) in s.iter_mut().zip(&cols) {
-                *s += col[i];
+        for i in 0..a.nrows() {
+            for (s, (x, y)) in s.iter_mut().zip(&cols) {
+                *s += if DOT { x[i] * y[i] } else { x[i] };
             }
         }
         acc.iter_mut().zip(s).for_each(|(a, s)| *a += s);
     }
 }
 
-/// `acc[j] += Σ_i a[i, j]·b[i, j]`, in the same order as [`add_col_sums`].
+fn add_col_sums(acc: &mut [f32], m: &Mat<f32>) {
+    add_col_reductions::<false>(acc, m, m);
+}
+
 fn add_col_dots(acc: &mut [f32], a: &Mat<f32>, b: &Mat<f32>) {
-    for (c, acc) in acc.chunks_mut(COLS_AT_ONCE).enumerate() {
-        let j0 = c * COLS_AT_ONCE;
-        let cols: Vec<(&[f32], &[f32])> = (0..acc.len()).map(|k| (a.col_as_slice(j0 + k), b.col_as_slice(j0 + k))).collect();
-        let mut s = [-0.0f32; COLS_AT_ONCE];
-        for i in 0..a.nrows() {
-            for (s, (x, y)) in s.iter_mut().zip(&cols) {
-                *s += x[i] * y[i];
-            }
-        }
-        acc.iter_mut().zip(s).for_each(|(a, s)| *a += s);
-    }
+    add_col_reductions::<true>(acc, a, b);
 }
 
 /// In place: `g ← g · elu'(u)`, with elu'(u) computed from the ELU output h = elu(u).
