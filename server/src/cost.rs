@@ -64,7 +64,8 @@ impl SessionCost {
         let param_bytes = params * F32 * 7.0;
         // One update rolls `horizon` steps of `batch` rows through every net, keeping each
         // layer's input and outputs for the backward pass (≈ 6 activations of width h per
-        // net and step), and as many again for the gradients.
+        // net and step), and as many again for the gradients: buffers the model keeps from one
+        // update to the next (about 72 MB at the default size, under this bound's 94 MB).
         let batch = t.batch_size as f64;
         let width = h.max(sa);
         let update_bytes = 2.0 * (horizon + 1.0) * batch * 5.0 * 6.0 * width * F32;
