@@ -246,18 +246,19 @@ fn time_n(n: usize, mut f: impl FnMut()) -> Vec<Duration> {
     v
 }
 
-/// Median milliseconds of `rounds` rounds of `calls` calls each (after one unmeasured round).
-fn median_ms(rounds: usize, calls: usize, f: &mut dyn FnMut()) -> f64 {
-    let mut v: Vec<f64> = (0..=rounds)
-        .map(|_| {
-            let t = Instant::now();
-            for _ in 0..calls {
-                f();
-            }
-            t.elapsed().as_secs_f64() * 1e3 / calls as f64
-        })
-        .skip(1)
-        .collect();
+/// Milliseconds per call over `calls` calls, after as many unmeasured ones.
+fn ms_per_call(calls: usize, f: &mut dyn FnMut()) -> f64 {
+    for _ in 0..calls {
+        f();
+    }
+    let t = Instant::now();
+    for _ in 0..calls {
+        f();
+    }
+    t.elapsed().as_secs_f64() * 1e3 / calls as f64
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
     v[v.len() / 2]
 }
@@ -302,28 +303,24 @@ fn update_figures(label: &str, ds: usize, da: usize, iters: usize, pool: &rayon:
     let rounds = (iters / calls).clamp(3, 20);
     let (mut u, mut f, mut u1, mut f1, mut g, mut gf) = (vec![], vec![], vec![], vec![], vec![], vec![]);
     for _ in 0..rounds {
-        u.push(pool.install(|| median_ms(1, calls, &mut || drop(wm.update(&batch, &mut trng).expect("update")))));
-        f.push(pool.install(|| median_ms(1, calls, &mut || run_products(&products))));
-        u1.push(pool1.install(|| median_ms(1, calls, &mut || drop(wm.update(&batch, &mut trng).expect("update")))));
-        f1.push(pool1.install(|| median_ms(1, calls, &mut || run_products(&products))));
+        u.push(pool.install(|| ms_per_call(calls, &mut || drop(wm.update(&batch, &mut trng).expect("update")))));
+        f.push(pool.install(|| ms_per_call(calls, &mut || run_products(&products))));
+        u1.push(pool1.install(|| ms_per_call(calls, &mut || drop(wm.update(&batch, &mut trng).expect("update")))));
+        f1.push(pool1.install(|| ms_per_call(calls, &mut || run_products(&products))));
         g.push(pool.install(|| {
-            median_ms(1, calls, &mut || {
+            ms_per_call(calls, &mut || {
                 wm.update(&batch, &mut trng).expect("update");
                 gp.adam_step(gx.as_ref(), gy.as_ref(), true);
             })
         }));
         gf.push(pool.install(|| {
-            median_ms(1, calls, &mut || {
+            ms_per_call(calls, &mut || {
                 run_products(&products);
                 factorisations();
             })
         }));
     }
-    let med = |mut v: Vec<f64>| {
-        v.sort_by(f64::total_cmp);
-        v[v.len() / 2]
-    };
-    let (u, f, u1, f1, g, gf) = (med(u), med(f), med(u1), med(f1), med(g), med(gf));
+    let (u, f, u1, f1, g, gf) = (median(u), median(f), median(u1), median(f1), median(g), median(gf));
     Ok(UpdateFigures {
         shape: label.into(),
         obs_dim: ds,
