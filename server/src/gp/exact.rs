@@ -133,6 +133,16 @@ impl ExactGp {
 
     /// The MLL and its gradient with respect to [`ExactGp::params`] (eq. 2.3.6).
     pub fn mll_grad(&self, x: MatRef<'_, f64>, y: &[f64]) -> Result<(f64, Vec<f64>), GpError> {
+        self.mll_grads(x, y, false).map(|(mll, g, _)| (mll, g))
+    }
+
+    /// [`Self::mll_grad`] and the MLL's gradient with respect to the inputs `x` (`n × d`):
+    /// ∂/∂x_ck = (1/2n) Σ_ab W_ab ∂K_ab/∂x_ck, what deep kernel learning back-propagates.
+    pub fn mll_grad_inputs(&self, x: MatRef<'_, f64>, y: &[f64]) -> Result<(f64, Vec<f64>, Mat<f64>), GpError> {
+        self.mll_grads(x, y, true).map(|(mll, g, gx)| (mll, g, gx.expect("input gradient requested")))
+    }
+
+    fn mll_grads(&self, x: MatRef<'_, f64>, y: &[f64], inputs: bool) -> Result<(f64, Vec<f64>, Option<Mat<f64>>), GpError> {
         self.check_inputs(x, y)?;
         let n = x.nrows();
         let (k, r2) = self.kernel.gram_with_r2(x);
@@ -149,14 +159,26 @@ impl ExactGp {
             }
         }
         let scale = 0.5 / n as f64;
-        let mut grad: Vec<f64> = self.kernel.gram_grad_dot_with(x, &k, r2.as_ref(), w.as_ref()).into_iter().map(|g| g * scale).collect();
+        let (kernel_grad, mut grad_x) = if inputs {
+            let (g, gx) = self.kernel.gram_grad_dot_inputs(x, &k, r2.as_ref(), w.as_ref());
+            (g, Some(gx))
+        } else {
+            (self.kernel.gram_grad_dot_with(x, &k, r2.as_ref(), w.as_ref()), None)
+        };
+        let mut grad: Vec<f64> = kernel_grad.into_iter().map(|g| g * scale).collect();
         grad.push(alpha.iter().sum::<f64>() / n as f64);
         let trace_w: f64 = (0..n).map(|i| w[(i, i)]).sum();
         grad.push(scale * trace_w * self.log_noise.exp());
+        if let Some(gx) = grad_x.as_mut() {
+            for j in 0..gx.ncols() {
+                gx.col_as_slice_mut(j).iter_mut().for_each(|v| *v *= scale);
+            }
+            check_finite(gx.as_ref(), "marginal log-likelihood input gradient")?;
+        }
         if !mll.is_finite() || grad.iter().any(|g| !g.is_finite()) {
             return Err(GpError::NonFinite("marginal log-likelihood gradient"));
         }
-        Ok((mll, grad))
+        Ok((mll, grad, grad_x))
     }
 
     /// One Adam step maximising the MLL (minimising −MLL, as torch does); returns the MLL at
@@ -310,6 +332,21 @@ impl MultiOutputGp {
             self.gps.par_iter_mut().zip(self.adams.par_iter_mut()).zip(cols.par_iter()).map(|((gp, adam), yb)| gp.adam_step(adam, x, yb)).collect()
         } else {
             self.gps.iter_mut().zip(self.adams.iter_mut()).zip(&cols).map(|((gp, adam), yb)| gp.adam_step(adam, x, yb)).collect()
+        }
+    }
+
+    /// [`Self::adam_step`] with GP b on inputs `xs[b]` of its own.
+    pub fn adam_step_per_output(&mut self, xs: &[MatRef<'_, f64>], y: MatRef<'_, f64>, parallel: bool) -> Vec<Result<f64, GpError>> {
+        assert_eq!(y.ncols(), self.outputs(), "one target column per output");
+        assert_eq!(xs.len(), self.outputs(), "one input matrix per output");
+        let step = |((gp, adam), b): ((&mut ExactGp, &mut Adam), usize)| {
+            let yb: Vec<f64> = (0..y.nrows()).map(|i| y[(i, b)]).collect();
+            gp.adam_step(adam, xs[b], &yb)
+        };
+        if parallel {
+            self.gps.par_iter_mut().zip(self.adams.par_iter_mut()).zip(0..xs.len()).map(step).collect()
+        } else {
+            self.gps.iter_mut().zip(self.adams.iter_mut()).zip(0..xs.len()).map(step).collect()
         }
     }
 

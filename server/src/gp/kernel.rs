@@ -254,7 +254,7 @@ impl Kernel {
         assert_eq!(grad.len(), self.num_params());
         let s2 = self.outputscale();
         match self.kind {
-            KernelKind::SpectralMixture { q } => self.sm_eval_grad(q, a, b, grad),
+            KernelKind::SpectralMixture { q } => self.sm_eval_grad(q, a, b, grad, None),
             kind => {
                 // u_k = τ_k / ℓ_k; ∂r²/∂log ℓ_k = −2 u_k².
                 let mut r2 = 0.0;
@@ -273,7 +273,9 @@ impl Kernel {
         }
     }
 
-    fn sm_eval_grad(&self, q: usize, a: &[f64], b: &[f64], grad: &mut [f64]) -> f64 {
+    /// The spectral mixture's value and log-parameter gradient; with `dtau`, also
+    /// `dtau[k] = ∂k(a, b)/∂τ_k` (τ = a − b).
+    fn sm_eval_grad(&self, q: usize, a: &[f64], b: &[f64], grad: &mut [f64], dtau: Option<&mut [f64]>) -> f64 {
         let d = self.dim;
         let s2 = self.outputscale();
         grad.fill(0.0);
@@ -320,6 +322,16 @@ impl Kernel {
                 grad[mean_off + qi * d + k] = pk * ws[qi * d + k] * 2.0 * PI * tau * self.sm_mean(qi, k);
                 // ∂/∂log s: ∂exp(−2π²τ²s²)/∂s · s = −4π²τ²s² exp(..).
                 grad[scale_off + qi * d + k] = pk * tq * (-4.0 * PI * PI * tau * tau * self.sm_scale(qi, k).powi(2));
+            }
+        }
+        if let Some(dtau) = dtau {
+            // ∂F_k/∂τ_k = Σ_q w_q E_qk (−4π²τ s²_qk C_qk − 2πμ_qk sin(2πτμ_qk)).
+            for (k, dt) in dtau.iter_mut().enumerate() {
+                let tau = a[k] - b[k];
+                let df: f64 = (0..q)
+                    .map(|qi| t[qi * d + k] * (-4.0 * PI * PI * tau * self.sm_scale(qi, k).powi(2)) + ws[qi * d + k] * 2.0 * PI * self.sm_mean(qi, k))
+                    .sum();
+                *dt = s2 * p[k] * df;
             }
         }
         value
@@ -511,6 +523,20 @@ impl Kernel {
     /// differences unchanged) keeps the expansion's cancellation at the size of the spread of
     /// the inputs rather than of their offset. Spectral mixture: pairwise, O(n² d Q).
     pub fn gram_grad_dot_with(&self, x: MatRef<'_, f64>, k: &Mat<f64>, r2: Option<&Mat<f64>>, w: MatRef<'_, f64>) -> Vec<f64> {
+        self.grad_dots(x, k, r2, w, false).0
+    }
+
+    /// [`Kernel::gram_grad_dot_with`] and, for a symmetric `W`, `G_ck = Σ_{a,b} W_ab ∂K_ab/∂x_ck`
+    /// (`n × d`): what deep kernel learning back-propagates into the inputs.
+    ///
+    /// RBF/Matérn: ∂K_ab/∂x_ak = −H_ab (x_ak − x_bk)/ℓ_k² with the same H as the lengthscale
+    /// gradient, so G_ck = −(1/ℓ_k)(x̃_ck S_c − 2 (M x̃)_ck) from the same M, S and M x̃.
+    pub fn gram_grad_dot_inputs(&self, x: MatRef<'_, f64>, k: &Mat<f64>, r2: Option<&Mat<f64>>, w: MatRef<'_, f64>) -> (Vec<f64>, Mat<f64>) {
+        let (g, gx) = self.grad_dots(x, k, r2, w, true);
+        (g, gx.expect("input gradient requested"))
+    }
+
+    fn grad_dots(&self, x: MatRef<'_, f64>, k: &Mat<f64>, r2: Option<&Mat<f64>>, w: MatRef<'_, f64>, inputs: bool) -> (Vec<f64>, Option<Mat<f64>>) {
         let n = x.nrows();
         assert_eq!((w.nrows(), w.ncols()), (n, n), "W must be n × n");
         assert_eq!((k.nrows(), k.ncols()), (n, n), "K must be n × n");
@@ -520,17 +546,31 @@ impl Kernel {
             assert!(!self.kind.is_stationary_ard(), "RBF/Matérn need r²");
             let rows = rows_of(x);
             let mut gab = vec![0.0; p];
+            let mut dtau = vec![0.0; self.dim];
+            let mut gx = inputs.then(|| Mat::<f64>::zeros(n, self.dim));
             for b in 0..n {
                 for a in b..n {
-                    self.eval_grad(&rows[a], &rows[b], &mut gab);
                     // Off-diagonal pairs stand for (a, b) and (b, a).
                     let wab = if a == b { w[(a, b)] } else { w[(a, b)] + w[(b, a)] };
+                    let q = self.sm_q();
+                    match gx.as_mut() {
+                        Some(gx) if a != b => {
+                            self.sm_eval_grad(q, &rows[a], &rows[b], &mut gab, Some(&mut dtau));
+                            for (kk, &dt) in dtau.iter().enumerate() {
+                                gx[(a, kk)] += wab * dt;
+                                gx[(b, kk)] -= wab * dt;
+                            }
+                        }
+                        _ => {
+                            self.eval_grad(&rows[a], &rows[b], &mut gab);
+                        }
+                    }
                     for (gj, v) in g.iter_mut().zip(&gab) {
                         *gj += wab * v;
                     }
                 }
             }
-            return g;
+            return (g, gx);
         };
         let code = match self.kind {
             KernelKind::Rbf => 3,
@@ -573,7 +613,13 @@ impl Kernel {
             let mk = mx.col_as_slice(kk);
             g[1 + kk] = (0..n).map(|a| xk[a] * (xk[a] * sums[a] - 2.0 * mk[a])).sum();
         }
-        g
+        let gx = inputs.then(|| {
+            Mat::from_fn(n, self.dim, |c, kk| {
+                let inv = (-self.params[1 + kk]).exp();
+                -inv * (xc[(c, kk)] * sums[c] - 2.0 * mx[(c, kk)])
+            })
+        });
+        (g, gx)
     }
 }
 

@@ -1,4 +1,5 @@
-//! The one Cholesky every GP solve goes through, with GPyTorch's jitter ladder, and the error type.
+//! The one Cholesky every GP solve goes through, with GPyTorch's jitter ladder, the error type,
+//! and the orthogonal weight initialisation of every network (world model and deep kernel).
 //!
 //! `psd_safe_cholesky` follows gpytorch.utils.cholesky.psd_safe_cholesky: try the plain
 //! factorisation; on failure add a diagonal jitter and retry, ×10 per try, a few tries; NaN
@@ -13,6 +14,8 @@ use faer::linalg::cholesky::llt::inverse::{inverse as llt_inverse, inverse_scrat
 use faer::linalg::triangular_solve::{solve_lower_triangular_in_place, solve_upper_triangular_in_place};
 use faer::reborrow::ReborrowMut;
 use faer::{Mat, MatMut, MatRef, Par};
+use rand::Rng;
+use rand_distr::StandardNormal;
 
 use crate::simd::clear_upper_state;
 
@@ -170,9 +173,37 @@ impl Cholesky {
     }
 }
 
+/// A row-orthonormal (or column-orthonormal) `rows × cols` matrix, row-major, as torch's
+/// `orthogonal_` initialises a weight (the world model's networks and the deep kernel's).
+///
+/// Modified Gram–Schmidt on Gaussian vectors: the layers are at most a few hundred wide, so a
+/// dense QR from a linear-algebra crate would buy nothing here.
+pub fn orthogonal(rows: usize, cols: usize, rng: &mut impl Rng) -> Vec<f64> {
+    let (tall, short) = (rows.max(cols), rows.min(cols));
+    let mut q: Vec<Vec<f64>> = (0..short).map(|_| (0..tall).map(|_| rng.sample::<f64, _>(StandardNormal)).collect()).collect();
+    for j in 0..short {
+        for k in 0..j {
+            let dot: f64 = (0..tall).map(|i| q[j][i] * q[k][i]).sum();
+            for i in 0..tall {
+                q[j][i] -= dot * q[k][i];
+            }
+        }
+        let norm = q[j].iter().map(|v| v * v).sum::<f64>().sqrt().max(1e-12);
+        q[j].iter_mut().for_each(|v| *v /= norm);
+    }
+    let mut out = vec![0.0; rows * cols];
+    for r in 0..rows {
+        for c in 0..cols {
+            out[r * cols + c] = if rows >= cols { q[c][r] } else { q[r][c] };
+        }
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+    use rand::SeedableRng;
 
     #[test]
     fn factors_spd_without_jitter_and_solves() {
@@ -235,5 +266,18 @@ mod tests {
         assert_eq!(psd_safe_cholesky(b.as_ref(), &JitterLadder::default(), Par::Seq, "nan").unwrap_err(), GpError::NonFinite("nan"));
         b[(2, 1)] = f64::INFINITY;
         assert_eq!(psd_safe_cholesky(b.as_ref(), &JitterLadder::default(), Par::Seq, "inf").unwrap_err(), GpError::NonFinite("inf"));
+    }
+
+    #[test]
+    fn orthogonal_init_is_orthonormal() {
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(1);
+        let (r, c) = (6, 4);
+        let w = orthogonal(r, c, &mut rng);
+        for i in 0..c {
+            for j in 0..c {
+                let dot: f64 = (0..r).map(|k| w[k * c + i] * w[k * c + j]).sum();
+                assert!((dot - if i == j { 1.0 } else { 0.0 }).abs() < 1e-12);
+            }
+        }
     }
 }

@@ -10,9 +10,13 @@
 //! - [`inducing`]: rank-capped greedy pivoted Cholesky and farthest-point sampling.
 //! - [`cache`]: variational conditioning (eq. 3.2.4–3.2.5) into an O(m) mean cache.
 //! - [`linalg`]: the jitter-ladder Cholesky every solve goes through, and [`GpError`].
-//! - [`refit`]: the whole refit (hyperparameter steps, inducing points, caches) for B outputs.
+//! - [`refit`]: the whole refit (hyperparameter steps, inducing points, caches) for B outputs,
+//!   on shared inputs or on inputs of each output's own.
+//! - [`dkl`]: deep kernel learning: the shared feature extractor whose per-output slices the
+//!   GPs take as inputs, trained through their MLL.
 
 pub mod cache;
+pub mod dkl;
 pub mod exact;
 pub mod inducing;
 pub mod kernel;
@@ -24,4 +28,5 @@ pub use exact::{Adam, ExactGp, ExactPosterior, MultiOutputGp, NOISE_FLOOR};
 pub use inducing::{farthest_point_sampling, pivoted_cholesky, pivoted_cholesky_kernel, pivoted_cholesky_shared, PivotedCholesky};
 pub use kernel::{Kernel, KernelKind, MAX_SM_COMPONENTS};
 pub use linalg::{psd_safe_cholesky, Cholesky, GpError, JitterLadder};
-pub use refit::{gather_rows, refit, InducingMode, MultiOutputCache, RefitConfig, RefitReport};
+pub use dkl::{feature_slice, DeepKernel, FeatureExtractor};
+pub use refit::{gather_rows, refit, refit_per_output, InducingMode, MultiOutputCache, RefitConfig, RefitReport};

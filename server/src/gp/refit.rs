@@ -148,8 +148,40 @@ pub fn refit<R: Rng + ?Sized>(
     cfg: &RefitConfig,
     rng: &mut R,
 ) -> Result<(MultiOutputCache, RefitReport), GpError> {
+    refit_inputs(model, &[x], y, cfg, rng)
+}
+
+/// [`refit`] with each output on inputs of its own (`xs[b]`, all `n` rows, the rows of one
+/// transition in the same place): deep kernel learning's per-output features. Each output's
+/// inducing points are chosen in its own input space, so `cfg.inducing` must be `PerOutput`.
+pub fn refit_per_output<R: Rng + ?Sized>(
+    model: &mut MultiOutputGp,
+    xs: &[MatRef<'_, f64>],
+    y: MatRef<'_, f64>,
+    cfg: &RefitConfig,
+    rng: &mut R,
+) -> Result<(MultiOutputCache, RefitReport), GpError> {
+    if xs.len() != model.outputs() {
+        return Err(GpError::Invalid(format!("{} input matrices for {} outputs", xs.len(), model.outputs())));
+    }
+    if cfg.inducing != InducingMode::PerOutput {
+        return Err(GpError::Invalid("outputs on inputs of their own need inducing points of their own".into()));
+    }
+    refit_inputs(model, xs, y, cfg, rng)
+}
+
+/// `xs`: one matrix shared by every output, or one per output.
+fn refit_inputs<R: Rng + ?Sized>(
+    model: &mut MultiOutputGp,
+    xs: &[MatRef<'_, f64>],
+    y: MatRef<'_, f64>,
+    cfg: &RefitConfig,
+    rng: &mut R,
+) -> Result<(MultiOutputCache, RefitReport), GpError> {
     let t_all = Instant::now();
-    let (n, b) = (x.nrows(), model.outputs());
+    let (n, b) = (xs[0].nrows(), model.outputs());
+    let input = |o: usize| if xs.len() == 1 { xs[0] } else { xs[o] };
+    assert!(xs.iter().all(|x| x.nrows() == n), "every output's inputs have one row per transition");
     assert_eq!(y.nrows(), n, "one target row per input row");
     assert_eq!(y.ncols(), b, "one target column per output");
     if n == 0 || b == 0 {
@@ -162,9 +194,14 @@ pub fn refit<R: Rng + ?Sized>(
     for _ in 0..cfg.adam_steps {
         cfg.check_cancel()?;
         let idx = sample(rng, n, cfg.subsample.min(n)).into_vec();
-        let xs = gather_rows(x, &idx);
         let ys = gather_rows(y, &idx);
-        for (o, r) in model.adam_step(xs.as_ref(), ys.as_ref(), cfg.parallel_outputs).into_iter().enumerate() {
+        let results = if xs.len() == 1 {
+            model.adam_step(gather_rows(xs[0], &idx).as_ref(), ys.as_ref(), cfg.parallel_outputs)
+        } else {
+            let per: Vec<Mat<f64>> = xs.iter().map(|x| gather_rows(*x, &idx)).collect();
+            model.adam_step_per_output(&per.iter().map(|m| m.as_ref()).collect::<Vec<_>>(), ys.as_ref(), cfg.parallel_outputs)
+        };
+        for (o, r) in results.into_iter().enumerate() {
             match r {
                 Ok(m) => report.mll[o] = Some(m),
                 Err(_) => report.failed_steps += 1,
@@ -179,6 +216,7 @@ pub fn refit<R: Rng + ?Sized>(
     let kernels: Vec<_> = model.gps.iter().map(|g| &g.kernel).collect();
     let zs: Vec<Mat<f64>> = match cfg.inducing {
         InducingMode::Shared => {
+            let x = xs[0];
             let t = Instant::now();
             let cand = if use_fps {
                 let d = x.ncols();
@@ -209,6 +247,7 @@ pub fn refit<R: Rng + ?Sized>(
             let t = Instant::now();
             let per: Vec<Result<(Mat<f64>, PivotedCholesky, f64, f64), GpError>> = map_outputs(b, cfg.parallel_outputs, |o| {
                 cfg.check_cancel()?;
+                let x = input(o);
                 let t0 = Instant::now();
                 let cand = if use_fps {
                     let mut r = <rand_pcg::Pcg64Mcg as rand::SeedableRng>::seed_from_u64(seeds[o]);
@@ -249,7 +288,7 @@ pub fn refit<R: Rng + ?Sized>(
         cfg.check_cancel()?;
         let yb: Vec<f64> = (0..n).map(|i| y[(i, o)]).collect();
         let g = &gps[o];
-        VariationalCache::build(&g.kernel, g.mean, g.noise(), zs[o].as_ref(), x, &yb, &cfg.cache).map_err(tag(o))
+        VariationalCache::build(&g.kernel, g.mean, g.noise(), zs[o].as_ref(), input(o), &yb, &cfg.cache).map_err(tag(o))
     });
     let caches = caches.into_iter().collect::<Result<Vec<_>, _>>()?;
     report.cache_s = t.elapsed().as_secs_f64();

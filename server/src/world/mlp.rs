@@ -9,9 +9,9 @@ use faer::linalg::matmul::matmul;
 use faer::prelude::{Reborrow, ReborrowMut};
 use faer::{Accum, Mat, MatMut, MatRef, Par};
 use rand::Rng;
-use rand_distr::StandardNormal;
 
 use super::infer::{DenseLayer, InferenceMlp, Post};
+use crate::gp::linalg::orthogonal;
 use crate::simd;
 
 #[derive(Clone, Copy, PartialEq, Eq, Debug)]
@@ -164,32 +164,6 @@ impl Params {
         }
         Ok(out)
     }
-}
-
-/// A row-orthonormal (or column-orthonormal) `rows × cols` matrix, as torch's `orthogonal_`.
-///
-/// Modified Gram–Schmidt on Gaussian vectors: the layers are at most a few hundred wide, so a
-/// dense QR from a linear-algebra crate would buy nothing here.
-fn orthogonal(rows: usize, cols: usize, rng: &mut impl Rng) -> Vec<f32> {
-    let (tall, short) = (rows.max(cols), rows.min(cols));
-    let mut q: Vec<Vec<f64>> = (0..short).map(|_| (0..tall).map(|_| rng.sample::<f64, _>(StandardNormal)).collect()).collect();
-    for j in 0..short {
-        for k in 0..j {
-            let dot: f64 = (0..tall).map(|i| q[j][i] * q[k][i]).sum();
-            for i in 0..tall {
-                q[j][i] -= dot * q[k][i];
-            }
-        }
-        let norm = q[j].iter().map(|v| v * v).sum::<f64>().sqrt().max(1e-12);
-        q[j].iter_mut().for_each(|v| *v /= norm);
-    }
-    let mut out = vec![0.0f32; rows * cols];
-    for r in 0..rows {
-        for c in 0..cols {
-            out[r * cols + c] = if rows >= cols { q[c][r] } else { q[r][c] } as f32;
-        }
-    }
-    out
 }
 
 /// Activations a forward pass keeps for its backward pass, and the backward pass's buffers.
@@ -454,7 +428,7 @@ impl Net {
                 Mat::zeros(i, o)
             } else {
                 // torch's orthogonal_ on the (out × in) weight; stored transposed.
-                let rm = orthogonal(o, i, rng);
+                let rm: Vec<f32> = orthogonal(o, i, rng).into_iter().map(|v| v as f32).collect();
                 MatRef::from_column_major_slice(&rm, i, o).to_owned()
             }
         });
@@ -753,6 +727,7 @@ pub fn clip_grad_norm(grads: &mut Params, max_norm: f32) {
 mod tests {
     use super::*;
     use rand::SeedableRng;
+    use rand_distr::StandardNormal;
 
     /// Loss = Σ c_ij · y_ij for fixed c: its gradient wrt y is c.
     fn loss(net: &Net, x: &Mat<f32>, c: &Mat<f32>) -> f64 {
@@ -855,16 +830,4 @@ mod tests {
         }
     }
 
-    #[test]
-    fn orthogonal_init_is_orthonormal() {
-        let mut rng = rand_pcg::Pcg64::seed_from_u64(1);
-        let (r, c) = (6, 4);
-        let w = orthogonal(r, c, &mut rng);
-        for i in 0..c {
-            for j in 0..c {
-                let dot: f32 = (0..r).map(|k| w[k * c + i] * w[k * c + j]).sum();
-                assert!((dot - if i == j { 1.0 } else { 0.0 }).abs() < 1e-5);
-            }
-        }
-    }
 }
