@@ -98,7 +98,9 @@ impl SessionCost {
             let g = &cfg.gp;
             let outputs = ds + 1.0;
             let m = g.num_inducing_points as f64;
-            let d = sa;
+            // With deep kernel learning each output's kernel takes its L features.
+            let latent = g.dkl_latent_dim as f64;
+            let d = if latent > 0.0 { latent } else { sa };
             // Kernel parameters per output: ARD lengthscales and an outputscale, or Q
             // components of weight, d means and d scales for a spectral mixture.
             let kernel_params = match kind {
@@ -136,6 +138,20 @@ impl SessionCost {
             plan_flops += iterations * pop * horizon * outputs * m * (entry + 2.0);
             // The correction's scratch: the population's kernel rows against Z.
             one_plan_bytes += pop * m * 2.0 * F32;
+            if latent > 0.0 {
+                // The extractor sa → H → B·L: its parameters with Adam's moments in f64 and the
+                // planner's f32 copy; the refit's features of every stored row (computed in
+                // blocks of 4,096 rows, whose hidden activations are kept for one block); one
+                // forward and backward pass per hyperparameter step and one forward per rollout
+                // step of the population.
+                let h = g.dkl_hidden_dim as f64;
+                let per_row = 2.0 * (sa * h + h * outputs * latent);
+                gp_bytes += (sa * h + h + (h + 1.0) * outputs * latent) * (3.0 * F64 + F32) + n * outputs * latent * F64 + 2.0 * 4096.0 * h * F64;
+                refit_flops += n * per_row;
+                update_flops += g.hyper_steps_per_update as f64 * 3.0 * s * per_row;
+                plan_flops += iterations * pop * horizon * per_row;
+                one_plan_bytes += pop * (h + outputs * latent) * 2.0 * F32;
+            }
         }
         let plan_bytes = one_plan_bytes * concurrent_plans.max(1) as f64;
         Self { replay_bytes, model_bytes, gp_bytes, plan_bytes, plan_flops, update_flops, refit_flops, init_flops }

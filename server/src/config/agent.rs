@@ -204,6 +204,14 @@ pub struct GpConfig {
     /// hyperparameter step's subsample (false: GPyTorch's 0.693 for every input, the
     /// reference's, which on raw inputs of unequal scales starts far from any fit).
     pub lengthscales_from_data: bool,
+    /// Deep kernel learning: features per output from a shared extractor (0: the GPs take
+    /// the raw state-action row; the reference's DKL uses 3, its `pendulum_dkl_2d` 2).
+    pub dkl_latent_dim: u32,
+    /// The extractor's hidden width.
+    pub dkl_hidden_dim: u32,
+    /// L2 penalty on the extractor's parameters in its Adam step (the reference: 1e-4 when
+    /// enabled, else 0).
+    pub dkl_weight_decay: f64,
 }
 
 impl Default for GpConfig {
@@ -219,6 +227,9 @@ impl Default for GpConfig {
             hyper_steps_per_update: 1,
             per_output_inducing: false,
             lengthscales_from_data: false,
+            dkl_latent_dim: 0,
+            dkl_hidden_dim: 256,
+            dkl_weight_decay: 0.0,
         }
     }
 }
@@ -274,6 +285,18 @@ impl GpConfig {
             format!("must be a finite number in [1e-9, 1], got {}", self.learning_rate),
         )?;
         check(self.hyper_steps_per_update <= 64, "gp.hyper_steps_per_update", format!("must be at most 64, got {}", self.hyper_steps_per_update))?;
+        check(self.dkl_latent_dim <= 32, "gp.dkl_latent_dim", format!("must be in 0..=32, got {}", self.dkl_latent_dim))?;
+        check((1..=2048).contains(&self.dkl_hidden_dim), "gp.dkl_hidden_dim", format!("must be in 1..=2048, got {}", self.dkl_hidden_dim))?;
+        check(
+            self.dkl_weight_decay.is_finite() && (0.0..=1.0).contains(&self.dkl_weight_decay),
+            "gp.dkl_weight_decay",
+            format!("must be a finite number in [0, 1], got {}", self.dkl_weight_decay),
+        )?;
+        check(
+            self.dkl_latent_dim == 0 || self.per_output_inducing,
+            "gp.per_output_inducing",
+            "must be true with gp.dkl_latent_dim > 0: each output's GP works in a feature space of its own, so it needs inducing points of its own",
+        )?;
         Ok(())
     }
 }
@@ -391,6 +414,18 @@ mod tests {
         assert_eq!(err.field, "gp.fps_candidates");
         let bad = AgentConfig { gp: GpConfig { error_tolerance: f64::NAN, ..c.gp.clone() }, ..c.clone() };
         assert_eq!(bad.validate().unwrap_err().field, "gp.error_tolerance");
+        let dkl = AgentConfig { gp: GpConfig { dkl_latent_dim: 3, ..c.gp.clone() }, ..c.clone() };
+        assert_eq!(dkl.validate().unwrap_err().field, "gp.per_output_inducing", "each output's features need inducing points of their own");
+        let dkl = AgentConfig { gp: GpConfig { dkl_latent_dim: 3, per_output_inducing: true, ..c.gp.clone() }, ..c.clone() };
+        assert!(dkl.validate().is_ok());
+        for (gp, field) in [
+            (GpConfig { dkl_latent_dim: 33, ..dkl.gp.clone() }, "gp.dkl_latent_dim"),
+            (GpConfig { dkl_hidden_dim: 0, ..dkl.gp.clone() }, "gp.dkl_hidden_dim"),
+            (GpConfig { dkl_weight_decay: -1e-4, ..dkl.gp.clone() }, "gp.dkl_weight_decay"),
+            (GpConfig { dkl_weight_decay: f64::INFINITY, ..dkl.gp.clone() }, "gp.dkl_weight_decay"),
+        ] {
+            assert_eq!(AgentConfig { gp, ..c.clone() }.validate().unwrap_err().field, field);
+        }
         // Cadence: per episode end by default, else every N transitions after seeding.
         assert_eq!(c.gp.refits_due(3000, 11, 800), 11);
         let every = GpConfig { kernel: "rbf".into(), refit_every: 500, ..GpConfig::default() };

@@ -22,6 +22,9 @@ use super::exact::{Adam, ExactGp, MultiOutputGp};
 use super::linalg::{orthogonal, GpError};
 use crate::simd::clear_upper_state;
 
+/// Rows per forward pass when computing the features of many rows.
+pub const FEATURE_BLOCK: usize = 4096;
+
 /// Linear(d, H)–ELU–Linear(H, B·L). Weights are stored `in × out` (torch's `out × in`
 /// transposed), so a forward pass is `X W + b` on column-major `n × in` rows.
 #[derive(Debug, Clone, PartialEq)]
@@ -132,9 +135,20 @@ impl FeatureExtractor {
         Activations { pre, hidden, features }
     }
 
-    /// φ(X), `n × B·L`.
+    /// φ(X), `n × B·L`, in blocks of [`FEATURE_BLOCK`] rows, so that a refit over every stored
+    /// transition holds one block's hidden activations, not all of them.
     pub fn features(&self, x: MatRef<'_, f64>) -> Mat<f64> {
-        self.forward(x).features
+        let n = x.nrows();
+        if n <= FEATURE_BLOCK {
+            return self.forward(x).features;
+        }
+        let mut out = Mat::<f64>::zeros(n, self.out_dim());
+        for start in (0..n).step_by(FEATURE_BLOCK) {
+            let rows = FEATURE_BLOCK.min(n - start);
+            let block = self.forward(x.subrows(start, rows)).features;
+            out.as_mut().subrows_mut(start, rows).copy_from(block.as_ref());
+        }
+        out
     }
 
     /// The gradient, laid out as [`Self::params`], of a loss whose gradient with respect to
@@ -307,6 +321,8 @@ mod tests {
         };
         let act = ex.forward(x.as_ref());
         let g = ex.backward(x.as_ref(), &act, c.as_ref());
+        let many = Mat::from_fn(FEATURE_BLOCK + 77, 3, |i, k| ((i * 3 + k) as f64 * 0.37).sin());
+        assert!(ex.features(many.as_ref()) == ex.forward(many.as_ref()).features, "features in blocks are the features");
         let h = 1e-6;
         for j in 0..p.len() {
             let mut e = ex.clone();

@@ -484,12 +484,29 @@ mod tests {
 
     #[test]
     fn a_restored_gp_session_serves_the_same_correction_and_trains_on_as_if_never_stopped() {
-        let dir = std::env::temp_dir().join(format!("gpmpc-restore-gp-{}", std::process::id()));
+        restores_the_served_correction_bit_for_bit(gp_spec(), "plain");
+    }
+
+    /// The same with deep kernel learning: the extractor, its Adam state and the features the
+    /// correction was conditioned on all come back.
+    #[test]
+    fn a_restored_deep_kernel_session_serves_the_same_correction_and_trains_on_as_if_never_stopped() {
+        let mut spec = gp_spec();
+        spec.config.gp.dkl_latent_dim = 2;
+        spec.config.gp.dkl_hidden_dim = 16;
+        spec.config.gp.per_output_inducing = true;
+        restores_the_served_correction_bit_for_bit(spec, "dkl");
+    }
+
+    fn restores_the_served_correction_bit_for_bit(spec: SessionSpec, tag: &str) {
+        let dir = std::env::temp_dir().join(format!("gpmpc-restore-gp-{tag}-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         let reg = registry(&dir);
-        let (s, _) = reg.create(gp_spec()).unwrap();
+        let (s, _) = reg.create(spec.clone()).unwrap();
         feed_episodes(&s, 0..2);
         let (before, status) = (s.current_snapshot(), s.status());
+        let latent = spec.config.gp.dkl_latent_dim as usize;
+        assert_eq!(before.correction.as_ref().and_then(|c| c.latent_dim()), (latent > 0).then_some(latent));
         let gp = status.gp.clone().unwrap();
         assert!(gp.active && gp.refits_done == 2 && gp.refits_failed == 0, "{gp:?}");
         reg.shutdown_all();
@@ -508,7 +525,7 @@ mod tests {
         assert!(r.caught_up(), "nothing is owed: the refit count and episode ends came back");
 
         // One more episode on the restored session and on one that never stopped: same model.
-        let uninterrupted = Session::start("u".into(), gp_spec()).unwrap();
+        let uninterrupted = Session::start("u".into(), spec).unwrap();
         feed_episodes(&uninterrupted, 0..3);
         feed_episodes(&r, 2..3);
         let (a, b) = (r.current_snapshot(), uninterrupted.current_snapshot());

@@ -153,9 +153,10 @@ pub fn decode(bytes: &[u8]) -> Result<ModelFile, ModelFileError> {
         nets.insert(*name, read_net(name, meta.posts.get(*name), &by_name, inp, out).map_err(bad)?);
     }
     let correction = match spec.config.gp.kernel_kind() {
-        Some(kind) if by_name.contains_key("gp.0.weights") => {
-            Some(Arc::new(Correction::from_tensors(kind, ds + da, ds + 1, &by_name).map_err(|e| bad(format!("the GP correction: {e}")))?))
-        }
+        Some(kind) if by_name.contains_key("gp.0.weights") => Some(Arc::new(
+            Correction::from_tensors(kind, ds + da, spec.config.gp.dkl_latent_dim as usize, ds + 1, &by_name)
+                .map_err(|e| bad(format!("the GP correction: {e}")))?,
+        )),
         _ => None,
     };
     let mut take = |n: &str| nets.remove(n).expect("every net was read");

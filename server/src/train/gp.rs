@@ -5,6 +5,8 @@
 //! Schedule as the reference: one exact-MLL Adam step per world-model update on a uniform
 //! (not prioritised) subsample of all data, with targets from the MLP as it is at that step;
 //! the refit conditions on every stored transition with the MLP weights it is published with.
+//! With deep kernel learning the same step also trains the feature extractor, and the refit
+//! conditions each output on its own features, published with the extractor it used.
 
 use std::time::Instant;
 
@@ -17,7 +19,10 @@ use serde::{Deserialize, Serialize};
 
 use super::replay::ReplayBuffer;
 use crate::config::GpConfig;
-use crate::gp::{psd_safe_cholesky, refit, CacheOptions, GpError, InducingMode, Kernel, KernelKind, MultiOutputGp, RefitConfig, RefitReport};
+use crate::gp::{
+    feature_slice, psd_safe_cholesky, refit, refit_per_output, CacheOptions, DeepKernel, GpError, InducingMode, Kernel, KernelKind, MultiOutputGp, RefitConfig,
+    RefitReport,
+};
 use crate::world::correction::Correction;
 use crate::world::infer::MlpScratch;
 use crate::world::{Snapshot, WorldModel};
@@ -51,6 +56,18 @@ pub struct FitterState {
     pub rng: Pcg64,
     pub failed_steps: u64,
     pub last_mll: Option<f64>,
+    /// The deep kernel's extractor and its Adam moments (`None` without deep kernel learning).
+    #[serde(default)]
+    pub extractor: Option<ExtractorState>,
+}
+
+/// A deep kernel's extractor parameters ([`crate::gp::FeatureExtractor::params`]) and Adam state.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ExtractorState {
+    pub params: Vec<f64>,
+    pub adam_m: Vec<f64>,
+    pub adam_v: Vec<f64>,
+    pub adam_t: u64,
 }
 
 /// What a checkpoint of a session with a live correction keeps, so that a restore rebuilds
@@ -67,6 +84,8 @@ pub struct GpCheckpoint {
 
 pub struct GpFitter {
     model: MultiOutputGp,
+    /// The shared feature extractor with deep kernel learning: the GPs' inputs are its slices.
+    dkl: Option<DeepKernel>,
     refit_cfg: RefitConfig,
     subsample: usize,
     steps_per_update: usize,
@@ -98,8 +117,16 @@ impl GpFitter {
             parallel_outputs: true,
             cancel: None,
         };
+        let in_dim = obs_dim + act_dim;
+        let latent = cfg.dkl_latent_dim as usize;
+        let dkl = (latent > 0).then(|| {
+            let mut init = Pcg64::seed_from_u64(seed ^ 0x646b_6c69_6e69_74);
+            DeepKernel::new(in_dim, cfg.dkl_hidden_dim as usize, latent, outputs, cfg.learning_rate, cfg.dkl_weight_decay, &mut init)
+        });
+        let kernel_dim = if latent > 0 { latent } else { in_dim };
         Self {
-            model: MultiOutputGp::new(Kernel::new(kind, obs_dim + act_dim), outputs, cfg.learning_rate),
+            model: MultiOutputGp::new(Kernel::new(kind, kernel_dim), outputs, cfg.learning_rate),
+            dkl,
             refit_cfg,
             subsample: cfg.mll_subsample as usize,
             steps_per_update: cfg.hyper_steps_per_update as usize,
@@ -127,6 +154,10 @@ impl GpFitter {
             rng: self.rng.clone(),
             failed_steps: self.failed_steps,
             last_mll: self.last_mll,
+            extractor: self.dkl.as_ref().map(|d| {
+                let (m, v, t) = d.adam.moments();
+                ExtractorState { params: d.extractor.params(), adam_m: m.to_vec(), adam_v: v.to_vec(), adam_t: t }
+            }),
         }
     }
 
@@ -148,7 +179,25 @@ impl GpFitter {
             gp.set_params(&state.params[b]);
             adam.set_moments(&state.adam_m[b], &state.adam_v[b], state.adam_t[b]).map_err(|e| format!("saved GP output {b}: {e}"))?;
         }
+        let dkl = match (&self.dkl, &state.extractor) {
+            (None, None) => None,
+            (Some(d), Some(e)) => {
+                let mut d = d.clone();
+                if e.params.len() != d.extractor.num_params() {
+                    return Err(format!("saved GP feature extractor has {} parameters, this session's {}", e.params.len(), d.extractor.num_params()));
+                }
+                if !e.params.iter().all(|p| p.is_finite()) {
+                    return Err("saved GP feature extractor has non-finite parameters".into());
+                }
+                d.extractor.set_params(&e.params);
+                d.adam.set_moments(&e.adam_m, &e.adam_v, e.adam_t).map_err(|err| format!("saved GP feature extractor: {err}"))?;
+                Some(d)
+            }
+            (Some(_), None) => return Err("saved GP state has no feature extractor, and this session learns one (gp.dkl_latent_dim > 0)".into()),
+            (None, Some(_)) => return Err("saved GP state has a feature extractor, and this session has none (gp.dkl_latent_dim = 0)".into()),
+        };
         self.model = model;
+        self.dkl = dkl;
         self.rng = state.rng.clone();
         self.failed_steps = state.failed_steps;
         self.last_mll = state.last_mll;
@@ -178,9 +227,19 @@ impl GpFitter {
             let y = self.residuals(&y32, &next, &reward);
             let x = to_f64(&x32);
             if self.lengthscales_from_data && self.model.adams[0].moments().2 == 0 {
-                self.set_lengthscales_from(x.as_ref());
+                match &self.dkl {
+                    Some(d) => {
+                        let f = d.features(x.as_ref());
+                        let inputs: Vec<_> = (0..self.model.outputs()).map(|b| feature_slice(f.as_ref(), b, d.latent)).collect();
+                        self.set_lengthscales_from(&inputs);
+                    }
+                    None => self.set_lengthscales_from(&[x.as_ref()]),
+                }
             }
-            let results = self.model.adam_step(x.as_ref(), y.as_ref(), true);
+            let results = match &mut self.dkl {
+                Some(d) => d.adam_step(&mut self.model, x.as_ref(), y.as_ref(), true),
+                None => self.model.adam_step(x.as_ref(), y.as_ref(), true),
+            };
             let ok: Vec<f64> = results.iter().filter_map(|r| r.as_ref().ok().copied()).collect();
             self.failed_steps += (results.len() - ok.len()) as u64;
             if ok.len() == results.len() {
@@ -189,19 +248,23 @@ impl GpFitter {
         }
     }
 
-    /// Before the first step: every output's ARD lengthscales to the inputs' standard
-    /// deviations in `x` (a constant input keeps the default).
-    fn set_lengthscales_from(&mut self, x: faer::MatRef<'_, f64>) {
-        let n = x.nrows() as f64;
-        let log_std: Vec<Option<f64>> = (0..x.ncols())
-            .map(|k| {
-                let col: Vec<f64> = (0..x.nrows()).map(|i| x[(i, k)]).collect();
-                let mean = col.iter().sum::<f64>() / n;
-                let sd = (col.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n).sqrt();
-                (sd.is_finite() && sd > 1e-6).then(|| sd.ln())
-            })
-            .collect();
-        for gp in &mut self.model.gps {
+    /// Before the first step: every output's ARD lengthscales to the standard deviations of
+    /// its inputs (`inputs[b]`, or `inputs[0]` for all; a constant input keeps the default).
+    fn set_lengthscales_from(&mut self, inputs: &[faer::MatRef<'_, f64>]) {
+        let log_std = |x: faer::MatRef<'_, f64>| -> Vec<Option<f64>> {
+            let n = x.nrows() as f64;
+            (0..x.ncols())
+                .map(|k| {
+                    let col: Vec<f64> = (0..x.nrows()).map(|i| x[(i, k)]).collect();
+                    let mean = col.iter().sum::<f64>() / n;
+                    let sd = (col.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n).sqrt();
+                    (sd.is_finite() && sd > 1e-6).then(|| sd.ln())
+                })
+                .collect()
+        };
+        let per: Vec<Vec<Option<f64>>> = inputs.iter().map(|x| log_std(*x)).collect();
+        for (b, gp) in self.model.gps.iter_mut().enumerate() {
+            let log_std = &per[if per.len() == 1 { 0 } else { b }];
             if gp.kernel.lengthscales().is_none() {
                 continue;
             }
@@ -263,8 +326,18 @@ impl GpFitter {
         let reward = snapshot.reward.forward(x32.as_ref(), &mut scratch);
         let y = self.residuals(&y32, &next, &reward);
         let x = to_f64(&x32);
-        let (cache, mut report) = refit(&mut self.model, x.as_ref(), y.as_ref(), &self.refit_cfg, &mut self.rng)?;
-        let correction = Correction::from_cache(&cache).ok_or_else(|| GpError::Invalid("the refit produced no outputs".into()))?;
+        let (cache, mut report) = match &self.dkl {
+            Some(d) => {
+                let f = d.features(x.as_ref());
+                let inputs: Vec<_> = (0..self.model.outputs()).map(|b| feature_slice(f.as_ref(), b, d.latent)).collect();
+                refit_per_output(&mut self.model, &inputs, y.as_ref(), &self.refit_cfg, &mut self.rng)?
+            }
+            None => refit(&mut self.model, x.as_ref(), y.as_ref(), &self.refit_cfg, &mut self.rng)?,
+        };
+        let mut correction = Correction::from_cache(&cache).ok_or_else(|| GpError::Invalid("the refit produced no outputs".into()))?;
+        if let Some(d) = &self.dkl {
+            correction = correction.with_features(&d.extractor);
+        }
         if !correction.is_finite() {
             return Err(GpError::NonFinite("planner copy of the cache"));
         }
@@ -289,7 +362,7 @@ mod tests {
             1 => 10.0 * if i % 4 < 2 { 1.0 } else { -1.0 },
             _ => 3.0,
         });
-        f.set_lengthscales_from(x.as_ref());
+        f.set_lengthscales_from(&[x.as_ref()]);
         for gp in &f.model.gps {
             let l = gp.kernel.lengthscales().unwrap();
             assert!((l[0] - 0.1).abs() < 1e-12 && (l[1] - 10.0).abs() < 1e-9 && (l[2] - std::f64::consts::LN_2).abs() < 1e-12, "{l:?}");

@@ -6,11 +6,16 @@
 //! kernel sums of [`crate::simd::kernel_sum`]: inducing points pre-divided by each output's
 //! lengthscales and the output scale folded into the weights. The spectral mixture has no
 //! fused path and is evaluated through the f64 caches (the reference dropped it for its cost).
+//!
+//! With deep kernel learning the kernels take features rather than the state-action row: one
+//! forward pass of the extractor for the whole population (the planner's faer products and
+//! vectorised ELU), then each output's kernel sums over its own L-dimensional slice.
 
 use faer::{Mat, MatRef};
 
+use super::infer::{DenseLayer, InferenceMlp, MlpScratch, Post};
 use super::NamedTensor;
-use crate::gp::{KernelKind, MultiOutputCache};
+use crate::gp::{FeatureExtractor, KernelKind, MultiOutputCache};
 use crate::simd::{self, Profile};
 
 #[derive(Debug, Clone)]
@@ -34,17 +39,29 @@ enum Evaluator {
 #[derive(Debug, Clone)]
 pub struct Correction {
     kind: KernelKind,
-    in_dim: usize,
+    /// Inputs of each output's kernel: the state-action row's, or the feature slice's L.
+    kernel_dim: usize,
     num_inducing: Vec<usize>,
     eval: Evaluator,
+    /// The deep kernel's extractor (state-action row → B·L features); `None`: raw inputs.
+    features: Option<InferenceMlp>,
 }
 
 /// Reusable buffers for [`Correction::apply`].
-#[derive(Default)]
 pub struct CorrectionScratch {
     x_scaled: Vec<f32>,
     sum: Vec<f32>,
+    mlp: MlpScratch,
+    features: Mat<f32>,
 }
+
+impl Default for CorrectionScratch {
+    fn default() -> Self {
+        Self { x_scaled: Vec::new(), sum: Vec::new(), mlp: MlpScratch::default(), features: Mat::zeros(0, 0) }
+    }
+}
+
+const FEATURE_TENSORS: [&str; 4] = ["gp.features.w1", "gp.features.b1", "gp.features.w2", "gp.features.b2"];
 
 impl Correction {
     /// The planner's copy of `cache`. `None` if it has no outputs.
@@ -83,7 +100,32 @@ impl Correction {
             },
             None => Evaluator::Exact(cache.clone()),
         };
-        Some(Self { kind, in_dim, num_inducing, eval })
+        Some(Self { kind, kernel_dim: in_dim, num_inducing, eval, features: None })
+    }
+
+    /// This correction on the features of `extractor` (whose output slices the caches were
+    /// conditioned on), in the planner's f32.
+    pub fn with_features(mut self, extractor: &FeatureExtractor) -> Self {
+        assert_eq!(extractor.out_dim(), self.outputs() * self.kernel_dim, "one feature slice per output");
+        let to32 = |m: &Mat<f64>| Mat::from_fn(m.nrows(), m.ncols(), |i, j| m[(i, j)] as f32);
+        let bias = |b: &[f64]| b.iter().map(|v| *v as f32).collect();
+        self.features = Some(InferenceMlp {
+            layers: vec![
+                DenseLayer { weight_t: to32(&extractor.w1), bias: bias(&extractor.b1), post: Post::Elu },
+                DenseLayer { weight_t: to32(&extractor.w2), bias: bias(&extractor.b2), post: Post::Identity },
+            ],
+        });
+        self
+    }
+
+    /// Inputs of the rows it corrects: the state-action row's width.
+    pub fn in_dim(&self) -> usize {
+        self.features.as_ref().map_or(self.kernel_dim, |f| f.in_dim())
+    }
+
+    /// Feature dimensions per output with deep kernel learning (`None`: raw inputs).
+    pub fn latent_dim(&self) -> Option<usize> {
+        self.features.as_ref().map(|_| self.kernel_dim)
     }
 
     pub fn kernel(&self) -> KernelKind {
@@ -91,31 +133,46 @@ impl Correction {
     }
 
     /// The planner's copy as named tensors (`gp.<b>.mean`, `.inv_lengthscales`,
-    /// `.z_scaled` m × d, `.weights`), what a model file carries; `None` for the spectral
-    /// mixture, whose correction is evaluated through its f64 caches.
+    /// `.z_scaled` m × d, `.weights`; with deep kernel learning also the extractor's
+    /// `gp.features.w1` in × H, `.b1`, `.w2` H × B·L, `.b2`), what a model file carries; `None`
+    /// for the spectral mixture, whose correction is evaluated through its f64 caches.
     pub fn to_tensors(&self) -> Option<Vec<NamedTensor>> {
         let Evaluator::Stationary { outputs, .. } = &self.eval else { return None };
-        let d = self.in_dim;
+        let d = self.kernel_dim;
         let t = |name: String, shape: Vec<usize>, data: Vec<f32>| NamedTensor { name, shape, data };
-        Some(
-            outputs
-                .iter()
-                .enumerate()
-                .flat_map(|(b, o)| {
-                    [
-                        t(format!("gp.{b}.mean"), vec![1], vec![o.mean]),
-                        t(format!("gp.{b}.inv_lengthscales"), vec![d], o.inv_lengthscales.clone()),
-                        t(format!("gp.{b}.z_scaled"), vec![o.weights.len(), d], o.z_scaled.clone()),
-                        t(format!("gp.{b}.weights"), vec![o.weights.len()], o.weights.clone()),
-                    ]
-                })
-                .collect(),
-        )
+        let mut tensors: Vec<NamedTensor> = outputs
+            .iter()
+            .enumerate()
+            .flat_map(|(b, o)| {
+                [
+                    t(format!("gp.{b}.mean"), vec![1], vec![o.mean]),
+                    t(format!("gp.{b}.inv_lengthscales"), vec![d], o.inv_lengthscales.clone()),
+                    t(format!("gp.{b}.z_scaled"), vec![o.weights.len(), d], o.z_scaled.clone()),
+                    t(format!("gp.{b}.weights"), vec![o.weights.len()], o.weights.clone()),
+                ]
+            })
+            .collect();
+        if let Some(f) = &self.features {
+            for (l, layer) in f.layers.iter().enumerate() {
+                let w = &layer.weight_t;
+                let data = (0..w.ncols()).flat_map(|j| w.col_as_slice(j).iter().copied()).collect();
+                tensors.push(t(FEATURE_TENSORS[2 * l].into(), vec![w.nrows(), w.ncols()], data));
+                tensors.push(t(FEATURE_TENSORS[2 * l + 1].into(), vec![layer.bias.len()], layer.bias.clone()));
+            }
+        }
+        Some(tensors)
     }
 
-    /// The correction [`Self::to_tensors`] wrote, for `outputs` outputs over `in_dim` inputs;
-    /// the error names the tensor that is missing or has the wrong shape.
-    pub fn from_tensors(kind: KernelKind, in_dim: usize, outputs: usize, by_name: &std::collections::HashMap<String, NamedTensor>) -> Result<Self, String> {
+    /// The correction [`Self::to_tensors`] wrote, for `outputs` outputs over `in_dim` inputs
+    /// (through an extractor to `latent` features per output when `latent` > 0); the error
+    /// names the tensor that is missing or has the wrong shape.
+    pub fn from_tensors(
+        kind: KernelKind,
+        in_dim: usize,
+        latent: usize,
+        outputs: usize,
+        by_name: &std::collections::HashMap<String, NamedTensor>,
+    ) -> Result<Self, String> {
         let profile = match kind {
             KernelKind::Rbf => Profile::Rbf,
             KernelKind::Matern12 => Profile::Matern12,
@@ -130,19 +187,34 @@ impl Correction {
             }
             Ok(t.data.clone())
         };
+        let features = if latent > 0 {
+            let w1 = get(FEATURE_TENSORS[0].into(), &|s| s.len() == 2 && s[0] == in_dim && s[1] >= 1)?;
+            let hidden = w1.len() / in_dim;
+            let b1 = get(FEATURE_TENSORS[1].into(), &|s| s == [hidden])?;
+            let w2 = get(FEATURE_TENSORS[2].into(), &|s| s == [hidden, outputs * latent])?;
+            let b2 = get(FEATURE_TENSORS[3].into(), &|s| s == [outputs * latent])?;
+            let layer = |w: &[f32], rows, cols, bias, post| DenseLayer { weight_t: MatRef::from_column_major_slice(w, rows, cols).to_owned(), bias, post };
+            Some(InferenceMlp { layers: vec![layer(&w1, in_dim, hidden, b1, Post::Elu), layer(&w2, hidden, outputs * latent, b2, Post::Identity)] })
+        } else {
+            if let Some(name) = FEATURE_TENSORS.iter().find(|n| by_name.contains_key(**n)) {
+                return Err(format!("tensor {name} belongs to a deep-kernel correction, and this session has none"));
+            }
+            None
+        };
+        let kernel_dim = if latent > 0 { latent } else { in_dim };
         let mut outs = Vec::with_capacity(outputs);
         for b in 0..outputs {
             let weights = get(format!("gp.{b}.weights"), &|s| s.len() == 1 && s[0] >= 1)?;
             let m = weights.len();
             outs.push(StationaryOutput {
                 mean: get(format!("gp.{b}.mean"), &|s| s == [1])?[0],
-                inv_lengthscales: get(format!("gp.{b}.inv_lengthscales"), &|s| s == [in_dim])?,
-                z_scaled: get(format!("gp.{b}.z_scaled"), &|s| s == [m, in_dim])?,
+                inv_lengthscales: get(format!("gp.{b}.inv_lengthscales"), &|s| s == [kernel_dim])?,
+                z_scaled: get(format!("gp.{b}.z_scaled"), &|s| s == [m, kernel_dim])?,
                 weights,
             });
         }
         let num_inducing = outs.iter().map(|o| o.weights.len()).collect();
-        let c = Self { kind, in_dim, num_inducing, eval: Evaluator::Stationary { profile, outputs: outs } };
+        let c = Self { kind, kernel_dim, num_inducing, eval: Evaluator::Stationary { profile, outputs: outs }, features };
         if !c.is_finite() {
             return Err("the correction has non-finite or non-positive values".into());
         }
@@ -161,21 +233,24 @@ impl Correction {
     /// Whether every value the planner would read is finite (a correction that is not is
     /// never published).
     pub fn is_finite(&self) -> bool {
-        match &self.eval {
-            Evaluator::Stationary { outputs, .. } => outputs.iter().all(|o| {
-                o.mean.is_finite() && o.inv_lengthscales.iter().all(|v| v.is_finite() && *v > 0.0) && o.z_scaled.iter().chain(&o.weights).all(|v| v.is_finite())
-            }),
-            Evaluator::Exact(c) => c.caches.iter().all(|c| c.a().iter().all(|v| v.is_finite()) && c.mean_constant().is_finite()),
-        }
+        self.features.as_ref().is_none_or(|f| f.is_finite())
+            && match &self.eval {
+                Evaluator::Stationary { outputs, .. } => outputs.iter().all(|o| {
+                    o.mean.is_finite()
+                        && o.inv_lengthscales.iter().all(|v| v.is_finite() && *v > 0.0)
+                        && o.z_scaled.iter().chain(&o.weights).all(|v| v.is_finite())
+                }),
+                Evaluator::Exact(c) => c.caches.iter().all(|c| c.a().iter().all(|v| v.is_finite()) && c.mean_constant().is_finite()),
+            }
     }
 
-    /// The correction of output `b` at the rows of `x` (`n × in_dim`), added into `out`.
+    /// The correction of output `b` at the rows of `x` (`n × kernel_dim`), added into `out`.
     fn add_output(&self, b: usize, x: MatRef<'_, f32>, out: &mut [f32], scratch: &mut CorrectionScratch) {
         let n = x.nrows();
         match &self.eval {
             Evaluator::Stationary { profile, outputs } => {
                 let o = &outputs[b];
-                let d = self.in_dim;
+                let d = self.kernel_dim;
                 scratch.x_scaled.resize(n * d, 0.0);
                 for k in 0..d {
                     let s = o.inv_lengthscales[k];
@@ -191,7 +266,7 @@ impl Correction {
                 }
             }
             Evaluator::Exact(cache) => {
-                let x64 = Mat::from_fn(n, self.in_dim, |i, k| x[(i, k)] as f64);
+                let x64 = Mat::from_fn(n, self.kernel_dim, |i, k| x[(i, k)] as f64);
                 for (v, c) in out.iter_mut().zip(cache.caches[b].predict_mean(x64.as_ref())) {
                     *v += c as f32;
                 }
@@ -203,19 +278,30 @@ impl Correction {
     /// < obs_dim to column b of `next_state`, the last output to `reward`'s only column.
     pub fn apply(&self, x: MatRef<'_, f32>, next_state: &mut Mat<f32>, reward: &mut Mat<f32>, scratch: &mut CorrectionScratch) {
         let ds = next_state.ncols();
-        debug_assert_eq!(x.ncols(), self.in_dim);
+        debug_assert_eq!(x.ncols(), self.in_dim());
         debug_assert_eq!(self.outputs(), ds + 1);
+        let Some(net) = &self.features else {
+            for b in 0..ds {
+                self.add_output(b, x, next_state.col_as_slice_mut(b), scratch);
+            }
+            self.add_output(ds, x, reward.col_as_slice_mut(0), scratch);
+            return;
+        };
+        let mut features = std::mem::replace(&mut scratch.features, Mat::zeros(0, 0));
+        net.forward_into(x, &mut scratch.mlp, &mut features);
+        let l = self.kernel_dim;
         for b in 0..ds {
-            self.add_output(b, x, next_state.col_as_slice_mut(b), scratch);
+            self.add_output(b, features.as_ref().subcols(b * l, l), next_state.col_as_slice_mut(b), scratch);
         }
-        self.add_output(ds, x, reward.col_as_slice_mut(0), scratch);
+        self.add_output(ds, features.as_ref().subcols(ds * l, l), reward.col_as_slice_mut(0), scratch);
+        scratch.features = features;
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::gp::{refit, Kernel, MultiOutputGp, RefitConfig};
+    use crate::gp::{feature_slice, refit, refit_per_output, DeepKernel, InducingMode, Kernel, MultiOutputGp, RefitConfig};
     use rand::{Rng, SeedableRng};
 
     /// The f32 planner path against the f64 cache it was copied from, on a refit of smooth
@@ -245,6 +331,49 @@ mod tests {
                     assert!((next[(i, o)] as f64 - want[(i, o)]).abs() < 1e-4 * (1.0 + scale), "{kind:?} ({i},{o}): {} vs {}", next[(i, o)], want[(i, o)]);
                 }
                 assert!((rew[(i, 0)] as f64 - 1.0 - want[(i, b - 1)]).abs() < 1e-4 * (1.0 + scale), "{kind:?} reward row {i}");
+            }
+        }
+    }
+
+    /// With deep kernel learning: the f32 extractor and kernel sums against the f64 caches
+    /// conditioned on the f64 features, for every kernel; and the model-file tensors carry it.
+    #[test]
+    fn planner_correction_on_features_matches_the_f64_cache() {
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(4);
+        let (n, d, b, latent) = (300, 3, 3, 2);
+        let x = Mat::from_fn(n, d, |_, _| rng.random_range(-2.0..2.0));
+        let y = Mat::from_fn(n, b, |i, o| (x[(i, 0)] * (o as f64 + 1.0)).sin() * 0.3 + 0.1 * x[(i, 2)]);
+        let xq = Mat::from_fn(61, d, |_, _| rng.random_range(-2.5f64..2.5));
+        let xq32 = Mat::from_fn(61, d, |i, k| xq[(i, k)] as f32);
+        for kind in [KernelKind::Rbf, KernelKind::Matern12, KernelKind::Matern32, KernelKind::Matern52, KernelKind::SpectralMixture { q: 2 }] {
+            let dk = DeepKernel::new(d, 16, latent, b, 1e-3, 0.0, &mut rng);
+            let f = dk.features(x.as_ref());
+            let inputs: Vec<_> = (0..b).map(|o| feature_slice(f.as_ref(), o, latent)).collect();
+            let mut model = MultiOutputGp::new(Kernel::new(kind, latent), b, 0.05);
+            let cfg = RefitConfig { m_max: 40, inducing: InducingMode::PerOutput, ..Default::default() };
+            let (cache, _) = refit_per_output(&mut model, &inputs, y.as_ref(), &cfg, &mut rng).unwrap();
+            let fq = dk.features(xq.as_ref());
+            let want: Vec<Vec<f64>> = (0..b).map(|o| cache.caches[o].predict_mean(feature_slice(fq.as_ref(), o, latent))).collect();
+            let corr = Correction::from_cache(&cache).unwrap().with_features(&dk.extractor);
+            assert!(corr.is_finite());
+            assert_eq!((corr.in_dim(), corr.latent_dim()), (d, Some(latent)));
+            let mut copies = vec![corr.clone()];
+            if let Some(tensors) = corr.to_tensors() {
+                let by_name = tensors.into_iter().map(|t| (t.name.clone(), t)).collect();
+                copies.push(Correction::from_tensors(kind, d, latent, b, &by_name).unwrap());
+                assert!(Correction::from_tensors(kind, d, 0, b, &by_name).unwrap_err().contains("gp.features"));
+            }
+            let scale: f64 = want.iter().flatten().fold(0.0, |a, v| a.max(v.abs()));
+            for c in copies {
+                let mut next = Mat::<f32>::zeros(61, b - 1);
+                let mut rew = Mat::<f32>::zeros(61, 1);
+                c.apply(xq32.as_ref(), &mut next, &mut rew, &mut CorrectionScratch::default());
+                for i in 0..61 {
+                    for o in 0..b {
+                        let got = if o < b - 1 { next[(i, o)] } else { rew[(i, 0)] } as f64;
+                        assert!((got - want[o][i]).abs() < 2e-4 * (1.0 + scale), "{kind:?} ({i},{o}): {got} vs {}", want[o][i]);
+                    }
+                }
             }
         }
     }
