@@ -15,7 +15,7 @@ use std::time::Instant;
 use anyhow::{bail, Context};
 use clap::{Parser, Subcommand, ValueEnum};
 use gpmpc_client::{proto, GpmpcClient, SessionSpec};
-use gpmpc_server::config::{AgentConfig, Mode, UpdateSchedule};
+use gpmpc_server::config::{AgentConfig, GpConfig, Mode, UpdateSchedule};
 use gpmpc_server::server::{self, ServerConfig};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::Deserialize;
@@ -166,6 +166,11 @@ struct RunArgs {
     /// Override the config's GP kernel: none (TD-MPC), rbf, matern12, matern32, matern52, sm.
     #[arg(long)]
     kernel: Option<String>,
+    /// Deep kernel learning with this many features per output (the reference's DKL: 3); the
+    /// GPs then take their slice of the shared extractor's features, each with inducing points
+    /// of its own. 0 (the configs'): the raw state-action row.
+    #[arg(long, value_name = "L")]
+    dkl_latent: Option<u32>,
     #[arg(long, value_enum, default_value_t = Protocol::Gpmpc)]
     protocol: Protocol,
     #[arg(long, value_enum, default_value_t = ResetProtocol::SameSeed)]
@@ -289,6 +294,11 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
         file.agent.gp.kernel = k.clone();
         file.agent.validate().map_err(|e| anyhow::anyhow!("--kernel: {e}"))?;
     }
+    if let Some(l) = args.dkl_latent {
+        file.agent.gp.dkl_latent_dim = l;
+        file.agent.gp.per_output_inducing |= l > 0;
+        file.agent.validate().map_err(|e| anyhow::anyhow!("--dkl-latent: {e}"))?;
+    }
     if let Some(m) = &args.mode {
         file.agent.mode = if m == "lockstep" { Mode::Lockstep } else { Mode::Realtime };
     } else if args.realtime {
@@ -346,13 +356,17 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
         Protocol::Reference => (vec![-1.0; env.action_dim()], vec![1.0; env.action_dim()]),
     };
     errln!(
-        "{} seed {}: protocol {protocol} (action bounds low {:?} high {:?}, updates {}, {reset} resets), kernel {}",
+        "{} seed {}: protocol {protocol} (action bounds low {:?} high {:?}, updates {}, {reset} resets), kernel {}{}",
         args.env,
         args.seed,
         action_low,
         action_high,
         file.agent.training.update_schedule.as_str(),
-        file.agent.gp.kernel
+        file.agent.gp.kernel,
+        match file.agent.gp.dkl_latent_dim {
+            0 => String::new(),
+            l => format!(" on {l} deep-kernel features per output"),
+        }
     );
     let created = client
         .create_session(SessionSpec {
@@ -530,7 +544,7 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
     }
     if let Some(plot_path) = &args.plot {
         let label = format!("gpmpc seed {}", args.seed);
-        draw(&args.env, &[(label, rows)], plot_path, &[reference_method(&file.agent.gp.kernel).to_string()], &args.reference_dir)?;
+        draw(&args.env, &[(label, rows)], plot_path, &[reference_method(&file.agent.gp)], &args.reference_dir)?;
         outln!("plot: {}", plot_path.display());
     }
     if let Some(s) = embedded {
@@ -539,13 +553,19 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// The reference's name for a kernel (`--kernel` of its train.py, the CSVs' file names).
-fn reference_method(kernel: &str) -> &'static str {
-    match kernel.to_ascii_lowercase().as_str() {
+/// The reference's name for a GP setting (`--kernel` of its train.py, `dkl_` before it with
+/// deep kernel learning: the CSVs' file names).
+fn reference_method(gp: &GpConfig) -> String {
+    let kernel = match gp.kernel.to_ascii_lowercase().as_str() {
         "rbf" => "RBF",
         "matern" | "matern32" => "Matern",
         "sm" => "SM",
-        _ => "NA",
+        _ => return "NA".into(),
+    };
+    if gp.dkl_latent_dim > 0 {
+        format!("dkl_{kernel}")
+    } else {
+        kernel.into()
     }
 }
 

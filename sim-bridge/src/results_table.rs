@@ -60,11 +60,12 @@ fn cells(runs: &[RunStats]) -> [String; 3] {
     [mean_sd(&pick(|r| r.best), 1), mean_sd(&pick(|r| r.last10), 1), format!("{:.0}", pick(|r| r.wall).iter().sum::<f64>() / runs.len() as f64)]
 }
 
-/// `gpmpc_<METHOD>_<PROTOCOL>_<SEED>.csv` → (method, protocol, seed).
+/// `gpmpc_<METHOD>_<PROTOCOL>_<SEED>.csv` → (method, protocol, seed). A method may hold an
+/// underscore (`dkl_RBF`, the reference's name); a protocol never does.
 fn parse_name(name: &str) -> Option<(String, String, u64)> {
     let stem = name.strip_prefix("gpmpc_")?.strip_suffix(".csv")?;
     let (rest, seed) = stem.rsplit_once('_')?;
-    let (method, protocol) = rest.split_once('_')?;
+    let (method, protocol) = rest.rsplit_once('_')?;
     Some((method.to_string(), protocol.to_string(), seed.parse().ok()?))
 }
 
@@ -131,6 +132,7 @@ mod tests {
     #[test]
     fn run_names_and_figures() {
         assert_eq!(parse_name("gpmpc_NA_same-seed_3.csv"), Some(("NA".into(), "same-seed".into(), 3)));
+        assert_eq!(parse_name("gpmpc_dkl_RBF_reference_12.csv"), Some(("dkl_RBF".into(), "reference".into(), 12)));
         assert_eq!(parse_name("run_seed1.csv"), None);
         let rows: Vec<EpisodeRow> = (0..12)
             .map(|i| EpisodeRow {
