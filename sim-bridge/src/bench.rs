@@ -1,6 +1,7 @@
 //! `sim-bridge bench`: the cost of one Plan at the default configuration, in-process and over
 //! loopback gRPC, beside the bare matrix products that plan performs; then the GP correction:
-//! plans with and without it at m = 256 and 1,024, and full refits at the two sizes.
+//! plans with and without it at m = 256 and 1,024, on the raw state-action row and on deep-kernel
+//! features (latent 3), and full refits, raw and deep-kernel, up to n = 15,000.
 
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
@@ -10,7 +11,7 @@ use crate::output::outln;
 use faer::Mat;
 use gpmpc_client::{proto, GpmpcClient, SessionSpec};
 use gpmpc_server::config::AgentConfig;
-use gpmpc_server::gp::{refit, InducingMode, Kernel, KernelKind, MultiOutputGp, RefitConfig};
+use gpmpc_server::gp::{feature_slice, refit, refit_per_output, DeepKernel, InducingMode, Kernel, KernelKind, MultiOutputGp, RefitConfig};
 use gpmpc_server::plan::{self, PlanRequest};
 use gpmpc_server::server::{self, ServerConfig};
 use gpmpc_server::session::{Session, SessionSpec as CoreSpec};
@@ -41,6 +42,10 @@ struct Figures {
 struct CorrectedPlan {
     shape: String,
     kernel: String,
+    /// Deep-kernel features per output (0: the raw state-action row).
+    dkl_latent: usize,
+    /// The pivoted Cholesky's cap, and the rank it stopped at (the largest over the outputs).
+    m_max: usize,
     inducing_points: usize,
     uncorrected_median_ms: f64,
     corrected_median_ms: f64,
@@ -59,7 +64,12 @@ struct RefitFigures {
     outputs: usize,
     m_max: usize,
     fps_candidates: usize,
+    /// Deep-kernel features per output (0: the raw state-action row).
+    dkl_latent: usize,
+    /// The largest rank over the outputs.
     inducing_points: usize,
+    /// The deep kernel's features of all n rows (0 without).
+    features_s: f64,
     hyper_step_s: f64,
     fps_s: f64,
     pivots_s: f64,
@@ -199,31 +209,45 @@ fn synthetic(n: usize, d: usize, b: usize, seed: u64) -> (Mat<f64>, Mat<f64>) {
     (x, y)
 }
 
+/// A refit's outcome in the bench: the planner's correction and the refit's report, with the
+/// time the deep kernel's features of all rows took (0 without).
+struct TimedRefit {
+    correction: Correction,
+    report: gpmpc_server::gp::RefitReport,
+    features_s: f64,
+}
+
 /// A refit on synthetic data of the snapshot's shape, as the trainer runs it (one MLL step,
-/// pivoted Cholesky capped at `m`, one cache per output on all rows).
-fn timed_refit(
-    kind: KernelKind,
-    n: usize,
-    d: usize,
-    b: usize,
-    m: usize,
-    fps: usize,
-) -> anyhow::Result<(gpmpc_server::gp::MultiOutputCache, gpmpc_server::gp::RefitReport)> {
+/// pivoted Cholesky capped at `m`, one cache per output on all rows). `latent` > 0: on the
+/// features of a deep kernel (hidden width 256, as the reference's), each output with
+/// inducing points of its own, as the trainer does.
+fn timed_refit(kind: KernelKind, n: usize, d: usize, b: usize, m: usize, fps: usize, latent: usize) -> anyhow::Result<TimedRefit> {
     let (x, y) = synthetic(n, d, b, 7);
-    let mut model = MultiOutputGp::new(Kernel::new(kind, d), b, 1e-3);
+    let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(1);
+    let kernel_dim = if latent > 0 { latent } else { d };
+    let mut model = MultiOutputGp::new(Kernel::new(kind, kernel_dim), b, 1e-3);
     let cfg = RefitConfig {
         subsample: 256,
         adam_steps: 1,
         m_max: m,
         tol: 1e-6,
         fps_candidates: fps,
-        inducing: InducingMode::Shared,
+        inducing: if latent > 0 { InducingMode::PerOutput } else { InducingMode::Shared },
         cache: gpmpc_server::gp::CacheOptions { keep_variance: false, ..Default::default() },
         parallel_outputs: true,
         cancel: None,
     };
-    let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(1);
-    Ok(refit(&mut model, x.as_ref(), y.as_ref(), &cfg, &mut rng)?)
+    if latent == 0 {
+        let (cache, report) = refit(&mut model, x.as_ref(), y.as_ref(), &cfg, &mut rng)?;
+        return Ok(TimedRefit { correction: Correction::from_cache(&cache).expect("outputs"), report, features_s: 0.0 });
+    }
+    let dk = DeepKernel::new(d, 256, latent, b, 1e-3, 0.0, &mut rng);
+    let t = Instant::now();
+    let f = dk.features(x.as_ref());
+    let features_s = t.elapsed().as_secs_f64();
+    let inputs: Vec<_> = (0..b).map(|o| feature_slice(f.as_ref(), o, latent)).collect();
+    let (cache, report) = refit_per_output(&mut model, &inputs, y.as_ref(), &cfg, &mut rng)?;
+    Ok(TimedRefit { correction: Correction::from_cache(&cache).expect("outputs").with_features(&dk.extractor), report, features_s })
 }
 
 fn percentile(sorted: &[Duration], q: f64) -> f64 {
@@ -377,14 +401,14 @@ fn against_reference(path: &std::path::Path, all: &AllFigures) -> anyhow::Result
                 if key == "pendulum" { "pendulum_rbf_update_median" } else { "halfcheetah_rbf_update_median" },
             ));
         }
-        if let Some(c) = all.corrected_plans.iter().find(|c| c.shape == shape && c.kernel == "Rbf" && c.inducing_points == 256) {
+        if let Some(c) = all.corrected_plans.iter().find(|c| c.shape == shape && c.kernel == "Rbf" && c.m_max == 256) {
             ours.push((
                 format!("{shape}: RBF plan, m = 256"),
                 c.corrected_median_ms,
                 if key == "pendulum" { "pendulum_rbf_plan_median" } else { "halfcheetah_rbf_plan_median" },
             ));
         }
-        if let Some(r) = all.refits.iter().find(|r| r.label.starts_with(if key == "pendulum" { "Pendulum" } else { "HalfCheetah" })) {
+        if let Some(r) = all.refits.iter().find(|r| r.dkl_latent == 0 && r.label.starts_with(if key == "pendulum" { "Pendulum" } else { "HalfCheetah" })) {
             ours.push((
                 format!("{shape}: RBF refit (n = 3,200, m = 256)"),
                 r.total_s * 1e3,
@@ -579,16 +603,19 @@ pub async fn run(iters: usize, json: Option<PathBuf>, only: Option<Part>, refere
         };
         let (plain_t, plain_cpu) = time_plan(&base);
         let plain = percentile(&plain_t, 0.5);
-        for kind in [KernelKind::Rbf, KernelKind::Matern32] {
+        for (kind, latent) in [(KernelKind::Rbf, 0), (KernelKind::Matern32, 0), (KernelKind::Rbf, 3), (KernelKind::Matern32, 3)] {
             for m in [256usize, 1024] {
-                let (cache, rep) = pool.install(|| timed_refit(kind, 4 * m, ds + da, ds + 1, m, 0))?;
+                let r = pool.install(|| timed_refit(kind, 4 * m, ds + da, ds + 1, m, 0, latent))?;
                 let mut snap = base.clone();
-                snap.correction = Some(std::sync::Arc::new(Correction::from_cache(&cache).expect("outputs")));
+                snap.correction = Some(std::sync::Arc::new(r.correction));
                 let (t, cpu) = time_plan(&snap);
                 let c = CorrectedPlan {
                     shape: label.into(),
-                    kernel: format!("{kind:?}"),
-                    inducing_points: rep.num_inducing[0],
+                    kernel: if latent > 0 { format!("{kind:?}+DKL{latent}") } else { format!("{kind:?}") },
+                    dkl_latent: latent,
+                    m_max: m,
+                    // With a deep kernel each output has its own rank: the largest.
+                    inducing_points: r.report.num_inducing.iter().copied().max().unwrap_or(0),
                     uncorrected_median_ms: plain,
                     corrected_median_ms: percentile(&t, 0.5),
                     corrected_p99_ms: percentile(&t, 0.99),
@@ -598,8 +625,8 @@ pub async fn run(iters: usize, json: Option<PathBuf>, only: Option<Part>, refere
                     cpu_ratio: cpu / plain_cpu,
                 };
                 outln!(
-                    "{:<18} {:<9} m {:>4}: plan without correction median {:.2} ms | with {:.2} ms (p99 {:.2}) = {:.2}x wall | CPU per plan {:.1} vs {:.1} ms = {:.2}x",
-                    c.shape, c.kernel, c.inducing_points, c.uncorrected_median_ms, c.corrected_median_ms, c.corrected_p99_ms, c.ratio,
+                    "{:<18} {:<13} m ≤ {:>4} (rank {:>4}): plan without correction median {:.2} ms | with {:.2} ms (p99 {:.2}) = {:.2}x wall | CPU per plan {:.1} vs {:.1} ms = {:.2}x",
+                    c.shape, c.kernel, c.m_max, c.inducing_points, c.uncorrected_median_ms, c.corrected_median_ms, c.corrected_p99_ms, c.ratio,
                     c.uncorrected_cpu_ms, c.corrected_cpu_ms, c.cpu_ratio
                 );
                 corrected_plans.push(c);
@@ -609,17 +636,22 @@ pub async fn run(iters: usize, json: Option<PathBuf>, only: Option<Part>, refere
 
     // Full refits: one MLL step + inducing points + caches, on the 2-thread pool.
     let mut refits = Vec::new();
-    for (label, n, d, b, m, fps) in [
-        ("Pendulum n=3,200 m=256", 3200usize, 4usize, 4usize, 256usize, 0usize),
-        ("HalfCheetah n=3,200 m=256 (4,096 FPS)", 3200, 23, 18, 256, 4096),
-        ("Swimmer n=15,000 m=1,024 (4,096 FPS)", 15_000, 10, 9, 1024, 4096),
+    for (label, n, d, b, m, fps, latent) in [
+        ("Pendulum n=3,200 m=256", 3200usize, 4usize, 4usize, 256usize, 0usize, 0usize),
+        ("HalfCheetah n=3,200 m=256 (4,096 FPS)", 3200, 23, 18, 256, 4096, 0),
+        ("Swimmer n=15,000 m=1,024 (4,096 FPS)", 15_000, 10, 9, 1024, 4096, 0),
+        ("Swimmer DKL3 n=15,000 m=1,024 (4,096 FPS)", 15_000, 10, 9, 1024, 4096, 3),
+        ("HalfCheetah DKL3 n=15,000 m=1,024 (4,096 FPS)", 15_000, 23, 18, 1024, 4096, 3),
     ]
     .into_iter()
     .filter(|_| runs(Part::Gp))
     {
         let cpu0 = process_cpu_seconds();
-        let (_, rep) = pool.install(|| timed_refit(KernelKind::Rbf, n, d, b, m, fps))?;
+        let t = Instant::now();
+        let r = pool.install(|| timed_refit(KernelKind::Rbf, n, d, b, m, fps, latent))?;
+        let wall_s = t.elapsed().as_secs_f64();
         let cpu_s = process_cpu_seconds() - cpu0;
+        let rep = r.report;
         let r = RefitFigures {
             label: label.into(),
             n,
@@ -627,19 +659,22 @@ pub async fn run(iters: usize, json: Option<PathBuf>, only: Option<Part>, refere
             outputs: b,
             m_max: m,
             fps_candidates: fps,
-            inducing_points: rep.num_inducing[0],
+            dkl_latent: latent,
+            inducing_points: rep.num_inducing.iter().copied().max().unwrap_or(0),
+            features_s: r.features_s,
             hyper_step_s: rep.hyper_s,
             fps_s: rep.fps_s,
             pivots_s: rep.pivots_s,
             cache_s: rep.cache_s,
-            total_s: rep.total_s,
+            total_s: wall_s,
             cpu_s,
         };
         outln!(
-            "refit {:<38} B {:>2}: total {:.2} s = MLL step {:.3} + FPS {:.2} + pivoted Cholesky {:.2} + caches {:.2} (m = {}); CPU {:.2} s",
+            "refit {:<46} B {:>2}: total {:.2} s = features {:.2} + MLL step {:.3} + FPS {:.2} + pivoted Cholesky {:.2} + caches {:.2} (m = {}); CPU {:.2} s",
             r.label,
             b,
             r.total_s,
+            r.features_s,
             r.hyper_step_s,
             r.fps_s,
             r.pivots_s,
