@@ -252,12 +252,51 @@ async fn lockstep_plans_wait_for_the_trainer() {
 /// the next episode waits for it; status reports it; plans stay finite and inside the bounds.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn gp_corrected_lockstep_session_refits_after_each_episode() {
+    let gp = proto::GpConfig { kernel: Some("matern32".into()), num_inducing_points: Some(24), mll_subsample: Some(32), ..Default::default() };
+    refits_after_each_episode(gp, "gp-lock").await;
+}
+
+/// The same with deep kernel learning (2 features per output from a 16-wide extractor): the
+/// effective config says so, and a deep kernel without inducing points of its own per output,
+/// or with more features than the bound, is refused by name.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn deep_kernel_lockstep_session_refits_after_each_episode() {
+    let gp = proto::GpConfig {
+        kernel: Some("rbf".into()),
+        num_inducing_points: Some(24),
+        mll_subsample: Some(32),
+        per_output_inducing: Some(true),
+        dkl_latent_dim: Some(2),
+        dkl_hidden_dim: Some(16),
+        ..Default::default()
+    };
+    let server = ServerProcess::start(&[]);
+    let mut c = server.client().await;
+    for (changes, field) in [
+        (proto::GpConfig { per_output_inducing: Some(false), ..gp.clone() }, "config.gp.per_output_inducing"),
+        (proto::GpConfig { dkl_latent_dim: Some(33), ..gp.clone() }, "config.gp.dkl_latent_dim"),
+        (proto::GpConfig { dkl_weight_decay: Some(f64::NAN), ..gp.clone() }, "config.gp.dkl_weight_decay"),
+    ] {
+        let mut cfg = small_config(proto::Mode::Lockstep, 20);
+        cfg.gp = Some(changes);
+        assert_code(c.create_session(pendulum_spec("dkl-bad", cfg)).await, Code::InvalidArgument, field);
+    }
+    assert!(c.list_sessions().await.unwrap().is_empty(), "a refused spec creates nothing");
+    drop(server);
+    refits_after_each_episode(gp, "dkl-lock").await;
+}
+
+async fn refits_after_each_episode(gp: proto::GpConfig, name: &str) {
     let server = ServerProcess::start(&[]);
     let mut c = server.client().await;
     let mut cfg = small_config(proto::Mode::Lockstep, 20);
-    cfg.gp = Some(proto::GpConfig { kernel: Some("matern32".into()), num_inducing_points: Some(24), mll_subsample: Some(32), ..Default::default() });
-    let created = c.create_session(pendulum_spec("gp-lock", cfg)).await.unwrap();
-    assert_eq!(created.config.as_ref().unwrap().gp_kernel, "matern32");
+    cfg.gp = Some(gp.clone());
+    let created = c.create_session(pendulum_spec(name, cfg)).await.unwrap();
+    let eff = created.config.as_ref().unwrap();
+    assert_eq!(
+        (eff.gp_kernel.as_str(), eff.gp_dkl_latent_dim, eff.gp_dkl_hidden_dim),
+        (gp.kernel.as_deref().unwrap(), gp.dkl_latent_dim.unwrap_or(0), gp.dkl_hidden_dim.unwrap_or(256))
+    );
     let id = created.session_id;
     let status = c.status(&id).await.unwrap();
     let gp = status.gp.expect("a GP session reports its correction");
