@@ -63,7 +63,7 @@ impl Protocol {
 #[derive(Subcommand)]
 enum Command {
     /// Run training episodes through the planning service.
-    Run(RunArgs),
+    Run(Box<RunArgs>),
     /// Plot runs (CSV files) against the reference curves of their env.
     Plot {
         #[arg(long)]
@@ -269,7 +269,7 @@ fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     match cli.command {
-        Command::Run(args) => runtime.block_on(run(args)),
+        Command::Run(args) => runtime.block_on(run(*args)),
         Command::Plot { env, runs, out, methods, reference_dir } => plot_runs(&env, &runs, &out, &methods, &reference_dir),
         Command::ResultsTable { results, readme, reference_dir } => {
             let table = results_table::table(&results, &reference_dir)?;

@@ -120,7 +120,7 @@ impl GpFitter {
         let in_dim = obs_dim + act_dim;
         let latent = cfg.dkl_latent_dim as usize;
         let dkl = (latent > 0).then(|| {
-            let mut init = Pcg64::seed_from_u64(seed ^ 0x646b_6c69_6e69_74);
+            let mut init = Pcg64::seed_from_u64(seed ^ 0x0064_6b6c_696e_6974);
             DeepKernel::new(in_dim, cfg.dkl_hidden_dim as usize, latent, outputs, cfg.learning_rate, cfg.dkl_weight_decay, &mut init)
         });
         let kernel_dim = if latent > 0 { latent } else { in_dim };
