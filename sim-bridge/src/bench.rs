@@ -209,18 +209,26 @@ fn synthetic(n: usize, d: usize, b: usize, seed: u64) -> (Mat<f64>, Mat<f64>) {
     (x, y)
 }
 
+/// Joint extractor + hyperparameter steps before a deep-kernel refit: Pendulum's first block of
+/// updates under the reference protocol (max(400, seed steps)).
+const DKL_STEPS_BEFORE_REFIT: usize = 400;
+
 /// A refit's outcome in the bench: the planner's correction and the refit's report, with the
 /// time the deep kernel's features of all rows took (0 without).
 struct TimedRefit {
     correction: Correction,
     report: gpmpc_server::gp::RefitReport,
     features_s: f64,
+    /// Wall and process CPU seconds of features and refit (not the training before them).
+    wall_s: f64,
+    cpu_s: f64,
 }
 
 /// A refit on synthetic data of the snapshot's shape, as the trainer runs it (one MLL step,
 /// pivoted Cholesky capped at `m`, one cache per output on all rows). `latent` > 0: on the
-/// features of a deep kernel (hidden width 256, as the reference's), each output with
-/// inducing points of its own, as the trainer does.
+/// features of a deep kernel (hidden width 256, as the reference's) trained for
+/// [`DKL_STEPS_BEFORE_REFIT`] steps first, each output with inducing points of its own, as
+/// the trainer does.
 fn timed_refit(kind: KernelKind, n: usize, d: usize, b: usize, m: usize, fps: usize, latent: usize) -> anyhow::Result<TimedRefit> {
     let (x, y) = synthetic(n, d, b, 7);
     let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(1);
@@ -238,16 +246,26 @@ fn timed_refit(kind: KernelKind, n: usize, d: usize, b: usize, m: usize, fps: us
         cancel: None,
     };
     if latent == 0 {
+        let (t, cpu0) = (Instant::now(), process_cpu_seconds());
         let (cache, report) = refit(&mut model, x.as_ref(), y.as_ref(), &cfg, &mut rng)?;
-        return Ok(TimedRefit { correction: Correction::from_cache(&cache).expect("outputs"), report, features_s: 0.0 });
+        let (wall_s, cpu_s) = (t.elapsed().as_secs_f64(), process_cpu_seconds() - cpu0);
+        return Ok(TimedRefit { correction: Correction::from_cache(&cache).expect("outputs"), report, features_s: 0.0, wall_s, cpu_s });
     }
-    let dk = DeepKernel::new(d, 256, latent, b, 1e-3, 0.0, &mut rng);
-    let t = Instant::now();
+    // The service refits only after seeding's updates have trained the extractor (one joint
+    // MLL step each): the bench does the same number of steps as Pendulum's first block.
+    let mut dk = DeepKernel::new(d, 256, latent, b, 1e-3, 0.0, &mut rng);
+    for _ in 0..DKL_STEPS_BEFORE_REFIT {
+        let idx = rand::seq::index::sample(&mut rng, n, 256.min(n)).into_vec();
+        let (xs, ys) = (gpmpc_server::gp::gather_rows(x.as_ref(), &idx), gpmpc_server::gp::gather_rows(y.as_ref(), &idx));
+        dk.adam_step(&mut model, xs.as_ref(), ys.as_ref(), true);
+    }
+    let (t, cpu0) = (Instant::now(), process_cpu_seconds());
     let f = dk.features(x.as_ref());
     let features_s = t.elapsed().as_secs_f64();
     let inputs: Vec<_> = (0..b).map(|o| feature_slice(f.as_ref(), o, latent)).collect();
     let (cache, report) = refit_per_output(&mut model, &inputs, y.as_ref(), &cfg, &mut rng)?;
-    Ok(TimedRefit { correction: Correction::from_cache(&cache).expect("outputs").with_features(&dk.extractor), report, features_s })
+    let (wall_s, cpu_s) = (t.elapsed().as_secs_f64(), process_cpu_seconds() - cpu0);
+    Ok(TimedRefit { correction: Correction::from_cache(&cache).expect("outputs").with_features(&dk.extractor), report, features_s, wall_s, cpu_s })
 }
 
 fn percentile(sorted: &[Duration], q: f64) -> f64 {
@@ -646,12 +664,8 @@ pub async fn run(iters: usize, json: Option<PathBuf>, only: Option<Part>, refere
     .into_iter()
     .filter(|_| runs(Part::Gp))
     {
-        let cpu0 = process_cpu_seconds();
-        let t = Instant::now();
         let r = pool.install(|| timed_refit(KernelKind::Rbf, n, d, b, m, fps, latent))?;
-        let wall_s = t.elapsed().as_secs_f64();
-        let cpu_s = process_cpu_seconds() - cpu0;
-        let rep = r.report;
+        let (wall_s, cpu_s, rep) = (r.wall_s, r.cpu_s, r.report);
         let r = RefitFigures {
             label: label.into(),
             n,
