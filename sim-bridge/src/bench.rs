@@ -11,7 +11,7 @@ use crate::output::outln;
 use faer::Mat;
 use gpmpc_client::{proto, GpmpcClient, SessionSpec};
 use gpmpc_server::config::AgentConfig;
-use gpmpc_server::gp::{feature_slice, refit, refit_per_output, DeepKernel, InducingMode, Kernel, KernelKind, MultiOutputGp, RefitConfig};
+use gpmpc_server::gp::{refit, refit_per_output, DeepKernel, InducingMode, Kernel, KernelKind, MultiOutputGp, RefitConfig};
 use gpmpc_server::plan::{self, PlanRequest};
 use gpmpc_server::server::{self, ServerConfig};
 use gpmpc_server::session::{Session, SessionSpec as CoreSpec};
@@ -262,8 +262,7 @@ fn timed_refit(kind: KernelKind, n: usize, d: usize, b: usize, m: usize, fps: us
     let (t, cpu0) = (Instant::now(), process_cpu_seconds());
     let f = dk.features(x.as_ref());
     let features_s = t.elapsed().as_secs_f64();
-    let inputs: Vec<_> = (0..b).map(|o| feature_slice(f.as_ref(), o, latent)).collect();
-    let (cache, report) = refit_per_output(&mut model, &inputs, y.as_ref(), &cfg, &mut rng)?;
+    let (cache, report) = refit_per_output(&mut model, &dk.slices(&f), y.as_ref(), &cfg, &mut rng)?;
     let (wall_s, cpu_s) = (t.elapsed().as_secs_f64(), process_cpu_seconds() - cpu0);
     Ok(TimedRefit { correction: Correction::from_cache(&cache).expect("outputs").with_features(&dk.extractor), report, features_s, wall_s, cpu_s })
 }

@@ -202,9 +202,14 @@ impl DeepKernel {
         self.extractor.out_dim() / self.latent
     }
 
-    /// Each output's features of `x`, as [`super::refit_per_output`] takes them.
+    /// The features of `x`, all outputs' side by side (`n × B·L`).
     pub fn features(&self, x: MatRef<'_, f64>) -> Mat<f64> {
         self.extractor.features(x)
+    }
+
+    /// Each output's slice of `features`, as [`super::refit_per_output`] takes them.
+    pub fn slices<'a>(&self, features: &'a Mat<f64>) -> Vec<MatRef<'a, f64>> {
+        (0..self.outputs()).map(|b| feature_slice(features.as_ref(), b, self.latent)).collect()
     }
 
     /// Per-output (MLL, hyperparameter gradient) and the gradient of the loss −(1/B) Σ_b MLL_b

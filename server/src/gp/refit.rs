@@ -179,6 +179,9 @@ fn refit_inputs<R: Rng + ?Sized>(
     rng: &mut R,
 ) -> Result<(MultiOutputCache, RefitReport), GpError> {
     let t_all = Instant::now();
+    if xs.is_empty() || model.outputs() == 0 {
+        return Err(GpError::Invalid(format!("refit needs inputs and outputs ({} input matrices, B = {})", xs.len(), model.outputs())));
+    }
     let (n, b) = (xs[0].nrows(), model.outputs());
     let input = |o: usize| if xs.len() == 1 { xs[0] } else { xs[o] };
     assert!(xs.iter().all(|x| x.nrows() == n), "every output's inputs have one row per transition");

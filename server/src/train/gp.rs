@@ -20,8 +20,7 @@ use serde::{Deserialize, Serialize};
 use super::replay::ReplayBuffer;
 use crate::config::GpConfig;
 use crate::gp::{
-    feature_slice, psd_safe_cholesky, refit, refit_per_output, CacheOptions, DeepKernel, GpError, InducingMode, Kernel, KernelKind, MultiOutputGp, RefitConfig,
-    RefitReport,
+    psd_safe_cholesky, refit, refit_per_output, CacheOptions, DeepKernel, GpError, InducingMode, Kernel, KernelKind, MultiOutputGp, RefitConfig, RefitReport,
 };
 use crate::world::correction::Correction;
 use crate::world::infer::MlpScratch;
@@ -230,8 +229,7 @@ impl GpFitter {
                 match &self.dkl {
                     Some(d) => {
                         let f = d.features(x.as_ref());
-                        let inputs: Vec<_> = (0..self.model.outputs()).map(|b| feature_slice(f.as_ref(), b, d.latent)).collect();
-                        self.set_lengthscales_from(&inputs);
+                        self.set_lengthscales_from(&d.slices(&f));
                     }
                     None => self.set_lengthscales_from(&[x.as_ref()]),
                 }
@@ -329,8 +327,7 @@ impl GpFitter {
         let (cache, mut report) = match &self.dkl {
             Some(d) => {
                 let f = d.features(x.as_ref());
-                let inputs: Vec<_> = (0..self.model.outputs()).map(|b| feature_slice(f.as_ref(), b, d.latent)).collect();
-                refit_per_output(&mut self.model, &inputs, y.as_ref(), &self.refit_cfg, &mut self.rng)?
+                refit_per_output(&mut self.model, &d.slices(&f), y.as_ref(), &self.refit_cfg, &mut self.rng)?
             }
             None => refit(&mut self.model, x.as_ref(), y.as_ref(), &self.refit_cfg, &mut self.rng)?,
         };

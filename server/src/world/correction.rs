@@ -348,10 +348,9 @@ mod tests {
         for kind in [KernelKind::Rbf, KernelKind::Matern12, KernelKind::Matern32, KernelKind::Matern52, KernelKind::SpectralMixture { q: 2 }] {
             let dk = DeepKernel::new(d, 16, latent, b, 1e-3, 0.0, &mut rng);
             let f = dk.features(x.as_ref());
-            let inputs: Vec<_> = (0..b).map(|o| feature_slice(f.as_ref(), o, latent)).collect();
             let mut model = MultiOutputGp::new(Kernel::new(kind, latent), b, 0.05);
             let cfg = RefitConfig { m_max: 40, inducing: InducingMode::PerOutput, ..Default::default() };
-            let (cache, _) = refit_per_output(&mut model, &inputs, y.as_ref(), &cfg, &mut rng).unwrap();
+            let (cache, _) = refit_per_output(&mut model, &dk.slices(&f), y.as_ref(), &cfg, &mut rng).unwrap();
             let fq = dk.features(xq.as_ref());
             let want: Vec<Vec<f64>> = (0..b).map(|o| cache.caches[o].predict_mean(feature_slice(fq.as_ref(), o, latent))).collect();
             let corr = Correction::from_cache(&cache).unwrap().with_features(&dk.extractor);
