@@ -1,7 +1,8 @@
 //! The table of every learning run under `results/`, computed from the run CSVs and set into
 //! `results/README.md` between two markers, so that the figures there are never typed: per
 //! task, method and protocol, the seeds, the mean ± sd over seeds of the best-so-far reward at
-//! the last episode and of the mean of the last 10 episodes, the held-out H-step state error
+//! the last episode, of the mean of the last 10 episodes and of the mean of all episodes (the
+//! area under the learning curve: sample efficiency), the held-out H-step state error
 //! of the model that planned the last episode (MLPs alone and with the correction), and the
 //! mean wall time and its ratio to our TD-MPC's under the same protocol, beside the
 //! reference's same cells (its published runs in `reference/curves/`).
@@ -20,6 +21,8 @@ pub const END: &str = "<!-- results-table end -->";
 struct RunStats {
     best: f64,
     last10: f64,
+    /// The mean reward of every episode, seeding included.
+    all: f64,
     wall: f64,
     /// H-step state MSE on the last episode: MLPs alone, and with the correction.
     error_mlp: Option<f64>,
@@ -31,8 +34,9 @@ fn stats(rows: &[EpisodeRow]) -> Option<RunStats> {
     let best = rows.iter().map(|r| r.episode_reward).fold(f64::NEG_INFINITY, f64::max);
     let tail = &rows[rows.len().saturating_sub(10)..];
     let last10 = tail.iter().map(|r| r.episode_reward).sum::<f64>() / tail.len() as f64;
+    let all = rows.iter().map(|r| r.episode_reward).sum::<f64>() / rows.len() as f64;
     let h = last.held_out.as_ref();
-    Some(RunStats { best, last10, wall: last.total_time, error_mlp: h.map(|h| h.mlp.state_h), error_corrected: h.and_then(|h| h.corrected.map(|c| c.state_h)) })
+    Some(RunStats { best, last10, all, wall: last.total_time, error_mlp: h.map(|h| h.mlp.state_h), error_corrected: h.and_then(|h| h.corrected.map(|c| c.state_h)) })
 }
 
 /// Mean of a figure every run has, in the short scientific form the errors span decades in.
@@ -55,9 +59,9 @@ fn mean_sd(v: &[f64], digits: usize) -> String {
     format!("{mean:.digits$} ± {sd:.digits$}")
 }
 
-fn cells(runs: &[RunStats]) -> [String; 3] {
+fn cells(runs: &[RunStats]) -> [String; 4] {
     let pick = |f: fn(&RunStats) -> f64| runs.iter().map(f).collect::<Vec<_>>();
-    [mean_sd(&pick(|r| r.best), 1), mean_sd(&pick(|r| r.last10), 1), format!("{:.0}", pick(|r| r.wall).iter().sum::<f64>() / runs.len() as f64)]
+    [mean_sd(&pick(|r| r.best), 1), mean_sd(&pick(|r| r.last10), 1), mean_sd(&pick(|r| r.all), 1), format!("{:.0}", pick(|r| r.wall).iter().sum::<f64>() / runs.len() as f64)]
 }
 
 /// `gpmpc_<METHOD>_<PROTOCOL>_<SEED>.csv` → (method, protocol, seed). A method may hold an
@@ -93,21 +97,21 @@ pub fn table(results: &Path, reference: &Path) -> Result<String> {
         .map(|((env, _, protocol), runs)| ((env.clone(), protocol.clone()), runs.iter().map(|(_, s)| s.wall).sum::<f64>() / runs.len() as f64))
         .collect();
     let mut out = String::new();
-    out.push_str("| task | method | protocol | seeds | best-so-far at the last episode | mean of the last 10 episodes | held-out H-step state MSE, MLP | the same, MLP + GP | wall s | wall / our TD-MPC | reference seeds | reference best-so-far | reference last 10 | reference wall s |\n");
-    out.push_str("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n");
+    out.push_str("| task | method | protocol | seeds | best-so-far at the last episode | mean of the last 10 episodes | mean of all episodes | held-out H-step state MSE, MLP | the same, MLP + GP | wall s | wall / our TD-MPC | reference seeds | reference best-so-far | reference last 10 | reference all | reference wall s |\n");
+    out.push_str("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n");
     for ((env, method, protocol), mut runs) in groups {
         runs.sort_by_key(|(seed, _)| *seed);
         let seeds: Vec<String> = runs.iter().map(|(s, _)| s.to_string()).collect();
         let ours: Vec<RunStats> = runs.into_iter().map(|(_, s)| s).collect();
-        let [best, last10, wall] = cells(&ours);
+        let [best, last10, all, wall] = cells(&ours);
         let (error_mlp, error_corrected) = (mean_error(&ours, |r| r.error_mlp), mean_error(&ours, |r| r.error_corrected));
         let mean_wall = ours.iter().map(|r| r.wall).sum::<f64>() / ours.len() as f64;
         let ratio = baseline.get(&(env.clone(), protocol.clone())).map_or("—".into(), |b| format!("{:.2}", mean_wall / b));
         let reference_runs: Vec<RunStats> = load_reference_curves(&reference.join(&env), &method).unwrap_or_default().iter().filter_map(|c| stats(c)).collect();
-        let [rb, rl, rw] = if reference_runs.is_empty() { [String::from("—"), String::from("—"), String::from("—")] } else { cells(&reference_runs) };
+        let [rb, rl, ra, rw] = if reference_runs.is_empty() { ["—".to_string(), "—".into(), "—".into(), "—".into()] } else { cells(&reference_runs) };
         let rn = if reference_runs.is_empty() { "—".to_string() } else { reference_runs.len().to_string() };
         out.push_str(&format!(
-            "| {env} | {method} | {protocol} | {} | {best} | {last10} | {error_mlp} | {error_corrected} | {wall} | {ratio} | {rn} | {rb} | {rl} | {rw} |\n",
+            "| {env} | {method} | {protocol} | {} | {best} | {last10} | {all} | {error_mlp} | {error_corrected} | {wall} | {ratio} | {rn} | {rb} | {rl} | {ra} | {rw} |\n",
             seeds.join(", ")
         ));
     }
@@ -149,6 +153,7 @@ mod tests {
         let s = stats(&rows).unwrap();
         assert_eq!((s.best, s.wall), (0.0, 11.0));
         assert!((s.last10 - -6.5).abs() < 1e-12, "episodes 3..12: rewards -2..-11");
+        assert!((s.all - -5.5).abs() < 1e-12, "rewards 0..-11");
         assert_eq!(mean_sd(&[1.0, 3.0], 1), "2.0 ± 1.4");
     }
 }
