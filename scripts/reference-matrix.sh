@@ -7,12 +7,12 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 seeds=("${@:-1 2 3 4 5}")
 for env_id in Pendulum-v1 Reacher-v5 Pusher-v5; do
-  for kernel in none matern32 rbf; do
+  for kernel in none matern32 rbf dkl-rbf dkl-matern32; do
     scripts/reference-runs.sh "$env_id" "$kernel" ${seeds[@]}
   done
 done
 for env_id in Swimmer-v5 HalfCheetah-v5; do
-  for kernel in none matern32; do
+  for kernel in none matern32 dkl-matern32; do
     scripts/reference-runs.sh "$env_id" "$kernel" ${seeds[@]}
   done
 done
