@@ -36,7 +36,14 @@ fn stats(rows: &[EpisodeRow]) -> Option<RunStats> {
     let last10 = tail.iter().map(|r| r.episode_reward).sum::<f64>() / tail.len() as f64;
     let all = rows.iter().map(|r| r.episode_reward).sum::<f64>() / rows.len() as f64;
     let h = last.held_out.as_ref();
-    Some(RunStats { best, last10, all, wall: last.total_time, error_mlp: h.map(|h| h.mlp.state_h), error_corrected: h.and_then(|h| h.corrected.map(|c| c.state_h)) })
+    Some(RunStats {
+        best,
+        last10,
+        all,
+        wall: last.total_time,
+        error_mlp: h.map(|h| h.mlp.state_h),
+        error_corrected: h.and_then(|h| h.corrected.map(|c| c.state_h)),
+    })
 }
 
 /// Mean of a figure every run has, in the short scientific form the errors span decades in.
@@ -61,7 +68,12 @@ fn mean_sd(v: &[f64], digits: usize) -> String {
 
 fn cells(runs: &[RunStats]) -> [String; 4] {
     let pick = |f: fn(&RunStats) -> f64| runs.iter().map(f).collect::<Vec<_>>();
-    [mean_sd(&pick(|r| r.best), 1), mean_sd(&pick(|r| r.last10), 1), mean_sd(&pick(|r| r.all), 1), format!("{:.0}", pick(|r| r.wall).iter().sum::<f64>() / runs.len() as f64)]
+    [
+        mean_sd(&pick(|r| r.best), 1),
+        mean_sd(&pick(|r| r.last10), 1),
+        mean_sd(&pick(|r| r.all), 1),
+        format!("{:.0}", pick(|r| r.wall).iter().sum::<f64>() / runs.len() as f64),
+    ]
 }
 
 /// `gpmpc_<METHOD>_<PROTOCOL>_<SEED>.csv` → (method, protocol, seed). A method may hold an
