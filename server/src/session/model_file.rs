@@ -150,13 +150,12 @@ pub fn decode(bytes: &[u8]) -> Result<ModelFile, ModelFileError> {
     let (ds, da) = (spec.obs_dim, spec.act_dim);
     let mut nets = HashMap::new();
     for (name, (inp, out)) in NETS.iter().zip([(ds + da, ds), (ds + da, 1), (ds + da, 1), (ds + da, 1), (ds, da)]) {
-        nets.insert(*name, read_net(name, meta.posts.get(*name), &by_name, inp, out).map_err(bad)?);
+        nets.insert(*name, read_net(name, meta.posts.get(*name), &by_name, inp, spec.config.model.hidden_dim as usize, out).map_err(bad)?);
     }
     let correction = match spec.config.gp.kernel_kind() {
-        Some(kind) if by_name.contains_key("gp.0.weights") => Some(Arc::new(
-            Correction::from_tensors(kind, ds + da, spec.config.gp.dkl_latent_dim as usize, ds + 1, &by_name)
-                .map_err(|e| bad(format!("the GP correction: {e}")))?,
-        )),
+        Some(kind) if by_name.contains_key("gp.0.weights") => {
+            Some(Arc::new(Correction::from_tensors(kind, ds + da, ds + 1, &spec.config.gp, &by_name).map_err(|e| bad(format!("the GP correction: {e}")))?))
+        }
         _ => None,
     };
     let mut take = |n: &str| nets.remove(n).expect("every net was read");
@@ -179,8 +178,20 @@ pub fn decode(bytes: &[u8]) -> Result<ModelFile, ModelFileError> {
 }
 
 /// One network from its tensors: layers chained from `inp` inputs to `out` outputs.
-fn read_net(name: &str, posts: Option<&Vec<String>>, by_name: &HashMap<String, NamedTensor>, inp: usize, out: usize) -> Result<InferenceMlp, String> {
+/// Network `name` as the spec shapes it: `inp` inputs, layers of the spec's `hidden` width, `out`
+/// outputs (what the session was admitted for; a file with wider or deeper networks is refused).
+fn read_net(
+    name: &str,
+    posts: Option<&Vec<String>>,
+    by_name: &HashMap<String, NamedTensor>,
+    inp: usize,
+    hidden: usize,
+    out: usize,
+) -> Result<InferenceMlp, String> {
     let posts = posts.filter(|p| !p.is_empty()).ok_or_else(|| format!("network {name} is missing"))?;
+    if posts.len() != 3 {
+        return Err(format!("network {name} has {} layers; the world model's networks have 3", posts.len()));
+    }
     let tensor = |n: String| by_name.get(&n).ok_or_else(|| format!("tensor {n} is missing"));
     let mut layers = Vec::with_capacity(posts.len());
     let mut width = inp;
@@ -193,6 +204,9 @@ fn read_net(name: &str, posts: Option<&Vec<String>>, by_name: &HashMap<String, N
         };
         if i != width || b.shape != [o] {
             return Err(format!("{name}.{l}: weight {:?} and bias {:?} do not follow a layer of {width} outputs", w.shape, b.shape));
+        }
+        if l + 1 < posts.len() && o != hidden {
+            return Err(format!("{name}.{l} has {o} outputs; the spec's model.hidden_dim is {hidden}"));
         }
         let post = match post.as_str() {
             "identity" => Post::Identity,
@@ -273,11 +287,16 @@ mod tests {
             safetensors::serialize(views, Some(md)).unwrap()
         };
         assert!(matches!(decode(&resign(meta)), Err(ModelFileError::Format(2))));
-        // A spec whose dimensions the networks do not have.
-        let obs4 = header.metadata().as_ref().unwrap()[META_KEY].replace("\"obs_dim\":3", "\"obs_dim\":4");
-        match decode(&resign(obs4)) {
-            Err(ModelFileError::Invalid(m)) => assert!(m.contains("dynamics.0") || m.contains("outputs"), "{m}"),
-            other => panic!("{:?}", other.map(|_| ())),
+        // A spec whose dimensions the networks do not have: inputs, or a narrower hidden layer
+        // than the networks carry (which would plan at a cost the spec was not admitted for).
+        let meta0 = header.metadata().as_ref().unwrap()[META_KEY].clone();
+        for (spec_text, names) in
+            [(meta0.replace("\"obs_dim\":3", "\"obs_dim\":4"), "dynamics.0"), (meta0.replace("\"hidden_dim\":16", "\"hidden_dim\":8"), "model.hidden_dim")]
+        {
+            match decode(&resign(spec_text)) {
+                Err(ModelFileError::Invalid(m)) => assert!(m.contains(names) || m.contains("outputs"), "{m}"),
+                other => panic!("{:?}", other.map(|_| ())),
+            }
         }
     }
 }

@@ -163,16 +163,18 @@ impl Correction {
         Some(tensors)
     }
 
-    /// The correction [`Self::to_tensors`] wrote, for `outputs` outputs over `in_dim` inputs
-    /// (through an extractor to `latent` features per output when `latent` > 0); the error
-    /// names the tensor that is missing or has the wrong shape.
+    /// The correction [`Self::to_tensors`] wrote, for `outputs` outputs over `in_dim` inputs,
+    /// shaped as `gp` admits it: at most `num_inducing_points` per output, and with deep
+    /// kernel learning an extractor of `dkl_hidden_dim` units to `dkl_latent_dim` features
+    /// per output. The error names the tensor that is missing or has the wrong shape.
     pub fn from_tensors(
         kind: KernelKind,
         in_dim: usize,
-        latent: usize,
         outputs: usize,
+        gp: &crate::config::GpConfig,
         by_name: &std::collections::HashMap<String, NamedTensor>,
     ) -> Result<Self, String> {
+        let (latent, hidden, m_max) = (gp.dkl_latent_dim as usize, gp.dkl_hidden_dim as usize, gp.num_inducing_points as usize);
         let profile = match kind {
             KernelKind::Rbf => Profile::Rbf,
             KernelKind::Matern12 => Profile::Matern12,
@@ -188,8 +190,7 @@ impl Correction {
             Ok(t.data.clone())
         };
         let features = if latent > 0 {
-            let w1 = get(FEATURE_TENSORS[0].into(), &|s| s.len() == 2 && s[0] == in_dim && s[1] >= 1)?;
-            let hidden = w1.len() / in_dim;
+            let w1 = get(FEATURE_TENSORS[0].into(), &|s| s == [in_dim, hidden])?;
             let b1 = get(FEATURE_TENSORS[1].into(), &|s| s == [hidden])?;
             let w2 = get(FEATURE_TENSORS[2].into(), &|s| s == [hidden, outputs * latent])?;
             let b2 = get(FEATURE_TENSORS[3].into(), &|s| s == [outputs * latent])?;
@@ -204,7 +205,7 @@ impl Correction {
         let kernel_dim = if latent > 0 { latent } else { in_dim };
         let mut outs = Vec::with_capacity(outputs);
         for b in 0..outputs {
-            let weights = get(format!("gp.{b}.weights"), &|s| s.len() == 1 && s[0] >= 1)?;
+            let weights = get(format!("gp.{b}.weights"), &|s| s.len() == 1 && (1..=m_max).contains(&s[0]))?;
             let m = weights.len();
             outs.push(StationaryOutput {
                 mean: get(format!("gp.{b}.mean"), &|s| s == [1])?[0],
@@ -359,8 +360,17 @@ mod tests {
             let mut copies = vec![corr.clone()];
             if let Some(tensors) = corr.to_tensors() {
                 let by_name = tensors.into_iter().map(|t| (t.name.clone(), t)).collect();
-                copies.push(Correction::from_tensors(kind, d, latent, b, &by_name).unwrap());
-                assert!(Correction::from_tensors(kind, d, 0, b, &by_name).unwrap_err().contains("gp.features"));
+                let gp = crate::config::GpConfig { dkl_latent_dim: latent as u32, dkl_hidden_dim: 16, num_inducing_points: 40, ..Default::default() };
+                copies.push(Correction::from_tensors(kind, d, b, &gp, &by_name).unwrap());
+                // Anything but the shapes the session was admitted for is refused by name.
+                for (other, name) in [
+                    (crate::config::GpConfig { dkl_latent_dim: 0, ..gp.clone() }, "gp.features"),
+                    (crate::config::GpConfig { dkl_hidden_dim: 32, ..gp.clone() }, "gp.features.w1"),
+                    (crate::config::GpConfig { num_inducing_points: 8, ..gp.clone() }, "gp.0.weights"),
+                ] {
+                    let err = Correction::from_tensors(kind, d, b, &other, &by_name).unwrap_err();
+                    assert!(err.contains(name), "{err}");
+                }
             }
             let scale: f64 = want.iter().flatten().fold(0.0, |a, v| a.max(v.abs()));
             for c in copies {
