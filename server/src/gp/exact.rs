@@ -326,13 +326,7 @@ impl MultiOutputGp {
     /// its parameters (the reference skips the GP step on any exception); its entry is the error.
     /// `parallel` runs the GPs on the rayon pool.
     pub fn adam_step(&mut self, x: MatRef<'_, f64>, y: MatRef<'_, f64>, parallel: bool) -> Vec<Result<f64, GpError>> {
-        assert_eq!(y.ncols(), self.outputs(), "one target column per output");
-        let cols: Vec<Vec<f64>> = (0..y.ncols()).map(|b| (0..y.nrows()).map(|i| y[(i, b)]).collect()).collect();
-        if parallel {
-            self.gps.par_iter_mut().zip(self.adams.par_iter_mut()).zip(cols.par_iter()).map(|((gp, adam), yb)| gp.adam_step(adam, x, yb)).collect()
-        } else {
-            self.gps.iter_mut().zip(self.adams.iter_mut()).zip(&cols).map(|((gp, adam), yb)| gp.adam_step(adam, x, yb)).collect()
-        }
+        self.adam_step_per_output(&vec![x; self.outputs()], y, parallel)
     }
 
     /// [`Self::adam_step`] with GP b on inputs `xs[b]` of its own.

@@ -548,11 +548,11 @@ impl Kernel {
             let mut gab = vec![0.0; p];
             let mut dtau = vec![0.0; self.dim];
             let mut gx = inputs.then(|| Mat::<f64>::zeros(n, self.dim));
+            let q = self.sm_q();
             for b in 0..n {
                 for a in b..n {
                     // Off-diagonal pairs stand for (a, b) and (b, a).
                     let wab = if a == b { w[(a, b)] } else { w[(a, b)] + w[(b, a)] };
-                    let q = self.sm_q();
                     match gx.as_mut() {
                         Some(gx) if a != b => {
                             self.sm_eval_grad(q, &rows[a], &rows[b], &mut gab, Some(&mut dtau));

@@ -198,12 +198,9 @@ fn refit_inputs<R: Rng + ?Sized>(
         cfg.check_cancel()?;
         let idx = sample(rng, n, cfg.subsample.min(n)).into_vec();
         let ys = gather_rows(y, &idx);
-        let results = if xs.len() == 1 {
-            model.adam_step(gather_rows(xs[0], &idx).as_ref(), ys.as_ref(), cfg.parallel_outputs)
-        } else {
-            let per: Vec<Mat<f64>> = xs.iter().map(|x| gather_rows(*x, &idx)).collect();
-            model.adam_step_per_output(&per.iter().map(|m| m.as_ref()).collect::<Vec<_>>(), ys.as_ref(), cfg.parallel_outputs)
-        };
+        let per: Vec<Mat<f64>> = xs.iter().map(|x| gather_rows(*x, &idx)).collect();
+        let inputs: Vec<MatRef<'_, f64>> = (0..b).map(|o| per[if per.len() == 1 { 0 } else { o }].as_ref()).collect();
+        let results = model.adam_step_per_output(&inputs, ys.as_ref(), cfg.parallel_outputs);
         for (o, r) in results.into_iter().enumerate() {
             match r {
                 Ok(m) => report.mll[o] = Some(m),
