@@ -85,7 +85,14 @@ fn parse_name(name: &str) -> Option<(String, String, u64)> {
     Some((method.to_string(), protocol.to_string(), seed.parse().ok()?))
 }
 
-/// The markdown table of every run CSV in `results/<Env>/`.
+/// Whether the run writing `csv` has not finished: its log (same stem, `.log`) exists and does not
+/// yet hold the `CSV: ` line a run prints last. A run in progress is left out of the table, so
+/// that the table of a working tree with a run going is the table of its finished runs.
+fn still_running(csv: &Path) -> bool {
+    std::fs::read_to_string(csv.with_extension("log")).is_ok_and(|log| !log.lines().any(|l| l.starts_with("CSV: ")))
+}
+
+/// The markdown table of every finished run CSV in `results/<Env>/`.
 pub fn table(results: &Path, reference: &Path) -> Result<String> {
     let mut groups: BTreeMap<(String, String, String), Vec<(u64, RunStats)>> = BTreeMap::new();
     let mut envs: Vec<_> =
@@ -96,6 +103,9 @@ pub fn table(results: &Path, reference: &Path) -> Result<String> {
         for entry in std::fs::read_dir(&dir)?.flatten() {
             let name = entry.file_name().to_string_lossy().into_owned();
             let Some((method, protocol, seed)) = parse_name(&name) else { continue };
+            if still_running(&entry.path()) {
+                continue;
+            }
             let rows = read_metrics_csv(&entry.path())?;
             if let Some(s) = stats(&rows) {
                 groups.entry((env.clone(), method, protocol)).or_default().push((seed, s));
@@ -167,5 +177,25 @@ mod tests {
         assert!((s.last10 - -6.5).abs() < 1e-12, "episodes 3..12: rewards -2..-11");
         assert!((s.all - -5.5).abs() < 1e-12, "rewards 0..-11");
         assert_eq!(mean_sd(&[1.0, 3.0], 1), "2.0 ± 1.4");
+    }
+
+    #[test]
+    fn a_run_whose_log_has_not_ended_is_left_out() {
+        let root = std::env::temp_dir().join(format!("results-table-{}", std::process::id()));
+        let dir = root.join("Pendulum-v1");
+        std::fs::create_dir_all(&dir).unwrap();
+        let csv = "episode,step,env_step,total_time,episode_reward,num_inducing_points\n1,200,200,1.0,-100.0,0\n";
+        for (seed, log) in [(1, "episode 1 reward -100.0\nCSV: gpmpc_NA_reference_1.csv\n"), (2, "episode 1 reward -100.0\n")] {
+            std::fs::write(dir.join(format!("gpmpc_NA_reference_{seed}.csv")), csv).unwrap();
+            std::fs::write(dir.join(format!("gpmpc_NA_reference_{seed}.log")), log).unwrap();
+        }
+        // A CSV without a log (written by `run --csv` alone) counts as finished.
+        std::fs::write(dir.join("gpmpc_RBF_reference_3.csv"), csv).unwrap();
+        let t = table(&root, &root.join("no-reference")).unwrap();
+        std::fs::remove_dir_all(&root).unwrap();
+        let rows: Vec<&str> = t.lines().skip(2).collect();
+        assert_eq!(rows.len(), 2, "{t}");
+        assert!(rows[0].starts_with("| Pendulum-v1 | NA | reference | 1 |"), "seed 2 is still running: {t}");
+        assert!(rows[1].starts_with("| Pendulum-v1 | RBF | reference | 3 |"), "{t}");
     }
 }
