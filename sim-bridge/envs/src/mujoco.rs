@@ -82,14 +82,26 @@ fn install_log_handler() {
     LOG_HANDLER.call_once(|| unsafe { set_log_handler(on_mujoco_message) });
 }
 
-/// `sqrt(dot(v, v))` as numpy's `np.linalg.norm` computes it here (OpenBLAS ddot: a fused
-/// multiply-add chain).
+/// `sqrt(dot(v, v))` as numpy's `np.linalg.norm` computes it on this CPU: OpenBLAS's ddot, whose
+/// tail loop (every vector here is shorter than its 16-element block) is a fused multiply-add
+/// chain in the kernels OpenBLAS picks on AVX-512 CPUs (SkylakeX and later) and a multiply then
+/// an add per element in the Haswell/Zen kernels it picks without AVX-512: the two differ in the
+/// last bit of some rewards. Other architectures are not checked against Gymnasium; they take
+/// the fused chain.
 fn norm(v: &[f64]) -> f64 {
-    let mut acc = v[0] * v[0];
-    for &x in &v[1..] {
-        acc = x.mul_add(x, acc);
-    }
+    let acc = if ddot_is_fused() { v[1..].iter().fold(v[0] * v[0], |acc, &x| x.mul_add(x, acc)) } else { v.iter().fold(0.0, |acc, &x| acc + x * x) };
     acc.sqrt()
+}
+
+fn ddot_is_fused() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx512f")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        true
+    }
 }
 
 /// `np.square(a).sum()` on the float32 action: squares and a left-to-right sum in float32
