@@ -212,11 +212,13 @@ async fn deadlines_are_answered_in_time() {
     let id = c.create_session(pendulum_spec("deadline", cfg)).await.unwrap().session_id;
     c.plan(&id, &[1.0, 0.0, 0.0], true, true).await.unwrap();
     let mut req = tonic::Request::new(proto::PlanRequest { session_id: id.clone(), observation: vec![1.0, 0.0, 0.0], explore: true, ..Default::default() });
-    req.set_timeout(Duration::from_millis(3));
+    // 10 ms cannot fit a full plan, and leaves the refusal time to arrive over a loaded
+    // loopback before the client's own timer (set from the same header) cancels the call.
+    req.set_timeout(Duration::from_millis(10));
     let started = Instant::now();
     let r = c.inner().plan(req).await;
     let took = started.elapsed();
-    let status = r.expect_err("a 3 ms deadline cannot fit a full plan");
+    let status = r.expect_err("a 10 ms deadline cannot fit a full plan");
     assert_eq!(status.code(), Code::DeadlineExceeded, "{status:?}");
     assert!(took < Duration::from_millis(50), "answered after {took:?}");
     // A generous deadline is met.
