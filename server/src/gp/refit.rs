@@ -183,7 +183,9 @@ fn refit_inputs<R: Rng + ?Sized>(
         return Err(GpError::Invalid(format!("refit needs inputs and outputs ({} input matrices, B = {})", xs.len(), model.outputs())));
     }
     let (n, b) = (xs[0].nrows(), model.outputs());
-    let input = |o: usize| if xs.len() == 1 { xs[0] } else { xs[o] };
+    // Output o's index into `xs`: one matrix shared by every output, or one each.
+    let slot = |o: usize| if xs.len() == 1 { 0 } else { o };
+    let input = |o: usize| xs[slot(o)];
     assert!(xs.iter().all(|x| x.nrows() == n), "every output's inputs have one row per transition");
     assert_eq!(y.nrows(), n, "one target row per input row");
     assert_eq!(y.ncols(), b, "one target column per output");
@@ -199,7 +201,7 @@ fn refit_inputs<R: Rng + ?Sized>(
         let idx = sample(rng, n, cfg.subsample.min(n)).into_vec();
         let ys = gather_rows(y, &idx);
         let per: Vec<Mat<f64>> = xs.iter().map(|x| gather_rows(*x, &idx)).collect();
-        let inputs: Vec<MatRef<'_, f64>> = (0..b).map(|o| per[if per.len() == 1 { 0 } else { o }].as_ref()).collect();
+        let inputs: Vec<MatRef<'_, f64>> = (0..b).map(|o| per[slot(o)].as_ref()).collect();
         let results = model.adam_step_per_output(&inputs, ys.as_ref(), cfg.parallel_outputs);
         for (o, r) in results.into_iter().enumerate() {
             match r {
