@@ -51,6 +51,14 @@ struct CorrectedPlan {
     corrected_median_ms: f64,
     corrected_p99_ms: f64,
     ratio: f64,
+    /// The corrected plan's products alone (the MLPs', the extractor's, and each output's
+    /// cross term and weighted sum as GEMMs), same threads, and the plan against them.
+    matmul_gflop_per_plan: f64,
+    floor_median_ms: f64,
+    ratio_to_floor: f64,
+    /// The uncorrected plan's products alone, and the plan against them, in the same sitting.
+    uncorrected_floor_median_ms: f64,
+    uncorrected_ratio_to_floor: f64,
     uncorrected_cpu_ms: f64,
     corrected_cpu_ms: f64,
     cpu_ratio: f64,
@@ -75,6 +83,10 @@ struct RefitFigures {
     pivots_s: f64,
     cache_s: f64,
     total_s: f64,
+    /// The same refit's products and factorisations alone ([`refit_floor`]), and the refit
+    /// against them.
+    floor_s: f64,
+    ratio_to_floor: f64,
     cpu_s: f64,
 }
 
@@ -265,6 +277,66 @@ fn timed_refit(kind: KernelKind, n: usize, d: usize, b: usize, m: usize, fps: us
     let (cache, report) = refit_per_output(&mut model, &dk.slices(&f), y.as_ref(), &cfg, &mut rng)?;
     let (wall_s, cpu_s) = (t.elapsed().as_secs_f64(), process_cpu_seconds() - cpu0);
     Ok(TimedRefit { correction: Correction::from_cache(&cache).expect("outputs").with_features(&dk.extractor), report, features_s, wall_s, cpu_s })
+}
+
+/// Performs only the products and factorisations of a refit (one MLL step, pivoted Cholesky
+/// on `candidates` rows, one cache per output on all `n` rows), same shapes, on the calling
+/// pool with the outputs in parallel as the refit runs them. Per output: the Cholesky factor
+/// and inverse of the `sub`-row subsample's kernel matrix; the pivoted Cholesky's projections
+/// (c·m² multiply-adds, here one (c × m)·(m × m/2) product; once for all outputs when they
+/// share inducing points); the cache's cross terms K_ZZ and K_XZ as (· × d)·(d × m) products,
+/// its two m × m factorisations, the triangular solve L⁻¹K_ZX and the Gram matrix A Aᵀ over
+/// the rows in the cache's blocks. What is not a product (kernel profiles, FPS, the greedy pivot
+/// search) is what the refit adds to this. `extractor`: the deep kernel's (input, hidden,
+/// output) widths, whose two products over the `n` rows come first.
+fn refit_floor(n: usize, d: usize, ms: &[usize], candidates: usize, shared_pivots: bool, sub: usize, extractor: Option<(usize, usize, usize)>) {
+    use faer::linalg::matmul::{matmul, triangular};
+    use faer::{Accum, Par};
+    use gpmpc_server::gp::{psd_safe_cholesky, JitterLadder};
+    use rayon::prelude::*;
+    let ladder = JitterLadder::default();
+    let factor = |k: usize| psd_safe_cholesky(Mat::<f64>::identity(k, k).as_ref(), &ladder, Par::Seq, "floor").expect("identity");
+    let product = |rows: usize, inner: usize, cols: usize| {
+        let mut out = Mat::<f64>::zeros(rows, cols);
+        matmul(out.as_mut(), Accum::Replace, Mat::<f64>::zeros(rows, inner).as_ref(), Mat::<f64>::zeros(inner, cols).as_ref(), 1.0, Par::Seq);
+        std::hint::black_box(out);
+    };
+    let pivots = |m: usize| product(candidates, m, m / 2);
+    if let Some((input, hidden, out)) = extractor {
+        product(n, input, hidden);
+        product(n, hidden, out);
+    }
+    if shared_pivots {
+        pivots(ms.iter().copied().max().unwrap_or(0));
+    }
+    ms.par_iter().for_each(|&m| {
+        std::hint::black_box(factor(sub).inverse(Par::Seq));
+        if !shared_pivots {
+            pivots(m);
+        }
+        product(m, d, m);
+        let l_zz = factor(m);
+        let mut gram = Mat::<f64>::zeros(m, m);
+        for start in (0..n).step_by(1024) {
+            let rows = (n - start).min(1024);
+            product(rows, d, m);
+            let mut a = Mat::<f64>::zeros(m, rows);
+            l_zz.solve_l_in_place(a.as_mut(), Par::Seq);
+            triangular::matmul(
+                gram.as_mut(),
+                triangular::BlockStructure::TriangularLower,
+                Accum::Add,
+                a.as_ref(),
+                triangular::BlockStructure::Rectangular,
+                a.as_ref().transpose(),
+                triangular::BlockStructure::Rectangular,
+                1.0,
+                Par::Seq,
+            );
+        }
+        std::hint::black_box(factor(m));
+    });
+    gpmpc_server::simd::clear_upper_state();
 }
 
 fn percentile(sorted: &[Duration], q: f64) -> f64 {
@@ -620,12 +692,21 @@ pub async fn run(iters: usize, json: Option<PathBuf>, only: Option<Part>, refere
         };
         let (plain_t, plain_cpu) = time_plan(&base);
         let plain = percentile(&plain_t, 0.5);
+        let plain_floor = percentile(&pool.install(|| time_n(iters, || plan::matmul_floor(&base, &cfg.planner))), 0.5);
+        outln!(
+            "{:<18} plan without correction median {:.2} ms | its products alone {:.2} ms: {:.2}x the floor",
+            label,
+            plain,
+            plain_floor,
+            plain / plain_floor
+        );
         for (kind, latent) in [(KernelKind::Rbf, 0), (KernelKind::Matern32, 0), (KernelKind::Rbf, 3), (KernelKind::Matern32, 3)] {
             for m in [256usize, 1024] {
                 let r = pool.install(|| timed_refit(kind, 4 * m, ds + da, ds + 1, m, 0, latent))?;
                 let mut snap = base.clone();
                 snap.correction = Some(std::sync::Arc::new(r.correction));
                 let (t, cpu) = time_plan(&snap);
+                let floor = percentile(&pool.install(|| time_n(iters, || plan::matmul_floor(&snap, &cfg.planner))), 0.5);
                 let c = CorrectedPlan {
                     shape: label.into(),
                     kernel: if latent > 0 { format!("{kind:?}+DKL{latent}") } else { format!("{kind:?}") },
@@ -637,14 +718,19 @@ pub async fn run(iters: usize, json: Option<PathBuf>, only: Option<Part>, refere
                     corrected_median_ms: percentile(&t, 0.5),
                     corrected_p99_ms: percentile(&t, 0.99),
                     ratio: percentile(&t, 0.5) / plain,
+                    matmul_gflop_per_plan: plan::plan_matmul_flops(&snap, &cfg.planner) / 1e9,
+                    floor_median_ms: floor,
+                    ratio_to_floor: percentile(&t, 0.5) / floor,
+                    uncorrected_floor_median_ms: plain_floor,
+                    uncorrected_ratio_to_floor: plain / plain_floor,
                     uncorrected_cpu_ms: plain_cpu,
                     corrected_cpu_ms: cpu,
                     cpu_ratio: cpu / plain_cpu,
                 };
                 outln!(
-                    "{:<18} {:<13} m ≤ {:>4} (rank {:>4}): plan without correction median {:.2} ms | with {:.2} ms (p99 {:.2}) = {:.2}x wall | CPU per plan {:.1} vs {:.1} ms = {:.2}x",
+                    "{:<18} {:<13} m ≤ {:>4} (rank {:>4}): plan without correction median {:.2} ms | with {:.2} ms (p99 {:.2}) = {:.2}x wall | CPU per plan {:.1} vs {:.1} ms = {:.2}x | its products alone ({:.2} GFLOP) {:.2} ms: {:.2}x the floor",
                     c.shape, c.kernel, c.m_max, c.inducing_points, c.uncorrected_median_ms, c.corrected_median_ms, c.corrected_p99_ms, c.ratio,
-                    c.uncorrected_cpu_ms, c.corrected_cpu_ms, c.cpu_ratio
+                    c.uncorrected_cpu_ms, c.corrected_cpu_ms, c.cpu_ratio, c.matmul_gflop_per_plan, c.floor_median_ms, c.ratio_to_floor
                 );
                 corrected_plans.push(c);
             }
@@ -665,6 +751,16 @@ pub async fn run(iters: usize, json: Option<PathBuf>, only: Option<Part>, refere
     {
         let r = pool.install(|| timed_refit(KernelKind::Rbf, n, d, b, m, fps, latent))?;
         let (wall_s, cpu_s, rep) = (r.wall_s, r.cpu_s, r.report);
+        let floor_s = median(
+            (0..3)
+                .map(|_| {
+                    let t = Instant::now();
+                    let (kernel_dim, extractor) = if latent > 0 { (latent, Some((d, 256, b * latent))) } else { (d, None) };
+                    pool.install(|| refit_floor(n, kernel_dim, &rep.num_inducing, if fps > 0 { fps } else { n }, latent == 0, 256, extractor));
+                    t.elapsed().as_secs_f64()
+                })
+                .collect(),
+        );
         let r = RefitFigures {
             label: label.into(),
             n,
@@ -681,9 +777,11 @@ pub async fn run(iters: usize, json: Option<PathBuf>, only: Option<Part>, refere
             cache_s: rep.cache_s,
             total_s: wall_s,
             cpu_s,
+            floor_s,
+            ratio_to_floor: wall_s / floor_s,
         };
         outln!(
-            "refit {:<46} B {:>2}: total {:.2} s = features {:.2} + MLL step {:.3} + FPS {:.2} + pivoted Cholesky {:.2} + caches {:.2} (m = {}); CPU {:.2} s",
+            "refit {:<46} B {:>2}: total {:.2} s = features {:.2} + MLL step {:.3} + FPS {:.2} + pivoted Cholesky {:.2} + caches {:.2} (m = {}); CPU {:.2} s | products alone {:.2} s: {:.2}x",
             r.label,
             b,
             r.total_s,
@@ -693,7 +791,9 @@ pub async fn run(iters: usize, json: Option<PathBuf>, only: Option<Part>, refere
             r.pivots_s,
             r.cache_s,
             r.inducing_points,
-            r.cpu_s
+            r.cpu_s,
+            r.floor_s,
+            r.ratio_to_floor
         );
         refits.push(r);
     }

@@ -623,39 +623,34 @@ pub fn predict_along(model: &Snapshot, observation: &[f32], sequence: &[f32]) ->
 pub fn plan_matmul_flops(model: &Snapshot, cfg: &PlannerConfig) -> f64 {
     let (h, pop, n_pi) = (cfg.horizon as f64, (cfg.num_samples + cfg.num_policy_trajectories) as f64, cfg.num_policy_trajectories as f64);
     let per_row = |m: &InferenceMlp| m.flops_per_row() as f64;
-    let rollout = h * (per_row(&model.dynamics) + per_row(&model.reward)) + per_row(&model.policy) + per_row(&model.q1) + per_row(&model.q2);
+    let correction = model.correction.as_ref().map_or(0.0, |c| c.flops_per_row() as f64);
+    let rollout = h * (per_row(&model.dynamics) + per_row(&model.reward) + correction) + per_row(&model.policy) + per_row(&model.q1) + per_row(&model.q2);
     let prior = n_pi * (h * per_row(&model.policy) + (h - 1.0) * per_row(&model.dynamics));
     cfg.iterations as f64 * pop * rollout + prior
 }
 
 /// Performs only the matrix products of one plan, with the same shapes and in the same
 /// order, and nothing else: the floor that activations, sampling and bookkeeping add to.
+/// With a correction, its kernel rows count as products too (see
+/// [`crate::world::correction::Correction::matmul_floor`]).
 pub fn matmul_floor(model: &Snapshot, cfg: &PlannerConfig) {
-    use faer::linalg::matmul::matmul;
-    use faer::{Accum, Par};
     let pop = (cfg.num_samples + cfg.num_policy_trajectories) as usize;
     let n_pi = cfg.num_policy_trajectories as usize;
-    let run = |m: &InferenceMlp, rows: usize| {
-        let mut x = Mat::<f32>::zeros(rows, m.in_dim());
-        for layer in &m.layers {
-            let mut y = Mat::<f32>::zeros(rows, layer.out_dim());
-            matmul(y.as_mut(), Accum::Replace, x.as_ref(), layer.weight_t.as_ref(), 1.0f32, Par::Seq);
-            x = y;
-        }
-        std::hint::black_box(&x);
-    };
     for _ in 0..cfg.horizon {
-        run(&model.policy, n_pi);
-        run(&model.dynamics, n_pi);
+        model.policy.matmul_floor(n_pi);
+        model.dynamics.matmul_floor(n_pi);
     }
     let block = |rows: usize| {
         for _ in 0..cfg.horizon {
-            run(&model.reward, rows);
-            run(&model.dynamics, rows);
+            model.reward.matmul_floor(rows);
+            model.dynamics.matmul_floor(rows);
+            if let Some(c) = &model.correction {
+                c.matmul_floor(rows);
+            }
         }
-        run(&model.policy, rows);
-        run(&model.q1, rows);
-        run(&model.q2, rows);
+        model.policy.matmul_floor(rows);
+        model.q1.matmul_floor(rows);
+        model.q2.matmul_floor(rows);
     };
     let per = pop.div_ceil(ROW_BLOCKS);
     for _ in 0..cfg.iterations {

@@ -233,6 +233,38 @@ impl Correction {
 
     /// Whether every value the planner would read is finite (a correction that is not is
     /// never published).
+    /// Floating-point operations per row of [`Self::apply`] counted as products: the
+    /// extractor's layers, then per output the cross term of the distances, (1 × d)·(d × m),
+    /// and the weighted sum, (1 × m)·(m × 1). The profiles (an exponential, and for Matérn a
+    /// square root, per pair) are not products and are not counted.
+    pub fn flops_per_row(&self) -> usize {
+        let features = self.features.as_ref().map_or(0, InferenceMlp::flops_per_row);
+        features + self.num_inducing.iter().map(|m| 2 * (self.kernel_dim + 1) * m).sum::<usize>()
+    }
+
+    /// Performs only those products for `rows` rows on this thread, as one planner block
+    /// calls [`Self::apply`]: per output the (rows × d)·(d × m) cross term and the
+    /// (rows × m)·(m × 1) weighted sum. The floor of a corrected rollout step beside the
+    /// MLPs'; the fused kernel sums compute the same distances without writing the rows × m
+    /// matrix.
+    pub fn matmul_floor(&self, rows: usize) {
+        use faer::linalg::matmul::matmul;
+        use faer::{Accum, Par};
+        if let Some(f) = &self.features {
+            f.matmul_floor(rows);
+        }
+        let x = Mat::<f32>::zeros(rows, self.kernel_dim);
+        for &m in &self.num_inducing {
+            let z = Mat::<f32>::zeros(self.kernel_dim, m);
+            let w = Mat::<f32>::zeros(m, 1);
+            let mut cross = Mat::<f32>::zeros(rows, m);
+            let mut sum = Mat::<f32>::zeros(rows, 1);
+            matmul(cross.as_mut(), Accum::Replace, x.as_ref(), z.as_ref(), 1.0f32, Par::Seq);
+            matmul(sum.as_mut(), Accum::Replace, cross.as_ref(), w.as_ref(), 1.0f32, Par::Seq);
+            std::hint::black_box(&sum);
+        }
+    }
+
     pub fn is_finite(&self) -> bool {
         self.features.as_ref().is_none_or(|f| f.is_finite())
             && match &self.eval {
@@ -323,6 +355,8 @@ mod tests {
             let corr = Correction::from_cache(&cache).unwrap();
             assert!(corr.is_finite());
             assert_eq!(corr.num_inducing(), &[64, 64, 64]);
+            // Per row and output: the cross term (d multiply-adds per inducing point) and the sum.
+            assert_eq!(corr.flops_per_row(), b * 2 * (d + 1) * 64);
             let mut next = Mat::<f32>::zeros(97, b - 1);
             let mut rew = Mat::<f32>::from_fn(97, 1, |_, _| 1.0);
             corr.apply(xq32.as_ref(), &mut next, &mut rew, &mut CorrectionScratch::default());
@@ -357,6 +391,8 @@ mod tests {
             let corr = Correction::from_cache(&cache).unwrap().with_features(&dk.extractor);
             assert!(corr.is_finite());
             assert_eq!((corr.in_dim(), corr.latent_dim()), (d, Some(latent)));
+            let pairs: usize = corr.num_inducing().iter().sum();
+            assert_eq!(corr.flops_per_row(), 2 * (d * 16 + 16 * b * latent) + 2 * (latent + 1) * pairs);
             let mut copies = vec![corr.clone()];
             if let Some(tensors) = corr.to_tensors() {
                 let by_name = tensors.into_iter().map(|t| (t.name.clone(), t)).collect();

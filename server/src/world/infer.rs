@@ -186,6 +186,18 @@ impl InferenceMlp {
     pub fn flops_per_row(&self) -> usize {
         self.layers.iter().map(|l| 2 * l.in_dim() * l.out_dim()).sum()
     }
+
+    /// Performs only the products of one forward pass over `rows` rows, on this thread: the
+    /// floor that biases, activations and norms add to.
+    pub fn matmul_floor(&self, rows: usize) {
+        let mut x = Mat::<f32>::zeros(rows, self.in_dim());
+        for layer in &self.layers {
+            let mut y = Mat::<f32>::zeros(rows, layer.out_dim());
+            matmul(y.as_mut(), Accum::Replace, x.as_ref(), layer.weight_t.as_ref(), 1.0f32, Par::Seq);
+            x = y;
+        }
+        std::hint::black_box(&x);
+    }
 }
 
 /// Reusable activation buffers for [`InferenceMlp::forward`].
