@@ -1,7 +1,8 @@
 //! `sim-bridge bench`: the cost of one Plan at the default configuration, in-process and over
 //! loopback gRPC, beside the bare matrix products that plan performs; then the GP correction:
 //! plans with and without it at m = 256 and 1,024, on the raw state-action row and on deep-kernel
-//! features (latent 3), and full refits, raw and deep-kernel, up to n = 15,000.
+//! features (latent 3), and full refits, raw and deep-kernel, up to n = 15,000, each beside its
+//! own products alone.
 
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
