@@ -287,7 +287,7 @@ fn timed_refit(kind: KernelKind, n: usize, d: usize, b: usize, m: usize, fps: us
 /// (c·m² multiply-adds, here one (c × m)·(m × m/2) product; once for all outputs when they
 /// share inducing points); the cache's cross terms K_ZZ and K_XZ as (· × d)·(d × m) products,
 /// its two m × m factorisations, the triangular solve L⁻¹K_ZX and the Gram matrix A Aᵀ over
-/// the rows in the cache's blocks. What is not a product (kernel profiles, FPS, the greedy pivot
+/// the rows in the cache's blocks (`CacheOptions::block_rows`). What is not a product (kernel profiles, FPS, the greedy pivot
 /// search) is what the refit adds to this. `extractor`: the deep kernel's (input, hidden,
 /// output) widths, whose two products over the `n` rows come first.
 fn refit_floor(n: usize, d: usize, ms: &[usize], candidates: usize, shared_pivots: bool, sub: usize, extractor: Option<(usize, usize, usize)>) {
@@ -318,8 +318,9 @@ fn refit_floor(n: usize, d: usize, ms: &[usize], candidates: usize, shared_pivot
         product(m, d, m);
         let l_zz = factor(m);
         let mut gram = Mat::<f64>::zeros(m, m);
-        for start in (0..n).step_by(1024) {
-            let rows = (n - start).min(1024);
+        let block = gpmpc_server::gp::CacheOptions::default().block_rows;
+        for start in (0..n).step_by(block) {
+            let rows = (n - start).min(block);
             product(rows, d, m);
             let mut a = Mat::<f64>::zeros(m, rows);
             l_zz.solve_l_in_place(a.as_mut(), Par::Seq);

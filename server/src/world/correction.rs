@@ -231,8 +231,6 @@ impl Correction {
         &self.num_inducing
     }
 
-    /// Whether every value the planner would read is finite (a correction that is not is
-    /// never published).
     /// Floating-point operations per row of [`Self::apply`] counted as products: the
     /// extractor's layers, then per output the cross term of the distances, (1 × d)·(d × m),
     /// and the weighted sum, (1 × m)·(m × 1). The profiles (an exponential, and for Matérn a
@@ -265,6 +263,8 @@ impl Correction {
         }
     }
 
+    /// Whether every value the planner would read is finite (a correction that is not is
+    /// never published).
     pub fn is_finite(&self) -> bool {
         self.features.as_ref().is_none_or(|f| f.is_finite())
             && match &self.eval {
