@@ -153,8 +153,18 @@ pub enum Profile {
     Matern52,
 }
 
-/// Rows per register block: four AVX-512 vectors of accumulators and distances.
-const KSUM_ROWS: usize = 64;
+/// Register tiles of the kernel sums, rows by inducing points. At many coordinates the
+/// distances bound a pair: 16 rows (two AVX2 vectors, one AVX-512) by 6 points is 12 AVX2
+/// accumulators of r², each coordinate's step loading two row vectors and six broadcasts for
+/// twelve multiply-adds, so the tile is bound by the multiply-adds rather than by loads (one
+/// point at a time loads a row vector per multiply-add). At few coordinates the profile bounds
+/// a pair, and 64 rows by one point keeps more independent profiles in flight (measured at 3
+/// coordinates: 8% faster than the wide tile), as it does for Matérn 1/2's direct distances,
+/// whose two operations per coordinate the wide tile does not speed up.
+const WIDE_TILE: (usize, usize) = (16, 6);
+const FEW_COORDINATES_TILE: (usize, usize) = (64, 1);
+/// From this many coordinates on, the expanded kernel sums use [`WIDE_TILE`].
+const WIDE_TILE_MIN_DIM: usize = 8;
 
 #[inline(always)]
 fn profile_value(p: Profile, r2: f32) -> f32 {
@@ -172,62 +182,162 @@ fn profile_value(p: Profile, r2: f32) -> f32 {
     }
 }
 
+/// The inducing points of one kernel sum, divided by the lengthscales and centred on a point
+/// `c` that the rows are centred on too: `minus_two_z` holds −2(z_j − c) coordinate-major
+/// (`minus_two_z[k * m + j]`),
+/// `sq` ‖z_j − c‖², `w` the weights. Centring keeps the expanded distance
+/// ‖x‖² + ‖z‖² − 2 xᵀz as precise as the direct one where the points sit far from the origin.
+pub struct KernelPoints<'a> {
+    pub minus_two_z: &'a [f32],
+    pub sq: &'a [f32],
+    pub w: &'a [f32],
+    pub d: usize,
+}
+
+/// The inducing-point side of [`KernelPoints`], computed once per correction from the
+/// lengthscale-scaled points `z` (row-major, `m × d`): their centre (the coordinates' mean),
+/// −2(z_j − c) and ‖z_j − c‖².
+#[derive(Debug, Clone)]
+pub struct CentredPoints {
+    pub centre: Vec<f32>,
+    minus_two_z: Vec<f32>,
+    sq: Vec<f32>,
+    d: usize,
+}
+
+impl CentredPoints {
+    pub fn new(z: &[f32], d: usize) -> Self {
+        let m = z.len() / d.max(1);
+        let mut centre = vec![0.0f64; d];
+        for zj in z.chunks_exact(d) {
+            centre.iter_mut().zip(zj).for_each(|(c, v)| *c += *v as f64);
+        }
+        let centre: Vec<f32> = centre.iter().map(|c| (c / m.max(1) as f64) as f32).collect();
+        let shifted: Vec<f32> = z.chunks_exact(d).flat_map(|zj| zj.iter().zip(&centre).map(|(v, c)| v - c)).collect();
+        let sq = shifted.chunks_exact(d).map(|zj| zj.iter().map(|v| v * v).sum()).collect();
+        // Coordinate-major, so a tile's points are adjacent in each coordinate.
+        let minus_two_z = (0..d).flat_map(|k| (0..m).map(|j| -2.0 * shifted[j * d + k]).collect::<Vec<_>>()).collect();
+        Self { centre, minus_two_z, sq, d }
+    }
+
+    /// The points with their weights, as [`kernel_sum`] takes them.
+    pub fn with_weights<'a>(&'a self, w: &'a [f32]) -> KernelPoints<'a> {
+        KernelPoints { minus_two_z: &self.minus_two_z, sq: &self.sq, w, d: self.d }
+    }
+}
+
 /// One full block of `B` rows starting at `i0`: fixed-length arrays, so LLVM keeps `r2` and
 /// `out` in vector registers and needs no bounds checks in the inner loops.
+///
+/// The distance is the expanded form, one multiply-add per coordinate (the direct form's
+/// subtraction and multiply-add are two), so at the planner's 23 inputs the distances cost
+/// what a product of the same shape does. Its rounding error (~1e-7 of ‖x‖² + ‖z‖², and a
+/// tiny negative r², clamped to 0) moves a smooth profile by as little, but Matérn 1/2's
+/// e^(−r) has its steepest slope in r at r = 0, where the error's square root would show: it
+/// keeps the direct form, x − z being −½ · (−2z) + x exactly.
 #[inline(always)]
-fn ksum_block<const B: usize>(p: Profile, x: &[f32], n: usize, i0: usize, z: &[f32], d: usize, w: &[f32], acc: &mut [f32; B]) {
-    for (zj, &wj) in z.chunks_exact(d).zip(w) {
-        let mut r2 = [0.0f32; B];
-        for (k, &zk) in zj.iter().enumerate() {
-            let col: &[f32; B] = x[k * n + i0..k * n + i0 + B].try_into().expect("block inside the column");
+fn ksum_block<const B: usize, const J: usize>(p: Profile, x: &[f32], x_sq: &[f32], n: usize, i0: usize, z: &KernelPoints<'_>, acc: &mut [f32; B]) {
+    let (d, m) = (z.d, z.w.len());
+    let full = m - m % J;
+    let mut j0 = 0;
+    while j0 < full {
+        ksum_tile::<B, J>(p, x, x_sq, n, i0, z, j0, acc);
+        j0 += J;
+    }
+    while j0 < m {
+        ksum_tile::<B, 1>(p, x, x_sq, n, i0, z, j0, acc);
+        j0 += 1;
+    }
+    debug_assert_eq!(z.minus_two_z.len(), m * d);
+}
+
+/// Points `j0..j0 + J` against the block's `B` rows: `acc[l] += Σ_j w_j profile(r²_jl)`, the
+/// points added in order.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn ksum_tile<const B: usize, const J: usize>(p: Profile, x: &[f32], x_sq: &[f32], n: usize, i0: usize, z: &KernelPoints<'_>, j0: usize, acc: &mut [f32; B]) {
+    let d = z.d;
+    let x_sq: &[f32; B] = x_sq[i0..i0 + B].try_into().expect("block inside the rows");
+    let m = z.w.len();
+    let expanded = p != Profile::Matern12;
+    let mut r2 = [[0.0f32; B]; J];
+    if expanded {
+        for j in 0..J {
             for l in 0..B {
-                let t = col[l] - zk;
-                r2[l] = t.mul_add(t, r2[l]);
+                r2[j][l] = x_sq[l] + z.sq[j0 + j];
             }
         }
+    }
+    for k in 0..d {
+        let col: &[f32; B] = x[k * n + i0..k * n + i0 + B].try_into().expect("block inside the column");
+        let zk: &[f32; J] = z.minus_two_z[k * m + j0..k * m + j0 + J].try_into().expect("tile inside the points");
+        for (j, &zk) in zk.iter().enumerate() {
+            if expanded {
+                for l in 0..B {
+                    r2[j][l] = col[l].mul_add(zk, r2[j][l]);
+                }
+            } else {
+                for l in 0..B {
+                    let t = zk.mul_add(0.5, col[l]);
+                    r2[j][l] = t.mul_add(t, r2[j][l]);
+                }
+            }
+        }
+    }
+    for j in 0..J {
+        let wj = z.w[j0 + j];
         for l in 0..B {
-            acc[l] = wj.mul_add(profile_value(p, r2[l]), acc[l]);
+            acc[l] = wj.mul_add(profile_value(p, r2[j][l].max(0.0)), acc[l]);
         }
     }
 }
 
 #[inline(always)]
-fn kernel_sum_body(p: Profile, x: &[f32], n: usize, z: &[f32], d: usize, w: &[f32], acc: &mut [f32]) {
+fn kernel_sum_body<const B: usize, const J: usize>(p: Profile, x: &[f32], x_sq: &[f32], n: usize, z: &KernelPoints<'_>, acc: &mut [f32]) {
+    let d = z.d;
     let mut i0 = 0;
-    while i0 + KSUM_ROWS <= n {
-        let block: &mut [f32; KSUM_ROWS] = (&mut acc[i0..i0 + KSUM_ROWS]).try_into().expect("full block");
-        ksum_block::<KSUM_ROWS>(p, x, n, i0, z, d, w, block);
-        i0 += KSUM_ROWS;
+    while i0 + B <= n {
+        let block: &mut [f32; B] = (&mut acc[i0..i0 + B]).try_into().expect("full block");
+        ksum_block::<B, J>(p, x, x_sq, n, i0, z, block);
+        i0 += B;
     }
     if i0 < n {
         // The tail, zero-padded to a full block (the padding rows' sums are discarded).
         let rows = n - i0;
-        let mut padded = vec![0.0f32; d * KSUM_ROWS];
+        let mut padded = vec![0.0f32; d * B];
         for k in 0..d {
-            padded[k * KSUM_ROWS..k * KSUM_ROWS + rows].copy_from_slice(&x[k * n + i0..k * n + n]);
+            padded[k * B..k * B + rows].copy_from_slice(&x[k * n + i0..k * n + n]);
         }
-        let mut block = [0.0f32; KSUM_ROWS];
+        let mut padded_sq = [0.0f32; B];
+        padded_sq[..rows].copy_from_slice(&x_sq[i0..n]);
+        let mut block = [0.0f32; B];
         block[..rows].copy_from_slice(&acc[i0..n]);
-        ksum_block::<KSUM_ROWS>(p, &padded, KSUM_ROWS, 0, z, d, w, &mut block);
+        ksum_block::<B, J>(p, &padded, &padded_sq, B, 0, z, &mut block);
         acc[i0..n].copy_from_slice(&block[..rows]);
     }
 }
 
 multiversion! {
     /// `acc[i] += Σ_j w[j] · profile(‖x_i − z_j‖²)` for the `n` points whose `d` coordinates are
-    /// the columns of `x` (column-major, `x[k * n + i]`) and the `m = w.len()` points of `z`
-    /// (row-major, `z[j * d + k]`); both already divided by the lengthscales.
+    /// the columns of `x` (column-major, `x[k * n + i]`), with `x_sq[i]` = ‖x_i‖², and the
+    /// points of `z`; both already divided by the lengthscales and centred on the same point.
     ///
     /// Fused (distance, profile, weighted sum) so no `n × m` kernel matrix is written: at the
     /// planner's 537 rows and m ≤ 1,024 the whole working set stays in L1/L2.
-    pub fn kernel_sum(p: Profile, x: &[f32], n: usize, z: &[f32], d: usize, w: &[f32], acc: &mut [f32]) {
-        assert!(x.len() >= n * d && z.len() == w.len() * d && acc.len() >= n, "kernel_sum: shapes");
+    pub fn kernel_sum(p: Profile, x: &[f32], x_sq: &[f32], n: usize, z: &KernelPoints<'_>, acc: &mut [f32]) {
+        let m = z.w.len();
+        assert!(x.len() >= n * z.d && x_sq.len() >= n && z.minus_two_z.len() == m * z.d && z.sq.len() == m && acc.len() >= n, "kernel_sum: shapes");
         // One monomorphised loop per profile, so the profile's branch is outside the hot loop.
-        match p {
-            Profile::Rbf => kernel_sum_body(Profile::Rbf, x, n, z, d, w, acc),
-            Profile::Matern12 => kernel_sum_body(Profile::Matern12, x, n, z, d, w, acc),
-            Profile::Matern32 => kernel_sum_body(Profile::Matern32, x, n, z, d, w, acc),
-            Profile::Matern52 => kernel_sum_body(Profile::Matern52, x, n, z, d, w, acc),
+        const W: (usize, usize) = WIDE_TILE;
+        const F: (usize, usize) = FEW_COORDINATES_TILE;
+        match (p, z.d >= WIDE_TILE_MIN_DIM && p != Profile::Matern12) {
+            (Profile::Rbf, true) => kernel_sum_body::<{ W.0 }, { W.1 }>(Profile::Rbf, x, x_sq, n, z, acc),
+            (Profile::Matern32, true) => kernel_sum_body::<{ W.0 }, { W.1 }>(Profile::Matern32, x, x_sq, n, z, acc),
+            (Profile::Matern52, true) => kernel_sum_body::<{ W.0 }, { W.1 }>(Profile::Matern52, x, x_sq, n, z, acc),
+            (Profile::Rbf, false) => kernel_sum_body::<{ F.0 }, { F.1 }>(Profile::Rbf, x, x_sq, n, z, acc),
+            (Profile::Matern12, _) => kernel_sum_body::<{ F.0 }, { F.1 }>(Profile::Matern12, x, x_sq, n, z, acc),
+            (Profile::Matern32, false) => kernel_sum_body::<{ F.0 }, { F.1 }>(Profile::Matern32, x, x_sq, n, z, acc),
+            (Profile::Matern52, false) => kernel_sum_body::<{ F.0 }, { F.1 }>(Profile::Matern52, x, x_sq, n, z, acc),
         }
     }
 }
@@ -269,11 +379,9 @@ mod tests {
     fn kernel_sums_match_a_direct_f64_evaluation() {
         use rand::{Rng, SeedableRng};
         let mut rng = rand_pcg::Pcg64::seed_from_u64(5);
-        // 150 rows: two full blocks and a tail; d = 3, m = 37.
-        let (n, d, m) = (150, 3, 37);
-        let x: Vec<f32> = (0..n * d).map(|_| rng.random_range(-2.0..2.0)).collect();
-        let z: Vec<f32> = (0..m * d).map(|_| rng.random_range(-2.0..2.0)).collect();
-        let w: Vec<f32> = (0..m).map(|_| rng.random_range(-1.0..1.0)).collect();
+        // 150 rows: two full blocks and a tail; m = 37; 3 and 23 inputs, about the origin and
+        // 40 lengthscales away from it (where an uncentred expanded distance loses its digits).
+        let (n, m) = (150, 37);
         let closed = |p: Profile, r2: f64| -> f64 {
             let r = r2.sqrt();
             match p {
@@ -283,18 +391,34 @@ mod tests {
                 Profile::Matern52 => (1.0 + 5f64.sqrt() * r + 5.0 / 3.0 * r2) * (-(5f64.sqrt()) * r).exp(),
             }
         };
-        for p in [Profile::Rbf, Profile::Matern12, Profile::Matern32, Profile::Matern52] {
-            let mut acc = vec![1.0f32; n];
-            kernel_sum(p, &x, n, &z, d, &w, &mut acc);
-            for i in 0..n {
-                let want: f64 = 1.0
-                    + (0..m)
-                        .map(|j| {
-                            let r2: f64 = (0..d).map(|k| (x[k * n + i] as f64 - z[j * d + k] as f64).powi(2)).sum();
-                            w[j] as f64 * closed(p, r2)
-                        })
-                        .sum::<f64>();
-                assert!((acc[i] as f64 - want).abs() < 2e-5, "{p:?} row {i}: {} vs {want}", acc[i]);
+        for (d, offset, spread) in [(3, 0.0f32, 2.0f32), (3, 40.0, 2.0), (23, 40.0, 0.4)] {
+            let x: Vec<f32> = (0..n * d).map(|_| offset + rng.random_range(-spread..spread)).collect();
+            let mut z: Vec<f32> = (0..m * d).map(|_| offset + rng.random_range(-spread..spread)).collect();
+            // One inducing point on a row: the distance 0, where Matérn's square root is steepest.
+            z[..d].copy_from_slice(&(0..d).map(|k| x[k * n]).collect::<Vec<_>>());
+            let w: Vec<f32> = (0..m).map(|_| rng.random_range(-1.0..1.0)).collect();
+            let points = CentredPoints::new(&z, d);
+            let mut xc = x.clone();
+            let mut x_sq = vec![0.0f32; n];
+            for k in 0..d {
+                for i in 0..n {
+                    xc[k * n + i] -= points.centre[k];
+                    x_sq[i] += xc[k * n + i] * xc[k * n + i];
+                }
+            }
+            for p in [Profile::Rbf, Profile::Matern12, Profile::Matern32, Profile::Matern52] {
+                let mut acc = vec![1.0f32; n];
+                kernel_sum(p, &xc, &x_sq, n, &points.with_weights(&w), &mut acc);
+                for i in 0..n {
+                    let want: f64 = 1.0
+                        + (0..m)
+                            .map(|j| {
+                                let r2: f64 = (0..d).map(|k| (x[k * n + i] as f64 - z[j * d + k] as f64).powi(2)).sum();
+                                w[j] as f64 * closed(p, r2)
+                            })
+                            .sum::<f64>();
+                    assert!((acc[i] as f64 - want).abs() < 2e-5 * (1.0 + want.abs()), "{p:?} d {d} offset {offset} row {i}: {} vs {want}", acc[i]);
+                }
             }
         }
     }

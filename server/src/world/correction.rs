@@ -16,7 +16,7 @@ use faer::{Mat, MatRef};
 use super::infer::{DenseLayer, InferenceMlp, MlpScratch, Post};
 use super::NamedTensor;
 use crate::gp::{FeatureExtractor, KernelKind, MultiOutputCache};
-use crate::simd::{self, Profile};
+use crate::simd::{self, CentredPoints, Profile};
 
 #[derive(Debug, Clone)]
 struct StationaryOutput {
@@ -26,6 +26,15 @@ struct StationaryOutput {
     z_scaled: Vec<f32>,
     /// σ² a.
     weights: Vec<f32>,
+    /// `z_scaled` centred, as the kernel sums take it.
+    points: CentredPoints,
+}
+
+impl StationaryOutput {
+    fn new(mean: f32, inv_lengthscales: Vec<f32>, z_scaled: Vec<f32>, weights: Vec<f32>) -> Self {
+        let points = CentredPoints::new(&z_scaled, inv_lengthscales.len());
+        Self { mean, inv_lengthscales, z_scaled, weights, points }
+    }
 }
 
 #[derive(Debug, Clone)]
@@ -49,7 +58,10 @@ pub struct Correction {
 
 /// Reusable buffers for [`Correction::apply`].
 pub struct CorrectionScratch {
+    /// The rows of one output's kernel, scaled and centred as its inducing points, and their
+    /// squared norms.
     x_scaled: Vec<f32>,
+    x_sq: Vec<f32>,
     sum: Vec<f32>,
     mlp: MlpScratch,
     features: Mat<f32>,
@@ -57,7 +69,7 @@ pub struct CorrectionScratch {
 
 impl Default for CorrectionScratch {
     fn default() -> Self {
-        Self { x_scaled: Vec::new(), sum: Vec::new(), mlp: MlpScratch::default(), features: Mat::zeros(0, 0) }
+        Self { x_scaled: Vec::new(), x_sq: Vec::new(), sum: Vec::new(), mlp: MlpScratch::default(), features: Mat::zeros(0, 0) }
     }
 }
 
@@ -89,12 +101,12 @@ impl Correction {
                         let ls = &ls;
                         let z_scaled = (0..z.nrows()).flat_map(|j| (0..in_dim).map(move |k| (z[(j, k)] / ls[k]) as f32)).collect();
                         let s2 = c.kernel().outputscale();
-                        StationaryOutput {
-                            mean: c.mean_constant() as f32,
-                            inv_lengthscales: ls.iter().map(|l| (1.0 / l) as f32).collect(),
+                        StationaryOutput::new(
+                            c.mean_constant() as f32,
+                            ls.iter().map(|l| (1.0 / l) as f32).collect(),
                             z_scaled,
-                            weights: c.a().iter().map(|a| (s2 * a) as f32).collect(),
-                        }
+                            c.a().iter().map(|a| (s2 * a) as f32).collect(),
+                        )
                     })
                     .collect(),
             },
@@ -207,12 +219,12 @@ impl Correction {
         for b in 0..outputs {
             let weights = get(format!("gp.{b}.weights"), &|s| s.len() == 1 && (1..=m_max).contains(&s[0]))?;
             let m = weights.len();
-            outs.push(StationaryOutput {
-                mean: get(format!("gp.{b}.mean"), &|s| s == [1])?[0],
-                inv_lengthscales: get(format!("gp.{b}.inv_lengthscales"), &|s| s == [kernel_dim])?,
-                z_scaled: get(format!("gp.{b}.z_scaled"), &|s| s == [m, kernel_dim])?,
+            outs.push(StationaryOutput::new(
+                get(format!("gp.{b}.mean"), &|s| s == [1])?[0],
+                get(format!("gp.{b}.inv_lengthscales"), &|s| s == [kernel_dim])?,
+                get(format!("gp.{b}.z_scaled"), &|s| s == [m, kernel_dim])?,
                 weights,
-            });
+            ));
         }
         let num_inducing = outs.iter().map(|o| o.weights.len()).collect();
         let c = Self { kind, kernel_dim, num_inducing, eval: Evaluator::Stationary { profile, outputs: outs }, features };
@@ -285,15 +297,18 @@ impl Correction {
                 let o = &outputs[b];
                 let d = self.kernel_dim;
                 scratch.x_scaled.resize(n * d, 0.0);
+                scratch.x_sq.clear();
+                scratch.x_sq.resize(n, 0.0);
                 for k in 0..d {
-                    let s = o.inv_lengthscales[k];
-                    for (dst, src) in scratch.x_scaled[k * n..(k + 1) * n].iter_mut().zip(x.col(k).iter()) {
-                        *dst = src * s;
+                    let (s, c) = (o.inv_lengthscales[k], o.points.centre[k]);
+                    for ((dst, src), sq) in scratch.x_scaled[k * n..(k + 1) * n].iter_mut().zip(x.col(k).iter()).zip(&mut scratch.x_sq) {
+                        *dst = src.mul_add(s, -c);
+                        *sq = dst.mul_add(*dst, *sq);
                     }
                 }
                 scratch.sum.clear();
                 scratch.sum.resize(n, o.mean);
-                simd::kernel_sum(*profile, &scratch.x_scaled, n, &o.z_scaled, d, &o.weights, &mut scratch.sum);
+                simd::kernel_sum(*profile, &scratch.x_scaled, &scratch.x_sq, n, &o.points.with_weights(&o.weights), &mut scratch.sum);
                 for (v, c) in out.iter_mut().zip(&scratch.sum) {
                     *v += c;
                 }
@@ -338,34 +353,43 @@ mod tests {
     use rand::{Rng, SeedableRng};
 
     /// The f32 planner path against the f64 cache it was copied from, on a refit of smooth
-    /// residual-like data, for every kernel.
+    /// residual-like data, for every kernel, at 3 inputs and at 17 off the origin (where the
+    /// kernel sums' expanded distances need their centring).
     #[test]
     fn planner_correction_matches_the_f64_cache() {
         let mut rng = rand_pcg::Pcg64::seed_from_u64(3);
-        let (n, d, b) = (400, 3, 3);
-        let x = Mat::from_fn(n, d, |_, _| rng.random_range(-2.0..2.0));
-        let y = Mat::from_fn(n, b, |i, o| (x[(i, 0)] * (o as f64 + 1.0)).sin() * 0.3 + 0.1 * x[(i, 2)]);
-        let xq = Mat::from_fn(97, d, |_, _| rng.random_range(-2.5f64..2.5));
-        let xq32 = Mat::from_fn(97, d, |i, k| xq[(i, k)] as f32);
-        for kind in [KernelKind::Rbf, KernelKind::Matern12, KernelKind::Matern32, KernelKind::Matern52, KernelKind::SpectralMixture { q: 2 }] {
-            let mut model = MultiOutputGp::new(Kernel::new(kind, d), b, 0.05);
-            let cfg = RefitConfig { adam_steps: 20, m_max: 64, ..Default::default() };
-            let (cache, _) = refit(&mut model, x.as_ref(), y.as_ref(), &cfg, &mut rng).unwrap();
-            let want = cache.predict_mean(xq.as_ref());
-            let corr = Correction::from_cache(&cache).unwrap();
-            assert!(corr.is_finite());
-            assert_eq!(corr.num_inducing(), &[64, 64, 64]);
-            // Per row and output: the cross term (d multiply-adds per inducing point) and the sum.
-            assert_eq!(corr.flops_per_row(), b * 2 * (d + 1) * 64);
-            let mut next = Mat::<f32>::zeros(97, b - 1);
-            let mut rew = Mat::<f32>::from_fn(97, 1, |_, _| 1.0);
-            corr.apply(xq32.as_ref(), &mut next, &mut rew, &mut CorrectionScratch::default());
-            let scale: f64 = (0..b).flat_map(|o| (0..97).map(move |i| (o, i))).map(|(o, i)| want[(i, o)].abs()).fold(0.0, f64::max);
-            for i in 0..97 {
-                for o in 0..b - 1 {
-                    assert!((next[(i, o)] as f64 - want[(i, o)]).abs() < 1e-4 * (1.0 + scale), "{kind:?} ({i},{o}): {} vs {}", next[(i, o)], want[(i, o)]);
+        for (d, offset) in [(3, 0.0), (17, 5.0)] {
+            let b = 3;
+            let n = 400;
+            let x = Mat::from_fn(n, d, |_, _| offset + rng.random_range(-2.0..2.0));
+            let y = Mat::from_fn(n, b, |i, o| ((x[(i, 0)] - offset) * (o as f64 + 1.0)).sin() * 0.3 + 0.1 * x[(i, 2)]);
+            let xq = Mat::from_fn(97, d, |_, _| offset + rng.random_range(-2.5f64..2.5));
+            let xq32 = Mat::from_fn(97, d, |i, k| xq[(i, k)] as f32);
+            for kind in [KernelKind::Rbf, KernelKind::Matern12, KernelKind::Matern32, KernelKind::Matern52, KernelKind::SpectralMixture { q: 2 }] {
+                let mut model = MultiOutputGp::new(Kernel::new(kind, d), b, 0.05);
+                let cfg = RefitConfig { adam_steps: 20, m_max: 64, ..Default::default() };
+                let (cache, _) = refit(&mut model, x.as_ref(), y.as_ref(), &cfg, &mut rng).unwrap();
+                let want = cache.predict_mean(xq.as_ref());
+                let corr = Correction::from_cache(&cache).unwrap();
+                assert!(corr.is_finite());
+                assert_eq!(corr.num_inducing(), &[64, 64, 64]);
+                // Per row and output: the cross term (d multiply-adds per inducing point) and the sum.
+                assert_eq!(corr.flops_per_row(), b * 2 * (d + 1) * 64);
+                let mut next = Mat::<f32>::zeros(97, b - 1);
+                let mut rew = Mat::<f32>::from_fn(97, 1, |_, _| 1.0);
+                corr.apply(xq32.as_ref(), &mut next, &mut rew, &mut CorrectionScratch::default());
+                let scale: f64 = (0..b).flat_map(|o| (0..97).map(move |i| (o, i))).map(|(o, i)| want[(i, o)].abs()).fold(0.0, f64::max);
+                for i in 0..97 {
+                    for o in 0..b - 1 {
+                        assert!(
+                            (next[(i, o)] as f64 - want[(i, o)]).abs() < 1e-4 * (1.0 + scale),
+                            "{kind:?} d {d} ({i},{o}): {} vs {}",
+                            next[(i, o)],
+                            want[(i, o)]
+                        );
+                    }
+                    assert!((rew[(i, 0)] as f64 - 1.0 - want[(i, b - 1)]).abs() < 1e-4 * (1.0 + scale), "{kind:?} reward row {i}");
                 }
-                assert!((rew[(i, 0)] as f64 - 1.0 - want[(i, b - 1)]).abs() < 1e-4 * (1.0 + scale), "{kind:?} reward row {i}");
             }
         }
     }
