@@ -302,9 +302,11 @@ impl Correction {
                 scratch.x_sq.resize(n, 0.0);
                 for k in 0..d {
                     let (s, c) = (o.inv_lengthscales[k], o.points.centre[k]);
+                    // Plain products, not `mul_add`: outside the `multiversion!` loops the
+                    // baseline target has no FMA, and `mul_add` there is a libm call per element.
                     for ((dst, src), sq) in scratch.x_scaled[k * n..(k + 1) * n].iter_mut().zip(x.col(k).iter()).zip(&mut scratch.x_sq) {
-                        *dst = src.mul_add(s, -c);
-                        *sq = dst.mul_add(*dst, *sq);
+                        *dst = src * s - c;
+                        *sq += *dst * *dst;
                     }
                 }
                 scratch.sum.clear();
