@@ -184,9 +184,9 @@ fn profile_value(p: Profile, r2: f32) -> f32 {
 
 /// The inducing points of one kernel sum, divided by the lengthscales and centred on a point
 /// `c` that the rows are centred on too: `minus_two_z` holds −2(z_j − c) coordinate-major
-/// (`minus_two_z[k * m + j]`),
-/// `sq` ‖z_j − c‖², `w` the weights. Centring keeps the expanded distance
-/// ‖x‖² + ‖z‖² − 2 xᵀz as precise as the direct one where the points sit far from the origin.
+/// (`minus_two_z[k * m + j]`), `sq` ‖z_j − c‖², `w` the weights. Centring keeps the expanded
+/// distance ‖x‖² + ‖z‖² − 2 xᵀz as precise as the direct one where the points sit far from
+/// the origin.
 pub struct KernelPoints<'a> {
     pub minus_two_z: &'a [f32],
     pub sq: &'a [f32],
