@@ -1,7 +1,8 @@
 //! Times the correction's fused kernel sums alone, one output over a planner block's 537 rows,
 //! at HalfCheetah's 23 inputs and DKL's 3 features, m = 256 and 1,024, beside the product
 //! that is their floor, the (537 × d)·(d × m) cross term (medians over rounds that
-//! interleave the two). `cargo run --release -p gpmpc-server --example kernel_sum`
+//! interleave the two). Random points: only the time is read, and the sums' work does not
+//! depend on the values. `cargo run --release -p gpmpc-server --example kernel_sum`
 use faer::linalg::matmul::matmul;
 use faer::{Accum, Mat, Par};
 use gpmpc_server::simd::{kernel_sum, CentredPoints, Profile};
