@@ -287,8 +287,8 @@ fn timed_refit(kind: KernelKind, n: usize, d: usize, b: usize, m: usize, fps: us
 /// (c·m² multiply-adds, here one (c × m)·(m × m/2) product; once for all outputs when they
 /// share inducing points); the cache's cross terms K_ZZ and K_XZ as (· × d)·(d × m) products,
 /// its two m × m factorisations, the triangular solve L⁻¹K_ZX and the Gram matrix A Aᵀ over
-/// the rows in the cache's blocks (`CacheOptions::block_rows`). What is not a product (kernel profiles, FPS, the greedy pivot
-/// search) is what the refit adds to this. `extractor`: the deep kernel's (input, hidden,
+/// the rows in the cache's blocks (`CacheOptions::block_rows`). What is not a product (kernel
+/// profiles, FPS, the greedy pivot search) is what the refit adds to this. `extractor`: the deep kernel's (input, hidden,
 /// output) widths, whose two products over the `n` rows come first.
 fn refit_floor(n: usize, d: usize, ms: &[usize], candidates: usize, shared_pivots: bool, sub: usize, extractor: Option<(usize, usize, usize)>) {
     use faer::linalg::matmul::{matmul, triangular};

@@ -237,7 +237,7 @@ impl CentredPoints {
 /// keeps the direct form, x − z being −½ · (−2z) + x exactly.
 #[inline(always)]
 fn ksum_block<const B: usize, const J: usize>(p: Profile, x: &[f32], x_sq: &[f32], n: usize, i0: usize, z: &KernelPoints<'_>, acc: &mut [f32; B]) {
-    let (d, m) = (z.d, z.w.len());
+    let m = z.w.len();
     let full = m - m % J;
     let mut j0 = 0;
     while j0 < full {
@@ -248,7 +248,6 @@ fn ksum_block<const B: usize, const J: usize>(p: Profile, x: &[f32], x_sq: &[f32
         ksum_tile::<B, 1>(p, x, x_sq, n, i0, z, j0, acc);
         j0 += 1;
     }
-    debug_assert_eq!(z.minus_two_z.len(), m * d);
 }
 
 /// Points `j0..j0 + J` against the block's `B` rows: `acc[l] += Σ_j w_j profile(r²_jl)`, the
@@ -317,6 +316,17 @@ fn kernel_sum_body<const B: usize, const J: usize>(p: Profile, x: &[f32], x_sq: 
     }
 }
 
+/// One monomorphised loop per profile, so the profile's branch is outside the hot loop.
+#[inline(always)]
+fn kernel_sum_per_profile<const B: usize, const J: usize>(p: Profile, x: &[f32], x_sq: &[f32], n: usize, z: &KernelPoints<'_>, acc: &mut [f32]) {
+    match p {
+        Profile::Rbf => kernel_sum_body::<B, J>(Profile::Rbf, x, x_sq, n, z, acc),
+        Profile::Matern12 => kernel_sum_body::<B, J>(Profile::Matern12, x, x_sq, n, z, acc),
+        Profile::Matern32 => kernel_sum_body::<B, J>(Profile::Matern32, x, x_sq, n, z, acc),
+        Profile::Matern52 => kernel_sum_body::<B, J>(Profile::Matern52, x, x_sq, n, z, acc),
+    }
+}
+
 multiversion! {
     /// `acc[i] += Σ_j w[j] · profile(‖x_i − z_j‖²)` for the `n` points whose `d` coordinates are
     /// the columns of `x` (column-major, `x[k * n + i]`), with `x_sq[i]` = ‖x_i‖², and the
@@ -327,17 +337,10 @@ multiversion! {
     pub fn kernel_sum(p: Profile, x: &[f32], x_sq: &[f32], n: usize, z: &KernelPoints<'_>, acc: &mut [f32]) {
         let m = z.w.len();
         assert!(x.len() >= n * z.d && x_sq.len() >= n && z.minus_two_z.len() == m * z.d && z.sq.len() == m && acc.len() >= n, "kernel_sum: shapes");
-        // One monomorphised loop per profile, so the profile's branch is outside the hot loop.
-        const W: (usize, usize) = WIDE_TILE;
-        const F: (usize, usize) = FEW_COORDINATES_TILE;
-        match (p, z.d >= WIDE_TILE_MIN_DIM && p != Profile::Matern12) {
-            (Profile::Rbf, true) => kernel_sum_body::<{ W.0 }, { W.1 }>(Profile::Rbf, x, x_sq, n, z, acc),
-            (Profile::Matern32, true) => kernel_sum_body::<{ W.0 }, { W.1 }>(Profile::Matern32, x, x_sq, n, z, acc),
-            (Profile::Matern52, true) => kernel_sum_body::<{ W.0 }, { W.1 }>(Profile::Matern52, x, x_sq, n, z, acc),
-            (Profile::Rbf, false) => kernel_sum_body::<{ F.0 }, { F.1 }>(Profile::Rbf, x, x_sq, n, z, acc),
-            (Profile::Matern12, _) => kernel_sum_body::<{ F.0 }, { F.1 }>(Profile::Matern12, x, x_sq, n, z, acc),
-            (Profile::Matern32, false) => kernel_sum_body::<{ F.0 }, { F.1 }>(Profile::Matern32, x, x_sq, n, z, acc),
-            (Profile::Matern52, false) => kernel_sum_body::<{ F.0 }, { F.1 }>(Profile::Matern52, x, x_sq, n, z, acc),
+        if z.d >= WIDE_TILE_MIN_DIM && p != Profile::Matern12 {
+            kernel_sum_per_profile::<{ WIDE_TILE.0 }, { WIDE_TILE.1 }>(p, x, x_sq, n, z, acc);
+        } else {
+            kernel_sum_per_profile::<{ FEW_COORDINATES_TILE.0 }, { FEW_COORDINATES_TILE.1 }>(p, x, x_sq, n, z, acc);
         }
     }
 }

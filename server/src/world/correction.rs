@@ -5,8 +5,8 @@
 //! The caches are built in f64 (`crate::gp`); this is their f32 copy laid out for the fused
 //! kernel sums of [`crate::simd::kernel_sum`]: inducing points pre-divided by each output's
 //! lengthscales and centred ([`crate::simd::CentredPoints`]), and the output scale folded into
-//! the weights. The spectral mixture has no
-//! fused path and is evaluated through the f64 caches (the reference dropped it for its cost).
+//! the weights. The spectral mixture has no fused path and is evaluated through the f64 caches
+//! (the reference dropped it for its cost).
 //!
 //! With deep kernel learning the kernels take features rather than the state-action row: one
 //! forward pass of the extractor for the whole population (the planner's faer products and
