@@ -88,9 +88,10 @@ impl SessionCost {
         let f = |k: usize| 2.0 * per_net[k];
         let rollout_row = horizon * (f(0) + f(1)) + f(4) + f(2) + f(3);
         let mut plan_flops = iterations * pop * rollout_row + n_pi * (horizon * f(4) + (horizon - 1.0).max(0.0) * f(0));
-        // Actions and the prior's (horizon × rows × da), and per row block the activations of
-        // the widest layer, double-buffered, the state and the returns.
-        let mut one_plan_bytes = (horizon * (pop + n_pi) * da + pop * (4.0 * width + ds + 4.0)) * F32;
+        // Actions and the prior's (horizon × rows × da), the terminal noise (rows × da), and
+        // per row block the activations of the widest layer, double-buffered, the state and
+        // the returns.
+        let mut one_plan_bytes = ((horizon * (pop + n_pi) + pop) * da + pop * (4.0 * width + ds + 4.0)) * F32;
 
         let mut gp_bytes = 0.0;
         let mut refit_flops = 0.0;

@@ -15,7 +15,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::thread::LocalKey;
 use std::time::{Duration, Instant};
 
-use faer::{Mat, MatRef};
+use faer::{Mat, MatMut, MatRef};
 use rand::{Rng, SeedableRng};
 use rand_distr::StandardNormal;
 
@@ -94,10 +94,23 @@ pub struct PlanOutcome {
     pub iteration_time: Option<Duration>,
 }
 
-/// The population is evaluated in this many independent row blocks, in parallel on the
-/// current rayon pool. Fixed (not the pool size) so that a seeded plan gives the same result
-/// on any machine; two blocks match the two cores this service is sized for.
-const ROW_BLOCKS: usize = 2;
+/// The terminal policy noise of a population is drawn from this many streams, each over a
+/// fixed share of the rows, before the rows are split over the planning threads: the draws
+/// depend on the population alone, so a seeded plan gives the same bits on any number of
+/// threads.
+const NOISE_STREAMS: usize = 2;
+
+/// Rows below which a block is not worth a thread of its own: a rollout step of fewer rows
+/// is dominated by the per-product overheads.
+const MIN_BLOCK_ROWS: usize = 32;
+
+/// The length of the row blocks that `rows` rows are cut into: one block per thread of the
+/// current rayon pool, fewer where blocks would fall under [`MIN_BLOCK_ROWS`]. Every row is
+/// computed on its own, so the cut changes the time, never the result.
+fn block_rows(rows: usize) -> usize {
+    let blocks = rayon::current_num_threads().min(rows.div_ceil(MIN_BLOCK_ROWS)).max(1);
+    rows.div_ceil(blocks).max(1)
+}
 
 /// Buffers of one row block's rollout, kept per planning thread across steps, iterations
 /// and plans, so that a rollout step allocates nothing once their shapes are known.
@@ -122,6 +135,8 @@ struct PlanWorkspace {
     z: Mat<f32>,
     z_next: Mat<f32>,
     x: Mat<f32>,
+    /// The population's terminal policy noise (`pop × act_dim`).
+    noise: Mat<f32>,
     returns: Vec<f32>,
     order: Vec<usize>,
     elite_idx: Vec<usize>,
@@ -161,6 +176,7 @@ impl Default for PlanWorkspace {
             z: empty(),
             z_next: empty(),
             x: empty(),
+            noise: empty(),
             returns: Vec::new(),
             order: Vec::new(),
             elite_idx: Vec::new(),
@@ -215,42 +231,66 @@ fn policy_actions(model: &Snapshot, z: MatRef<'_, f32>, noise_std: f32, scratch:
     }
 }
 
-/// Consecutive rows of a (possibly stacked) population that start from one observation and
-/// draw their terminal policy noise from one stream: one row block of one plan.
-struct Unit<'a> {
-    observation: &'a [f32],
-    rows: usize,
-    seed: u64,
+/// The terminal policy noise of one population (`min_std` × standard normals, `pop ×
+/// act_dim`) into `noise`: stream `b`, seeded from `rng` in stream order, covers the `b`-th
+/// of [`NOISE_STREAMS`] equal shares of the rows, column by column.
+fn draw_terminal_noise(cfg: &PlannerConfig, rng: &mut impl Rng, mut noise: MatMut<'_, f32>) {
+    let pop = noise.nrows();
+    let per = pop.div_ceil(NOISE_STREAMS);
+    let seeds: [u64; NOISE_STREAMS] = std::array::from_fn(|_| rng.next_u64());
+    if cfg.min_std <= 0.0 {
+        return;
+    }
+    for (b, seed) in seeds.into_iter().enumerate() {
+        let rows = (b * per).min(pop)..pop.min((b + 1) * per);
+        let mut stream = rand_pcg::Pcg64::seed_from_u64(seed);
+        for j in 0..noise.ncols() {
+            for v in &mut noise.as_mut().col_mut(j).try_as_col_major_mut().expect("column-major").as_slice_mut()[rows.clone()] {
+                *v = cfg.min_std * stream.sample::<f32, _>(StandardNormal);
+            }
+        }
+    }
 }
 
-/// Discounted return of each row's action sequence from its unit's observation:
-/// `Σ_t γ^t R(z_t, a_t) + γ^H min(Q1, Q2)(z_H, π(z_H))`, for the rows `first..` of `actions`
-/// that `units` cover, written into `returns` (one per row). Every row is computed on its own
-/// (the products, activations and kernel sums of a row do not depend on the others), so a
-/// unit gives the same returns alone or stacked with other plans' units.
-fn estimate_returns_units(
+/// Populations stacked row-wise, each of `pop` rows from its own observation: plan `p`'s rows
+/// are `p * pop..(p + 1) * pop`. One plan is a stack of one.
+struct Stack<'a> {
+    observations: &'a [&'a [f32]],
+    pop: usize,
+    /// Every row's action sequence (`horizon` matrices of `rows × act_dim`).
+    actions: &'a [Mat<f32>],
+    /// Every row's terminal policy noise (`rows × act_dim`).
+    noise: MatRef<'a, f32>,
+}
+
+/// Discounted return of each row's action sequence from its plan's observation:
+/// `Σ_t γ^t R(z_t, a_t) + γ^H min(Q1, Q2)(z_H, π(z_H) + noise)`, for the `returns.len()` rows
+/// of `stack` from `first`. Every row is computed on its own (the products, activations and
+/// kernel sums of a row do not depend on the others), so a row's return does not depend on
+/// which rows share its block.
+fn block_returns(
     model: &Snapshot,
     cfg: &PlannerConfig,
     req: &PlanRequest<'_>,
-    units: &[Unit<'_>],
-    actions: &[Mat<f32>],
+    stack: &Stack<'_>,
     first: usize,
     returns: &mut [f32],
     ws: &mut BlockWorkspace,
 ) -> Result<(), PlanError> {
-    let n: usize = units.iter().map(|u| u.rows).sum();
-    debug_assert_eq!(returns.len(), n);
+    let n = returns.len();
     returns.fill(0.0);
     shape(&mut ws.z, n, model.obs_dim);
-    let mut at = 0;
-    for u in units {
-        for (j, &v) in u.observation.iter().enumerate() {
-            ws.z.col_as_slice_mut(j)[at..at + u.rows].fill(v);
+    let mut at = first;
+    while at < first + n {
+        let p = at / stack.pop;
+        let end = ((p + 1) * stack.pop).min(first + n);
+        for (j, &v) in stack.observations[p].iter().enumerate() {
+            ws.z.col_as_slice_mut(j)[at - first..end - first].fill(v);
         }
-        at += u.rows;
+        at = end;
     }
     let mut discount = 1.0f32;
-    for a in actions {
+    for a in stack.actions {
         req.check()?;
         state_action_into(ws.z.as_ref(), a.as_ref().subrows(first, n), &mut ws.x);
         model.reward.forward_into(ws.x.as_ref(), &mut ws.scratch, &mut ws.r);
@@ -264,19 +304,14 @@ fn estimate_returns_units(
         }
         discount *= cfg.discount;
     }
-    // The policy's terminal actions, each unit's noise from its own stream (column by column
-    // over its rows, as `policy_actions` draws it).
     model.policy.forward_into(ws.z.as_ref(), &mut ws.scratch, &mut ws.a_h);
     if cfg.min_std > 0.0 {
-        let mut at = 0;
-        for u in units {
-            let mut rng = rand_pcg::Pcg64::seed_from_u64(u.seed);
-            for j in 0..ws.a_h.ncols() {
-                for v in &mut ws.a_h.col_as_slice_mut(j)[at..at + u.rows] {
-                    *v = (*v + cfg.min_std * rng.sample::<f32, _>(StandardNormal)).clamp(-1.0, 1.0);
-                }
+        let noise = stack.noise.subrows(first, n);
+        for j in 0..ws.a_h.ncols() {
+            let eps = noise.col(j).try_as_col_major().expect("column-major").as_slice();
+            for (v, e) in ws.a_h.col_as_slice_mut(j).iter_mut().zip(eps) {
+                *v = (*v + e).clamp(-1.0, 1.0);
             }
-            at += u.rows;
         }
     }
     state_action_into(ws.z.as_ref(), ws.a_h.as_ref(), &mut ws.x);
@@ -288,26 +323,14 @@ fn estimate_returns_units(
     Ok(())
 }
 
-/// Returns of the whole population into `returns`, its row blocks evaluated in parallel,
-/// each with its own random stream drawn from `rng` in block order.
-fn estimate_returns(
-    model: &Snapshot,
-    cfg: &PlannerConfig,
-    req: &PlanRequest<'_>,
-    actions: &[Mat<f32>],
-    returns: &mut Vec<f32>,
-    rng: &mut impl Rng,
-) -> Result<(), PlanError> {
+/// Returns of every row of `stack` into `returns`, in parallel over [`block_rows`].
+fn estimate_returns(model: &Snapshot, cfg: &PlannerConfig, req: &PlanRequest<'_>, stack: &Stack<'_>, returns: &mut [f32]) -> Result<(), PlanError> {
     use rayon::prelude::*;
-    let pop = actions[0].nrows();
-    let per = pop.div_ceil(ROW_BLOCKS);
-    let seeds: [u64; ROW_BLOCKS] = std::array::from_fn(|_| rng.next_u64());
-    returns.clear();
-    returns.resize(pop, 0.0);
-    returns.par_chunks_mut(per).zip(seeds).enumerate().try_for_each(|(b, (out, seed))| {
-        let unit = Unit { observation: req.observation, rows: out.len(), seed };
-        with_workspace(&BLOCK_WORKSPACE, |ws| estimate_returns_units(model, cfg, req, &[unit], actions, b * per, out, ws))
-    })
+    let per = block_rows(returns.len());
+    returns
+        .par_chunks_mut(per)
+        .enumerate()
+        .try_for_each(|(b, out)| with_workspace(&BLOCK_WORKSPACE, |ws| block_returns(model, cfg, req, stack, b * per, out, ws)))
 }
 
 /// Runs MPPI for one observation.
@@ -414,8 +437,8 @@ fn choose(
 /// MPPI for several observations of one model at once (a fleet of robots, or vectorised
 /// simulators, on one shared model). Each plan draws from its own stream exactly as [`plan`]
 /// would, and all their rollouts run in shared matrix products: the populations are stacked
-/// and every rollout step is one product per layer over all of them, split in two halves
-/// for the two planning threads. The results equal one [`plan`] per request with the same
+/// and every rollout step is one product per layer over all of them, split over the planning
+/// threads. The results equal one [`plan`] per request with the same
 /// streams. The requests share one deadline and caller (the first request's are checked).
 pub fn plan_batch<R: Rng>(model: &Snapshot, cfg: &PlannerConfig, reqs: &[PlanRequest<'_>], rngs: &mut [R]) -> Result<Vec<PlanOutcome>, PlanError> {
     assert_eq!(reqs.len(), rngs.len(), "one stream per plan");
@@ -424,7 +447,6 @@ pub fn plan_batch<R: Rng>(model: &Snapshot, cfg: &PlannerConfig, reqs: &[PlanReq
         return Ok(Vec::new());
     }
     let pop = (cfg.num_samples + cfg.num_policy_trajectories) as usize;
-    let per = pop.div_ceil(ROW_BLOCKS);
     let k = elites(cfg);
     let mut wss: Vec<PlanWorkspace> = (0..n).map(|_| PlanWorkspace::default()).collect();
     let mut dists = Vec::with_capacity(n);
@@ -435,10 +457,11 @@ pub fn plan_batch<R: Rng>(model: &Snapshot, cfg: &PlannerConfig, reqs: &[PlanReq
         dists.push(start_distribution(model, cfg, req, ws));
     }
     let mut stacked: Vec<Mat<f32>> = (0..h).map(|_| Mat::zeros(n * pop, da)).collect();
+    let mut noise = Mat::<f32>::zeros(n * pop, da);
     let mut returns = vec![0.0f32; n * pop];
+    let observations: Vec<&[f32]> = reqs.iter().map(|r| r.observation).collect();
     for _ in 0..cfg.iterations {
         reqs[0].check()?;
-        let mut units = Vec::with_capacity(n * ROW_BLOCKS);
         for (p, ((ws, rng), (mean, std))) in wss.iter_mut().zip(rngs.iter_mut()).zip(&dists).enumerate() {
             sample_population(model, cfg, ws, mean, std, rng);
             for (t, a) in ws.actions.iter().enumerate() {
@@ -446,20 +469,10 @@ pub fn plan_batch<R: Rng>(model: &Snapshot, cfg: &PlannerConfig, reqs: &[PlanReq
                     stacked[t].col_as_slice_mut(j)[p * pop..(p + 1) * pop].copy_from_slice(a.col_as_slice(j));
                 }
             }
-            for b in 0..ROW_BLOCKS {
-                let rows = pop.min((b + 1) * per).saturating_sub(b * per);
-                units.push(Unit { observation: reqs[p].observation, rows, seed: rng.next_u64() });
-            }
+            draw_terminal_noise(cfg, rng, noise.as_mut().subrows_mut(p * pop, pop));
         }
-        let half = units.len() / 2;
-        let first_rows: usize = units[..half].iter().map(|u| u.rows).sum();
-        let (r0, r1) = returns.split_at_mut(first_rows);
-        let (a, b) = rayon::join(
-            || with_workspace(&BLOCK_WORKSPACE, |ws| estimate_returns_units(model, cfg, &reqs[0], &units[..half], &stacked, 0, r0, ws)),
-            || with_workspace(&BLOCK_WORKSPACE, |ws| estimate_returns_units(model, cfg, &reqs[0], &units[half..], &stacked, first_rows, r1, ws)),
-        );
-        a?;
-        b?;
+        let stack = Stack { observations: &observations, pop, actions: &stacked, noise: noise.as_ref() };
+        estimate_returns(model, cfg, &reqs[0], &stack, &mut returns)?;
         for (p, (ws, (mean, std))) in wss.iter_mut().zip(dists.iter_mut()).enumerate() {
             ws.returns.clear();
             ws.returns.extend_from_slice(&returns[p * pop..(p + 1) * pop]);
@@ -509,7 +522,13 @@ fn mppi_iteration(
 ) -> Result<(), PlanError> {
     req.check()?;
     sample_population(model, cfg, ws, mean, std, rng);
-    estimate_returns(model, cfg, req, &ws.actions, &mut ws.returns, rng)?;
+    let pop = ws.actions[0].nrows();
+    shape(&mut ws.noise, pop, model.act_dim);
+    draw_terminal_noise(cfg, rng, ws.noise.as_mut());
+    ws.returns.clear();
+    ws.returns.resize(pop, 0.0);
+    let stack = Stack { observations: &[req.observation], pop, actions: &ws.actions, noise: ws.noise.as_ref() };
+    estimate_returns(model, cfg, req, &stack, &mut ws.returns)?;
     refit_distribution(model, cfg, req, ws, mean, std, k);
     Ok(())
 }
@@ -652,10 +671,10 @@ pub fn matmul_floor(model: &Snapshot, cfg: &PlannerConfig) {
         model.q1.matmul_floor(rows);
         model.q2.matmul_floor(rows);
     };
-    let per = pop.div_ceil(ROW_BLOCKS);
+    let per = block_rows(pop);
     for _ in 0..cfg.iterations {
         use rayon::prelude::*;
-        (0..ROW_BLOCKS).into_par_iter().for_each(|b| block((pop.min((b + 1) * per)).saturating_sub(b * per)));
+        (0..pop.div_ceil(per)).into_par_iter().for_each(|b| block(per.min(pop - b * per)));
     }
     crate::simd::clear_upper_state();
 }
@@ -692,11 +711,9 @@ mod tests {
         }
     }
 
-    /// A batch of plans gives, bit for bit, what one plan per observation gives with the
-    /// same streams: with the reference's planner on an initialised Pendulum-shaped model,
-    /// with and without a GP correction, exploring or not, for 1, 3 and 8 observations.
-    #[test]
-    fn a_batch_plans_exactly_as_single_plans() {
+    /// An initialised Pendulum-shaped model of the default agent, without and with a
+    /// Matérn 3/2 correction.
+    fn pendulum_models() -> (AgentConfig, Snapshot, Snapshot) {
         use crate::gp::{refit, Kernel, KernelKind, MultiOutputGp, RefitConfig};
         let cfg = AgentConfig::default();
         let world = crate::world::WorldModel::new(3, 1, &cfg, &mut rand_pcg::Pcg64::seed_from_u64(2)).unwrap();
@@ -708,6 +725,44 @@ mod tests {
         let (cache, _) = refit(&mut gp, x.as_ref(), y.as_ref(), &RefitConfig { adam_steps: 2, m_max: 40, ..Default::default() }, &mut rng).unwrap();
         let mut corrected = plain.clone();
         corrected.correction = Some(std::sync::Arc::new(crate::world::correction::Correction::from_cache(&cache).unwrap()));
+        (cfg, plain, corrected)
+    }
+
+    /// A seeded plan gives the same bits whatever the number of planning threads its rows
+    /// are split over, with and without a correction, exploring or not.
+    #[test]
+    fn a_seeded_plan_does_not_depend_on_the_number_of_threads() {
+        let (cfg, plain, corrected) = pendulum_models();
+        let obs = [0.6f32, -0.8, 1.5];
+        for (model, explore) in [(&plain, true), (&corrected, false), (&corrected, true)] {
+            let req = PlanRequest {
+                observation: &obs,
+                warm_start: None,
+                std_floor: 0.2,
+                explore,
+                deadline: None,
+                abandoned: None,
+                best_effort_by: None,
+                iteration_estimate: None,
+            };
+            let on = |threads: usize| {
+                let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+                let out = pool.install(|| plan(model, &cfg.planner, &req, &mut rand_pcg::Pcg64::seed_from_u64(9)).unwrap());
+                (out.sequence, out.mean, out.value.to_bits())
+            };
+            let one = on(1);
+            for threads in [2, 3, 7, 17] {
+                assert_eq!(on(threads), one, "{threads} threads, explore {explore}");
+            }
+        }
+    }
+
+    /// A batch of plans gives, bit for bit, what one plan per observation gives with the
+    /// same streams: with the reference's planner on an initialised Pendulum-shaped model,
+    /// with and without a GP correction, exploring or not, for 1, 3 and 8 observations.
+    #[test]
+    fn a_batch_plans_exactly_as_single_plans() {
+        let (cfg, plain, corrected) = pendulum_models();
         for (model, explore, n) in [(&plain, true, 1), (&plain, false, 3), (&corrected, true, 8), (&corrected, false, 3)] {
             let obs: Vec<[f32; 3]> = (0..n).map(|p| [(p as f32).cos(), (p as f32).sin(), 0.3 * p as f32 - 1.0]).collect();
             let reqs: Vec<PlanRequest<'_>> = obs
