@@ -706,11 +706,20 @@ impl Adam {
         let ms = self.m.slices_mut();
         let vs = self.v.slices_mut();
         for (((p, g), m), v) in net.p.slices_mut().into_iter().zip(gs).zip(ms).zip(vs) {
-            for i in 0..p.len() {
-                m[i] = B1 * m[i] + (1.0 - B1) * g[i];
-                v[i] = B2 * v[i] + (1.0 - B2) * g[i] * g[i];
-                p[i] -= lr * (m[i] * c1) / ((v[i] * c2).sqrt() + 1e-8);
-            }
+            adam_tensor(p, g, m, v, [B1, B2, lr, c1, c2]);
+        }
+    }
+}
+
+crate::simd::multiversion! {
+    /// One tensor's Adam step, `k = [β1, β2, lr, 1/(1 − β1^t), 1/(1 − β2^t)]`: element-wise
+    /// and exactly rounded (no fused operations), so its bits are the same at every vector width.
+    fn adam_tensor(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], k: [f32; 5]) {
+        let [b1, b2, lr, c1, c2] = k;
+        for (((p, &g), m), v) in p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
+            *m = b1 * *m + (1.0 - b1) * g;
+            *v = b2 * *v + (1.0 - b2) * g * g;
+            *p -= lr * (*m * c1) / ((*v * c2).sqrt() + 1e-8);
         }
     }
 }

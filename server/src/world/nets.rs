@@ -346,8 +346,9 @@ impl WorldModel {
             fill_rows(a, &b.actions[t * n * da..(t + 1) * n * da]);
         }
         let rho_t: Vec<f32> = (0..=h).map(|t| rho.powi(t as i32)).collect();
-        for t in self.trained_mut() {
-            t.grads.fill_zero();
+        {
+            use rayon::prelude::*;
+            self.trained_mut().into_par_iter().for_each(|t| t.grads.fill_zero());
         }
 
         // TD targets from the true next observations, batched over the horizon, no gradient.
@@ -442,11 +443,10 @@ impl WorldModel {
             let dx = if t > 0 { Some(&mut w.dx_dyn) } else { None };
             self.dynamics.net.backward(&mut w.dyn_tapes[t], Some(&mut self.dynamics.grads), dx);
         }
+        // The networks' optimiser steps are independent of each other.
         let clip = c.grad_clip_norm;
-        self.dynamics.step(clip);
-        self.reward.step(clip);
-        self.q1.step(clip);
-        self.q2.step(clip);
+        let (dynamics, reward, q1, q2) = (&mut self.dynamics, &mut self.reward, &mut self.q1, &mut self.q2);
+        rayon::join(|| rayon::join(|| dynamics.step(clip), || reward.step(clip)), || rayon::join(|| q1.step(clip), || q2.step(clip)));
 
         // Policy: maximise the (updated, frozen) twin-Q minimum along the detached rollout.
         let rows = (h + 1) * n;
@@ -484,10 +484,8 @@ impl WorldModel {
             }
         }
         self.policy.net.backward(&mut w.pi, Some(&mut self.policy.grads), None);
-        self.policy.step(clip);
-
-        self.q1_target.p.polyak_from(&self.q1.net.p, c.tau);
-        self.q2_target.p.polyak_from(&self.q2.net.p, c.tau);
+        let (policy, q1, q2, q1_target, q2_target) = (&mut self.policy, &self.q1, &self.q2, &mut self.q1_target, &mut self.q2_target);
+        rayon::join(|| policy.step(clip), || rayon::join(|| q1_target.p.polyak_from(&q1.net.p, c.tau), || q2_target.p.polyak_from(&q2.net.p, c.tau)));
 
         let mean = |v: &[f32]| v.iter().sum::<f32>() / v.len() as f32;
         let losses = Losses { reward: mean(&reward_loss), value: mean(&value_loss), dynamics: mean(&consistency), policy: policy_loss };
