@@ -20,13 +20,14 @@ fn main() {
         let xm = Mat::<f32>::zeros(n, d);
         let zm = Mat::<f32>::zeros(d, m);
         let mut cross = Mat::<f32>::zeros(n, m);
+        let mut padded = Vec::new();
         for p in [Profile::Rbf, Profile::Matern32, Profile::Matern12] {
             let (mut a, mut f) = (Vec::new(), Vec::new());
             for _ in 0..15 {
                 let mut acc = vec![0.0f32; n];
                 let t = Instant::now();
                 for _ in 0..20 {
-                    kernel_sum(p, &x, &xs, n, &pts.with_weights(&w), &mut acc);
+                    kernel_sum(p, &x, &xs, n, &pts.with_weights(&w), &mut acc, &mut padded);
                 }
                 a.push(t.elapsed().as_secs_f64() * 1e6 / 20.0);
                 std::hint::black_box(&acc);

@@ -292,7 +292,15 @@ fn ksum_tile<const B: usize, const J: usize>(p: Profile, x: &[f32], x_sq: &[f32]
 }
 
 #[inline(always)]
-fn kernel_sum_body<const B: usize, const J: usize>(p: Profile, x: &[f32], x_sq: &[f32], n: usize, z: &KernelPoints<'_>, acc: &mut [f32]) {
+fn kernel_sum_body<const B: usize, const J: usize>(
+    p: Profile,
+    x: &[f32],
+    x_sq: &[f32],
+    n: usize,
+    z: &KernelPoints<'_>,
+    acc: &mut [f32],
+    padded: &mut Vec<f32>,
+) {
     let d = z.d;
     let mut i0 = 0;
     while i0 + B <= n {
@@ -303,7 +311,8 @@ fn kernel_sum_body<const B: usize, const J: usize>(p: Profile, x: &[f32], x_sq: 
     if i0 < n {
         // The tail, zero-padded to a full block (the padding rows' sums are discarded).
         let rows = n - i0;
-        let mut padded = vec![0.0f32; d * B];
+        padded.clear();
+        padded.resize(d * B, 0.0);
         for k in 0..d {
             padded[k * B..k * B + rows].copy_from_slice(&x[k * n + i0..k * n + n]);
         }
@@ -311,19 +320,27 @@ fn kernel_sum_body<const B: usize, const J: usize>(p: Profile, x: &[f32], x_sq: 
         padded_sq[..rows].copy_from_slice(&x_sq[i0..n]);
         let mut block = [0.0f32; B];
         block[..rows].copy_from_slice(&acc[i0..n]);
-        ksum_block::<B, J>(p, &padded, &padded_sq, B, 0, z, &mut block);
+        ksum_block::<B, J>(p, padded, &padded_sq, B, 0, z, &mut block);
         acc[i0..n].copy_from_slice(&block[..rows]);
     }
 }
 
 /// One monomorphised loop per profile, so the profile's branch is outside the hot loop.
 #[inline(always)]
-fn kernel_sum_per_profile<const B: usize, const J: usize>(p: Profile, x: &[f32], x_sq: &[f32], n: usize, z: &KernelPoints<'_>, acc: &mut [f32]) {
+fn kernel_sum_per_profile<const B: usize, const J: usize>(
+    p: Profile,
+    x: &[f32],
+    x_sq: &[f32],
+    n: usize,
+    z: &KernelPoints<'_>,
+    acc: &mut [f32],
+    padded: &mut Vec<f32>,
+) {
     match p {
-        Profile::Rbf => kernel_sum_body::<B, J>(Profile::Rbf, x, x_sq, n, z, acc),
-        Profile::Matern12 => kernel_sum_body::<B, J>(Profile::Matern12, x, x_sq, n, z, acc),
-        Profile::Matern32 => kernel_sum_body::<B, J>(Profile::Matern32, x, x_sq, n, z, acc),
-        Profile::Matern52 => kernel_sum_body::<B, J>(Profile::Matern52, x, x_sq, n, z, acc),
+        Profile::Rbf => kernel_sum_body::<B, J>(Profile::Rbf, x, x_sq, n, z, acc, padded),
+        Profile::Matern12 => kernel_sum_body::<B, J>(Profile::Matern12, x, x_sq, n, z, acc, padded),
+        Profile::Matern32 => kernel_sum_body::<B, J>(Profile::Matern32, x, x_sq, n, z, acc, padded),
+        Profile::Matern52 => kernel_sum_body::<B, J>(Profile::Matern52, x, x_sq, n, z, acc, padded),
     }
 }
 
@@ -333,14 +350,16 @@ multiversion! {
     /// points of `z`; both already divided by the lengthscales and centred on the same point.
     ///
     /// Fused (distance, profile, weighted sum) so no `n × m` kernel matrix is written: at the
-    /// planner's 537 rows and m ≤ 1,024 the whole working set stays in L1/L2.
-    pub fn kernel_sum(p: Profile, x: &[f32], x_sq: &[f32], n: usize, z: &KernelPoints<'_>, acc: &mut [f32]) {
+    /// planner's 537 rows and m ≤ 1,024 the whole working set stays in L1/L2. `padded` is the
+    /// caller's buffer for the last rows, zero-padded to a full block (kept across calls, so a
+    /// call allocates nothing once it has grown).
+    pub fn kernel_sum(p: Profile, x: &[f32], x_sq: &[f32], n: usize, z: &KernelPoints<'_>, acc: &mut [f32], padded: &mut Vec<f32>) {
         let m = z.w.len();
         assert!(x.len() >= n * z.d && x_sq.len() >= n && z.minus_two_z.len() == m * z.d && z.sq.len() == m && acc.len() >= n, "kernel_sum: shapes");
         if z.d >= WIDE_TILE_MIN_DIM && p != Profile::Matern12 {
-            kernel_sum_per_profile::<{ WIDE_TILE.0 }, { WIDE_TILE.1 }>(p, x, x_sq, n, z, acc);
+            kernel_sum_per_profile::<{ WIDE_TILE.0 }, { WIDE_TILE.1 }>(p, x, x_sq, n, z, acc, padded);
         } else {
-            kernel_sum_per_profile::<{ FEW_COORDINATES_TILE.0 }, { FEW_COORDINATES_TILE.1 }>(p, x, x_sq, n, z, acc);
+            kernel_sum_per_profile::<{ FEW_COORDINATES_TILE.0 }, { FEW_COORDINATES_TILE.1 }>(p, x, x_sq, n, z, acc, padded);
         }
     }
 }
@@ -411,7 +430,7 @@ mod tests {
             }
             for p in [Profile::Rbf, Profile::Matern12, Profile::Matern32, Profile::Matern52] {
                 let mut acc = vec![1.0f32; n];
-                kernel_sum(p, &xc, &x_sq, n, &points.with_weights(&w), &mut acc);
+                kernel_sum(p, &xc, &x_sq, n, &points.with_weights(&w), &mut acc, &mut Vec::new());
                 for i in 0..n {
                     let want: f64 = 1.0
                         + (0..m)

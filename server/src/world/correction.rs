@@ -64,13 +64,15 @@ pub struct CorrectionScratch {
     x_scaled: Vec<f32>,
     x_sq: Vec<f32>,
     sum: Vec<f32>,
+    /// The kernel sums' zero-padded last block of rows.
+    padded: Vec<f32>,
     mlp: MlpScratch,
     features: Mat<f32>,
 }
 
 impl Default for CorrectionScratch {
     fn default() -> Self {
-        Self { x_scaled: Vec::new(), x_sq: Vec::new(), sum: Vec::new(), mlp: MlpScratch::default(), features: Mat::zeros(0, 0) }
+        Self { x_scaled: Vec::new(), x_sq: Vec::new(), sum: Vec::new(), padded: Vec::new(), mlp: MlpScratch::default(), features: Mat::zeros(0, 0) }
     }
 }
 
@@ -311,7 +313,7 @@ impl Correction {
                 }
                 scratch.sum.clear();
                 scratch.sum.resize(n, o.mean);
-                simd::kernel_sum(*profile, &scratch.x_scaled, &scratch.x_sq, n, &o.points.with_weights(&o.weights), &mut scratch.sum);
+                simd::kernel_sum(*profile, &scratch.x_scaled, &scratch.x_sq, n, &o.points.with_weights(&o.weights), &mut scratch.sum, &mut scratch.padded);
                 for (v, c) in out.iter_mut().zip(&scratch.sum) {
                     *v += c;
                 }
