@@ -64,20 +64,23 @@ async fn best_effort_plans_answer_by_their_deadline_with_an_action_in_bounds() {
     let full = c.plan(&id, &[1.0, 0.0, 0.0], true, false).await.unwrap();
     assert_eq!(full.iterations, 6);
     assert!(full.planning_time_us > 4_000, "a full plan must outlast the deadlines below: {} us", full.planning_time_us);
+    // The deadline: 2 ms, or a twentieth of a full plan where this machine is slower than
+    // that (the policy's answer and its predictions are computed at the machine's speed too).
+    let deadline = Duration::from_millis(2).max(Duration::from_micros(full.planning_time_us / 20));
     // The first best-effort calls after a full plan arrive late on this machine (2-4 ms, for
     // reasons not yet found: the server answers them inline at once); the loop below measures
     // the steady state of a controller asking at its control rate, after ten unmeasured calls.
     for _ in 0..10 {
-        let _ = c.plan_best_effort(&id, &[1.0, 0.0, 0.0], false, true, Duration::from_millis(2)).await;
+        let _ = c.plan_best_effort(&id, &[1.0, 0.0, 0.0], false, true, deadline).await;
     }
 
-    // With it, plans arrive by the 2 ms deadline. The caller's timer does not cut the call
-    // (the deadline is the server's to keep), so the time is measured here; a 2-core machine's
+    // With it, plans arrive by the deadline. The caller's timer does not cut the call (the
+    // deadline is the server's to keep), so the time is measured here; a 2-core machine's
     // scheduler may delay the odd answer (and tests share the cores): at least 15 of 20.
     let mut times = Vec::new();
     for step in 0..20 {
         let t0 = Instant::now();
-        let p = c.plan_best_effort(&id, &[1.0, 0.1 * step as f32, 0.0], step == 0, true, Duration::from_millis(2)).await;
+        let p = c.plan_best_effort(&id, &[1.0, 0.1 * step as f32, 0.0], step == 0, true, deadline).await;
         match p {
             Ok(p) => {
                 times.push(Some(t0.elapsed()));
@@ -92,15 +95,15 @@ async fn best_effort_plans_answer_by_their_deadline_with_an_action_in_bounds() {
         }
     }
     let answered = times.iter().flatten().count() as u64;
-    let in_time = times.iter().flatten().filter(|t| **t <= Duration::from_millis(2)).count();
-    assert!(in_time >= 15, "{in_time} of 20 best-effort plans arrived by their 2 ms deadline: {times:?}");
+    let in_time = times.iter().flatten().filter(|t| **t <= deadline).count();
+    assert!(in_time >= 15, "{in_time} of 20 best-effort plans arrived by their {deadline:?} deadline (a full plan: {} us): {times:?}", full.planning_time_us);
 
     // A longer deadline finishes some iterations, fewer than configured, in time.
     let full = c.plan(&id, &[1.0, 0.0, 0.0], true, false).await.unwrap();
     let half = Duration::from_micros(full.planning_time_us / 2);
     let t0 = Instant::now();
     let p = c.plan_best_effort(&id, &[1.0, 0.0, 0.0], true, false, half).await.unwrap();
-    eprintln!("best effort under {half:?}: {:?}, {} iterations; under 2 ms: {times:?}", t0.elapsed(), p.iterations);
+    eprintln!("best effort under {half:?}: {:?}, {} iterations; under {deadline:?}: {times:?}", t0.elapsed(), p.iterations);
     assert!(p.cut_short && p.iterations < 6 && p.value_estimate.is_finite(), "{p:?}");
 
     // Without best effort, a 2 ms deadline fails (last: the plan it abandons keeps both cores
