@@ -728,6 +728,11 @@ mod tests {
         (cfg, plain, corrected)
     }
 
+    /// A plan of `observation` with no deadline and the exploration floor of the tests below.
+    fn request(observation: &[f32], explore: bool) -> PlanRequest<'_> {
+        PlanRequest { observation, warm_start: None, std_floor: 0.2, explore, deadline: None, abandoned: None, best_effort_by: None, iteration_estimate: None }
+    }
+
     /// A seeded plan gives the same bits whatever the number of planning threads its rows
     /// are split over, with and without a correction, exploring or not.
     #[test]
@@ -735,16 +740,7 @@ mod tests {
         let (cfg, plain, corrected) = pendulum_models();
         let obs = [0.6f32, -0.8, 1.5];
         for (model, explore) in [(&plain, true), (&corrected, false), (&corrected, true)] {
-            let req = PlanRequest {
-                observation: &obs,
-                warm_start: None,
-                std_floor: 0.2,
-                explore,
-                deadline: None,
-                abandoned: None,
-                best_effort_by: None,
-                iteration_estimate: None,
-            };
+            let req = request(&obs, explore);
             let on = |threads: usize| {
                 let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
                 let out = pool.install(|| plan(model, &cfg.planner, &req, &mut rand_pcg::Pcg64::seed_from_u64(9)).unwrap());
@@ -765,19 +761,7 @@ mod tests {
         let (cfg, plain, corrected) = pendulum_models();
         for (model, explore, n) in [(&plain, true, 1), (&plain, false, 3), (&corrected, true, 8), (&corrected, false, 3)] {
             let obs: Vec<[f32; 3]> = (0..n).map(|p| [(p as f32).cos(), (p as f32).sin(), 0.3 * p as f32 - 1.0]).collect();
-            let reqs: Vec<PlanRequest<'_>> = obs
-                .iter()
-                .map(|o| PlanRequest {
-                    observation: o,
-                    warm_start: None,
-                    std_floor: 0.2,
-                    explore,
-                    deadline: None,
-                    abandoned: None,
-                    best_effort_by: None,
-                    iteration_estimate: None,
-                })
-                .collect();
+            let reqs: Vec<PlanRequest<'_>> = obs.iter().map(|o| request(o, explore)).collect();
             let mut streams: Vec<rand_pcg::Pcg64> = (0..n).map(|p| rand_pcg::Pcg64::seed_from_u64(100 + p as u64)).collect();
             let batch = plan_batch(model, &cfg.planner, &reqs, &mut streams).unwrap();
             for (p, (r, got)) in reqs.iter().zip(&batch).enumerate() {
