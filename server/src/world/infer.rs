@@ -61,6 +61,9 @@ impl DenseLayer {
         if out.nrows() != rows || out.ncols() != self.out_dim() {
             *out = Mat::zeros(rows, self.out_dim());
         }
+        if rows == 1 && !matches!(self.post, Post::LayerNormTanh { .. }) {
+            return self.forward_row(x, out, norm);
+        }
         matmul(out.as_mut(), Accum::Replace, x, self.weight_t.as_ref(), 1.0f32, Par::Seq);
         simd::clear_upper_state();
         match &self.post {
@@ -70,19 +73,51 @@ impl DenseLayer {
             Post::LayerNormTanh { gamma, beta } => layer_norm_tanh(out, &self.bias, gamma, beta, norm),
         }
     }
+
+    /// One row (a policy fallback, the predictions along a plan) as the transposed product
+    /// `Wᵀ·xᵀ`, which faer runs as a matrix-vector product, and the activation over the whole
+    /// row at once: as a one-row matrix product, faer pads the row to a full register tile
+    /// (eight rows of work), and the activation would be one call per one-element column.
+    fn forward_row(&self, x: MatRef<'_, f32>, out: &mut Mat<f32>, scratch: &mut NormScratch) {
+        let NormScratch { row_in, row_out, .. } = scratch;
+        row_in.clear();
+        row_in.extend((0..x.ncols()).map(|k| x[(0, k)]));
+        row_out.clear();
+        row_out.resize(self.out_dim(), 0.0);
+        {
+            let dst = faer::MatMut::from_column_major_slice_mut(row_out, self.out_dim(), 1);
+            let rhs = MatRef::from_column_major_slice(row_in, self.in_dim(), 1);
+            matmul(dst, Accum::Replace, self.weight_t.as_ref().transpose(), rhs, 1.0f32, Par::Seq);
+            simd::clear_upper_state();
+            for (v, b) in row_out.iter_mut().zip(&self.bias) {
+                *v += b;
+            }
+        }
+        match &self.post {
+            Post::Identity => {}
+            Post::Elu => simd::bias_elu(row_out, 0.0),
+            Post::Tanh => simd::bias_tanh(row_out, 0.0),
+            Post::LayerNormTanh { .. } => unreachable!("a LayerNorm row goes through the matrix product"),
+        }
+        for (j, v) in row_out.iter().enumerate() {
+            out[(0, j)] = *v;
+        }
+    }
 }
 
-/// Per-row statistics of a LayerNorm, kept between calls.
+/// Per-row statistics of a LayerNorm, and a single row's input and output, kept between calls.
 #[derive(Default)]
 struct NormScratch {
     mean: Vec<f32>,
     sq: Vec<f32>,
     inv_std: Vec<f32>,
+    row_in: Vec<f32>,
+    row_out: Vec<f32>,
 }
 
 fn layer_norm_tanh(out: &mut Mat<f32>, bias: &[f32], gamma: &[f32], beta: &[f32], norm: &mut NormScratch) {
     let (rows, cols) = (out.nrows(), out.ncols());
-    let NormScratch { mean, sq, inv_std } = norm;
+    let NormScratch { mean, sq, inv_std, .. } = norm;
     mean.clear();
     mean.resize(rows, 0.0);
     sq.clear();
@@ -258,5 +293,21 @@ mod tests {
             }
         }
         assert!(mlp.is_finite());
+
+        // One row at a time (the matrix-vector path), and a tanh head, against the same.
+        let l3 = DenseLayer::from_row_major(&w(o * h, 0.9), o, h, w(o, 1.0), Post::Tanh);
+        let head = InferenceMlp { layers: vec![l1.clone(), l3.clone()] };
+        let hidden: Vec<Vec<f32>> = (0..rows).map(|r| w(h, 0.5 * r as f32)).collect();
+        let want_head = naive(&l3, &naive(&l1, &hidden));
+        let mut scratch = MlpScratch::default();
+        for r in 0..rows {
+            let one = mlp.forward(x.as_ref().subrows(r, 1), &mut scratch);
+            let z = Mat::from_fn(1, h, |_, c| hidden[r][c]);
+            let one_head = head.forward(z.as_ref(), &mut scratch);
+            for c in 0..o {
+                assert!((one[(0, c)] - want[r][c]).abs() < 1e-5, "row {r} alone, {c}: {} vs {}", one[(0, c)], want[r][c]);
+                assert!((one_head[(0, c)] - want_head[r][c]).abs() < 1e-5, "tanh head, row {r}, {c}: {} vs {}", one_head[(0, c)], want_head[r][c]);
+            }
+        }
     }
 }
