@@ -84,14 +84,12 @@ impl DenseLayer {
         row_in.extend((0..x.ncols()).map(|k| x[(0, k)]));
         row_out.clear();
         row_out.resize(self.out_dim(), 0.0);
-        {
-            let dst = faer::MatMut::from_column_major_slice_mut(row_out, self.out_dim(), 1);
-            let rhs = MatRef::from_column_major_slice(row_in, self.in_dim(), 1);
-            matmul(dst, Accum::Replace, self.weight_t.as_ref().transpose(), rhs, 1.0f32, Par::Seq);
-            simd::clear_upper_state();
-            for (v, b) in row_out.iter_mut().zip(&self.bias) {
-                *v += b;
-            }
+        let dst = faer::MatMut::from_column_major_slice_mut(row_out, self.out_dim(), 1);
+        let rhs = MatRef::from_column_major_slice(row_in, self.in_dim(), 1);
+        matmul(dst, Accum::Replace, self.weight_t.as_ref().transpose(), rhs, 1.0f32, Par::Seq);
+        simd::clear_upper_state();
+        for (v, b) in row_out.iter_mut().zip(&self.bias) {
+            *v += b;
         }
         match &self.post {
             Post::Identity => {}
