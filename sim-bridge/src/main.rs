@@ -368,6 +368,11 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
             l => format!(" on {l} deep-kernel features per output"),
         }
     );
+    if embedded.is_some() {
+        // The wall times of this run's CSV are this machine's: results-table compares a run's
+        // wall only with TD-MPC runs of the same machine.
+        errln!("{}{}", results_table::MACHINE_PREFIX, results_table::this_machine());
+    }
     let created = client
         .create_session(SessionSpec {
             name,
