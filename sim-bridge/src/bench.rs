@@ -106,6 +106,59 @@ struct BestEffortFigures {
     mean_iterations: f64,
 }
 
+/// What loopback gRPC adds to a plan (default Pendulum agent): a best-effort plan whose
+/// deadline leaves no MPPI iteration, answered by the policy's action and the predictions
+/// along it, over gRPC, paired call by call with the same answer computed in-process. The
+/// work is ~0.5 ms, so a full plan's drift (tens of ms between minutes) does not swamp the
+/// difference; what it adds is the transport, validation, admission and conversion a full
+/// plan's round trip has too (the answer has the same size).
+#[derive(Serialize)]
+struct TransportFigures {
+    calls: usize,
+    grpc_median_ms: f64,
+    in_process_median_ms: f64,
+    /// The median and 90th percentile of the paired differences, gRPC − in-process.
+    added_median_ms: f64,
+    added_p90_ms: f64,
+}
+
+async fn transport_figures(client: &mut GpmpcClient, session_id: &str, session: &Session, obs: &[f32], calls: usize) -> anyhow::Result<TransportFigures> {
+    let req = proto::PlanRequest {
+        session_id: session_id.to_owned(),
+        observation: obs.to_vec(),
+        explore: true,
+        on_deadline: proto::OnDeadline::BestEffort as i32,
+        ..Default::default()
+    };
+    let deadline = Some(Duration::from_millis(2));
+    let (mut grpc, mut local, mut added) = (Vec::with_capacity(calls), Vec::with_capacity(calls), Vec::with_capacity(calls));
+    for i in 0..calls + 10 {
+        let t = Instant::now();
+        let r = client.plan_with(req.clone(), deadline).await?;
+        let g = t.elapsed();
+        anyhow::ensure!(r.iterations == 0, "a 2 ms best-effort plan ran {} MPPI iterations: no fallback to pair with", r.iterations);
+        let t = Instant::now();
+        std::hint::black_box(session.policy_action(obs));
+        let l = t.elapsed();
+        // The first calls warm both paths up.
+        if i >= 10 {
+            grpc.push(g);
+            local.push(l);
+            added.push(g.saturating_sub(l));
+        }
+    }
+    for v in [&mut grpc, &mut local, &mut added] {
+        v.sort();
+    }
+    Ok(TransportFigures {
+        calls,
+        grpc_median_ms: percentile(&grpc, 0.5),
+        in_process_median_ms: percentile(&local, 0.5),
+        added_median_ms: percentile(&added, 0.5),
+        added_p90_ms: percentile(&added, 0.9),
+    })
+}
+
 /// PlanBatch in-process: time per observation against single plans (default Pendulum agent).
 #[derive(Serialize)]
 struct BatchFigures {
@@ -161,6 +214,7 @@ struct AllFigures {
     plans: Vec<Figures>,
     batches: Vec<BatchFigures>,
     best_effort: Vec<BestEffortFigures>,
+    transport: Option<TransportFigures>,
     corrected_plans: Vec<CorrectedPlan>,
     refits: Vec<RefitFigures>,
 }
@@ -541,6 +595,7 @@ pub async fn run(iters: usize, json: Option<PathBuf>, only: Option<Part>, refere
     let mut client = GpmpcClient::connect(format!("http://{}", running.addr)).await?;
     let mut all = Vec::new();
     let mut best_effort = Vec::new();
+    let mut transport = None;
     let mut batches = Vec::new();
     for (label, ds, da) in shapes.into_iter().filter(|_| runs(Part::Plans)) {
         let mut cfg = AgentConfig::default();
@@ -599,7 +654,6 @@ pub async fn run(iters: usize, json: Option<PathBuf>, only: Option<Part>, refere
                 batches.push(f);
             }
         }
-        session.shutdown();
 
         let created = client
             .create_session(SessionSpec {
@@ -625,7 +679,18 @@ pub async fn run(iters: usize, json: Option<PathBuf>, only: Option<Part>, refere
         grpc.sort();
         if ds == 3 {
             best_effort = best_effort_figures(&mut client, &created.session_id, &obs, iters.min(100)).await?;
+            let t = transport_figures(&mut client, &created.session_id, &session, &obs, 500).await?;
+            outln!(
+                "gRPC round trip adds {:.3} ms p50 ({:.3} ms p90) to a plan: a best-effort plan answered by the policy fallback, {:.3} ms over gRPC against {:.3} ms in-process, paired over {} calls",
+                t.added_median_ms,
+                t.added_p90_ms,
+                t.grpc_median_ms,
+                t.in_process_median_ms,
+                t.calls
+            );
+            transport = Some(t);
         }
+        session.shutdown();
         client.delete_session(&created.session_id).await?;
 
         let bare_median = percentile(&bare, 0.5);
@@ -809,6 +874,7 @@ pub async fn run(iters: usize, json: Option<PathBuf>, only: Option<Part>, refere
         plans: all,
         batches,
         best_effort,
+        transport,
         corrected_plans,
         refits,
     };
