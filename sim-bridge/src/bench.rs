@@ -122,14 +122,19 @@ struct TransportFigures {
     added_p90_ms: f64,
 }
 
-async fn transport_figures(client: &mut GpmpcClient, session_id: &str, session: &Session, obs: &[f32], calls: usize) -> anyhow::Result<TransportFigures> {
-    let req = proto::PlanRequest {
+/// An exploring plan of `obs` that answers with what it has when its deadline comes.
+fn best_effort_request(session_id: &str, obs: &[f32]) -> proto::PlanRequest {
+    proto::PlanRequest {
         session_id: session_id.to_owned(),
         observation: obs.to_vec(),
         explore: true,
         on_deadline: proto::OnDeadline::BestEffort as i32,
         ..Default::default()
-    };
+    }
+}
+
+async fn transport_figures(client: &mut GpmpcClient, session_id: &str, session: &Session, obs: &[f32], calls: usize) -> anyhow::Result<TransportFigures> {
+    let req = best_effort_request(session_id, obs);
     let deadline = Some(Duration::from_millis(2));
     let (mut grpc, mut local, mut added) = (Vec::with_capacity(calls), Vec::with_capacity(calls), Vec::with_capacity(calls));
     for i in 0..calls + 10 {
@@ -225,13 +230,7 @@ async fn best_effort_figures(client: &mut GpmpcClient, session_id: &str, obs: &[
     let mut out = Vec::new();
     for deadline_ms in [2.0, 5.0, 10.0, 20.0, 40.0] {
         let deadline = Duration::from_secs_f64(deadline_ms / 1e3);
-        let req = proto::PlanRequest {
-            session_id: session_id.to_owned(),
-            observation: obs.to_vec(),
-            explore: true,
-            on_deadline: proto::OnDeadline::BestEffort as i32,
-            ..Default::default()
-        };
+        let req = best_effort_request(session_id, obs);
         let (mut lat, mut iterations, mut answered) = (Vec::with_capacity(calls), 0u64, 0);
         for _ in 0..calls {
             let t = Instant::now();
