@@ -574,7 +574,8 @@ fn against_reference(path: &std::path::Path, all: &AllFigures) -> anyhow::Result
 pub async fn run(iters: usize, json: Option<PathBuf>, only: Option<Part>, reference: Option<PathBuf>) -> anyhow::Result<()> {
     let runs = |part: Part| only.is_none_or(|o| o == part);
     anyhow::ensure!(iters >= 1, "--iters must be at least 1");
-    outln!("{}{}", crate::results_table::MACHINE_PREFIX, crate::results_table::this_machine());
+    let machine = crate::results_table::this_machine();
+    outln!("{}{machine}", crate::results_table::MACHINE_PREFIX);
     let shapes = [("Pendulum-v1", 3usize, 1usize), ("HalfCheetah shape", 17, 6)];
     let make_pool = |n| rayon::ThreadPoolBuilder::new().num_threads(n).start_handler(|_| gpmpc_server::simd::flush_denormals()).build();
     let pool = make_pool(2)?;
@@ -866,17 +867,7 @@ pub async fn run(iters: usize, json: Option<PathBuf>, only: Option<Part>, refere
         );
         refits.push(r);
     }
-    let mut figures = AllFigures {
-        machine: crate::results_table::this_machine(),
-        against_reference: Vec::new(),
-        updates,
-        plans: all,
-        batches,
-        best_effort,
-        transport,
-        corrected_plans,
-        refits,
-    };
+    let mut figures = AllFigures { machine, against_reference: Vec::new(), updates, plans: all, batches, best_effort, transport, corrected_plans, refits };
     if let Some(path) = reference {
         figures.against_reference = against_reference(&path, &figures)?;
         for a in &figures.against_reference {
