@@ -315,6 +315,12 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
     }
     let episodes = args.episodes.unwrap_or(file.run.episodes);
     let repeat = file.run.action_repeat as u64;
+    // The run stores at most one transition per decision, so a larger replay holds nothing
+    // more; the server admits a session by the memory its capacity may take (a refit with
+    // per-output inducing sets scales with it), so capping it lets Pusher's deep-kernel runs
+    // in, with the same draws: the PER tree's extra levels only add zeros.
+    let decisions = episodes * (env.max_episode_steps() as u64).div_ceil(repeat);
+    file.agent.training.replay_capacity = file.agent.training.replay_capacity.min(decisions.max(file.agent.planner.horizon as u64 + 1) as u32);
     // Wall time per decision under --realtime: the env's control period.
     let period = std::time::Duration::from_secs_f64(env.dt() * repeat as f64);
 

@@ -6,7 +6,8 @@
 //! of the model that planned the last episode (MLPs alone and with the correction), and the
 //! mean wall time and its ratio to our TD-MPC's under the same protocol on the same machine
 //! (the `machine:` line of each run's log), beside the
-//! reference's same cells (its published runs in `reference/curves/`).
+//! reference's same cells (its published runs in `reference/curves/`); and a second table
+//! of each method against our TD-MPC on the seeds both ran.
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -126,7 +127,7 @@ fn still_running(csv: &Path) -> bool {
 
 /// The markdown table of every finished run CSV in `results/<Env>/`.
 pub fn table(results: &Path, reference: &Path) -> Result<String> {
-    let mut groups: BTreeMap<(String, String, String), Vec<(u64, RunStats)>> = BTreeMap::new();
+    let mut groups: Groups = BTreeMap::new();
     let mut envs: Vec<_> =
         std::fs::read_dir(results).with_context(|| results.display().to_string())?.flatten().map(|e| e.path()).filter(|p| p.is_dir()).collect();
     envs.sort();
@@ -157,11 +158,14 @@ pub fn table(results: &Path, reference: &Path) -> Result<String> {
         }
     }
     let baseline: BTreeMap<_, f64> = baseline_walls.into_iter().map(|(k, w)| (k, w.iter().sum::<f64>() / w.len() as f64)).collect();
+    for runs in groups.values_mut() {
+        runs.sort_by_key(|(seed, _)| *seed);
+    }
+    let paired = paired_with_baseline(&groups);
     let mut out = String::new();
     out.push_str("| task | method | protocol | seeds | best-so-far at the last episode | mean of the last 10 episodes | mean of all episodes | held-out H-step state MSE, MLP | the same, MLP + GP | wall s | wall / our TD-MPC | reference seeds | reference best-so-far | reference last 10 | reference all | reference wall s |\n");
     out.push_str("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n");
-    for ((env, method, protocol), mut runs) in groups {
-        runs.sort_by_key(|(seed, _)| *seed);
+    for ((env, method, protocol), runs) in groups {
         let seeds: Vec<String> = runs.iter().map(|(s, _)| s.to_string()).collect();
         let ours: Vec<RunStats> = runs.into_iter().map(|(_, s)| s).collect();
         let [best, last10, all, wall] = cells(&ours);
@@ -181,7 +185,61 @@ pub fn table(results: &Path, reference: &Path) -> Result<String> {
             seeds.join(", ")
         ));
     }
+    out.push('\n');
+    out.push_str(&paired);
     Ok(out)
+}
+
+type Groups = BTreeMap<(String, String, String), Vec<(u64, RunStats)>>;
+
+/// Each method against our TD-MPC (`NA`) on the seeds both ran, per task and protocol: the
+/// runs of one seed reset to the same initial states, so the seed-to-seed spread (Pendulum's
+/// seeds 3 and 4 start where no method beats −470) cancels in the paired differences.
+/// "better in both" is the GP issue's test: a higher mean best-so-far and a lower mean
+/// held-out H-step state error (the corrected model's against TD-MPC's MLPs).
+fn paired_with_baseline(groups: &Groups) -> String {
+    let mut out = String::from(
+        "Against our TD-MPC on the same seeds (same initial states), per seed GP minus TD-MPC:\n\n| task | method | protocol | seeds paired | best-so-far, GP − TD-MPC | seeds with a higher best | held-out H-step state MSE, GP ÷ TD-MPC | seeds with a lower error | better in both |\n|---|---|---|---|---|---|---|---|---|\n",
+    );
+    for ((env, method, protocol), runs) in groups {
+        let Some(baseline) = groups.get(&(env.clone(), "NA".to_string(), protocol.clone())) else { continue };
+        if method == "NA" {
+            continue;
+        }
+        let pairs: Vec<(&RunStats, &RunStats)> = runs.iter().filter_map(|(seed, r)| baseline.iter().find(|(s, _)| s == seed).map(|(_, b)| (r, b))).collect();
+        if pairs.is_empty() {
+            continue;
+        }
+        let best: Vec<f64> = pairs.iter().map(|(r, b)| r.best - b.best).collect();
+        let higher = best.iter().filter(|d| **d > 0.0).count();
+        let errors: Option<Vec<(f64, f64)>> = pairs.iter().map(|(r, b)| Some((r.error_corrected.or(r.error_mlp)?, b.error_mlp?))).collect();
+        let (ratio, lower, lower_error) = match errors {
+            Some(e) => {
+                let (ours, theirs) = e.iter().fold((0.0, 0.0), |(a, b), (x, y)| (a + x, b + y));
+                (format!("{:.2}", ours / theirs), format!("{} of {}", e.iter().filter(|(x, y)| x < y).count(), e.len()), Some(ours < theirs))
+            }
+            None => ("—".into(), "—".into(), None),
+        };
+        let mean_gain = best.iter().sum::<f64>() > 0.0;
+        let both = match lower_error {
+            Some(lower_error) => {
+                if mean_gain && lower_error {
+                    "yes"
+                } else {
+                    "no"
+                }
+            }
+            None => "—",
+        };
+        let seeds: Vec<String> = runs.iter().filter(|(seed, _)| baseline.iter().any(|(s, _)| s == seed)).map(|(s, _)| s.to_string()).collect();
+        out.push_str(&format!(
+            "| {env} | {method} | {protocol} | {} | {} | {higher} of {} | {ratio} | {lower} | {both} |\n",
+            seeds.join(", "),
+            mean_sd(&best, 1),
+            pairs.len()
+        ));
+    }
+    out
 }
 
 /// Replaces what lies between the markers in `readme` with `table` (the markers must be there).
@@ -237,7 +295,7 @@ mod tests {
         std::fs::write(dir.join("gpmpc_RBF_reference_3.csv"), csv).unwrap();
         let t = table(&root, &root.join("no-reference")).unwrap();
         std::fs::remove_dir_all(&root).unwrap();
-        let rows: Vec<&str> = t.lines().skip(2).collect();
+        let rows: Vec<&str> = t.lines().skip(2).take_while(|l| !l.is_empty()).collect();
         assert_eq!(rows.len(), 2, "{t}");
         assert!(rows[0].starts_with("| Pendulum-v1 | NA | reference | 1 |"), "seed 2 is still running: {t}");
         assert!(rows[1].starts_with("| Pendulum-v1 | RBF | reference | 3 |"), "{t}");
@@ -277,6 +335,40 @@ mod tests {
         assert_eq!(ratio("Matern"), "—", "its runs span two machines: {t}");
         assert_eq!(ratio("SM"), "—", "no TD-MPC run without a named machine: {t}");
         assert_eq!(ratio("NA"), "—", "TD-MPC's own runs span two machines: {t}");
+    }
+
+    #[test]
+    fn methods_are_paired_with_td_mpc_by_seed() {
+        let root = std::env::temp_dir().join(format!("results-table-paired-{}", std::process::id()));
+        let dir = root.join("Pendulum-v1");
+        std::fs::create_dir_all(&dir).unwrap();
+        // (method, seed, best reward, held-out state error of the MLPs, with the correction).
+        let runs = [
+            ("NA", 1, -100.0, "0.4", ""),
+            ("NA", 2, -300.0, "0.2", ""),
+            ("RBF", 1, -90.0, "0.5", "0.1"),
+            ("RBF", 2, -310.0, "0.5", "0.3"),
+            ("RBF", 3, 0.0, "0.5", "0.1"),
+            ("Matern", 2, -200.0, "0.5", "0.7"),
+        ];
+        let header = "episode,step,env_step,total_time,episode_reward,num_inducing_points,protocol,mlp_state_mse_1,mlp_reward_mse_1,mlp_state_mse_h,mlp_reward_mse_h,corrected_state_mse_1,corrected_reward_mse_1,corrected_state_mse_h,corrected_reward_mse_h";
+        for (method, seed, best, mlp, corrected) in runs {
+            let base = dir.join(format!("gpmpc_{method}_reference_{seed}"));
+            let corrected = if corrected.is_empty() { ",,,".to_string() } else { format!("0,0,{corrected},0") };
+            let csv = format!("{header}\n1,200,200,1.0,{best},0,reference,,,,,,,,\n2,400,400,2.0,-1000.0,0,reference,0,0,{mlp},0,{corrected}\n");
+            std::fs::write(base.with_extension("csv"), csv).unwrap();
+        }
+        let t = table(&root, &root.join("no-reference")).unwrap();
+        std::fs::remove_dir_all(&root).unwrap();
+        let row = |method: &str| {
+            let line = t.lines().skip_while(|l| !l.starts_with("Against")).find(|l| l.starts_with(&format!("| Pendulum-v1 | {method} |")));
+            line.map(|l| l.split('|').map(str::trim).skip(4).take(6).collect::<Vec<_>>().join(" / "))
+        };
+        // RBF on seeds 1 and 2 only (seed 3 has no TD-MPC run): best +10 and −10; errors
+        // 0.1 against 0.4 and 0.3 against 0.2, in all 0.4 against 0.6.
+        assert_eq!(row("RBF").as_deref(), Some("1, 2 / 0.0 ± 14.1 / 1 of 2 / 0.67 / 1 of 2 / no"), "{t}");
+        assert_eq!(row("Matern").as_deref(), Some("2 / 100.0 / 1 of 1 / 3.50 / 0 of 1 / no"), "{t}");
+        assert_eq!(row("NA"), None, "{t}");
     }
 
     #[test]

@@ -303,6 +303,27 @@ mod tests {
     }
 
     #[test]
+    fn spare_capacity_leaves_the_draws_unchanged() {
+        // sim-bridge caps a run's replay at the transitions it will store; that must not
+        // change which sequences a seed draws.
+        let (mut small, mut large) = (ReplayBuffer::new(40, 3, 1, 1, 0.6, 0.4), ReplayBuffer::new(100_000, 3, 1, 1, 0.6, 0.4));
+        for s in 0..40 {
+            small.push(t(s / 10, s % 10, s as f32));
+            large.push(t(s / 10, s % 10, s as f32));
+        }
+        let (mut rng_small, mut rng_large) = (rand_pcg::Pcg64::seed_from_u64(9), rand_pcg::Pcg64::seed_from_u64(9));
+        for round in 0..5 {
+            let (bs, ss) = small.sample(64, &mut rng_small).unwrap();
+            let (bl, sl) = large.sample(64, &mut rng_large).unwrap();
+            assert_eq!(ss, sl, "round {round}");
+            assert_eq!((bs.obs, bs.weights), (bl.obs, bl.weights), "round {round}");
+            let priorities: Vec<f32> = ss.iter().map(|&s| 0.1 + s as f32).collect();
+            small.update_priorities(&ss, &priorities);
+            large.update_priorities(&sl, &priorities);
+        }
+    }
+
+    #[test]
     fn slots_as_of_give_the_rows_held_then_until_they_are_overwritten() {
         let mut r = ReplayBuffer::new(8, 1, 1, 1, 1.0, 0.4);
         for s in 0..6 {
