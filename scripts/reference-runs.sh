@@ -4,7 +4,8 @@
 # the reference's length with the configs/<Env>.toml settings, into results/<Env>/:
 #   gpmpc_<METHOD>_reference_<SEED>.csv / .log, and gpmpc_<METHOD>_reference.png over the seeds.
 # Usage: scripts/reference-runs.sh ENV KERNEL SEED...   (KERNEL: none | rbf | matern32 | ... |
-# dkl-rbf | dkl-matern32 | ...)
+# dkl-rbf | dkl-matern32 | ...; a +prior suffix, e.g. matern32+prior, rolls the planner's
+# policy prior through the corrected model: method Matern-prior)
 # A seed whose log already ends with the run's summary is skipped, so a stopped matrix resumes
 # where it stopped. SIM_BRIDGE overrides the binary (default target/release/sim-bridge).
 set -euo pipefail
@@ -12,13 +13,17 @@ cd "$(dirname "$0")/.."
 env_id="$1"; kernel="$2"; shift 2
 # dkl-<KERNEL>: deep kernel learning on 3 features per output (the reference's DKL runs).
 dkl=()
+extra=(); suffix=
+if [[ "$kernel" == *+prior ]]; then
+  kernel="${kernel%+prior}"; extra=(--correct-policy-prior); suffix=-prior
+fi
 if [[ "$kernel" == dkl-* ]]; then
   kernel="${kernel#dkl-}"; dkl=(--dkl-latent 3); prefix=dkl_
 fi
 case "$kernel" in
   none) method=NA ;; rbf) method=RBF ;; matern32|matern) method=Matern ;; sm) method=SM ;; *) method="$kernel" ;;
 esac
-method="${prefix:-}$method"
+method="${prefix:-}$method$suffix"
 bin="${SIM_BRIDGE:-target/release/sim-bridge}"
 [ -x "$bin" ] || cargo build --release -p sim-bridge
 mkdir -p "results/$env_id"
@@ -28,7 +33,7 @@ for seed in "$@"; do
     echo "$base: done, skipped"
     continue
   fi
-  "$bin" run --env "$env_id" --seed "$seed" --protocol reference --kernel "$kernel" "${dkl[@]}" --quiet \
+  "$bin" run --env "$env_id" --seed "$seed" --protocol reference --kernel "$kernel" "${dkl[@]}" "${extra[@]}" --quiet \
     --csv "$base.csv" > "$base.log" 2>&1 || { echo "$base: failed, see $base.log"; exit 1; }
   tail -n 3 "$base.log"
 done

@@ -135,8 +135,10 @@ impl SessionCost {
             // Per update: each hyperparameter step factors and differentiates an s × s Gram
             // matrix per output.
             update_flops += g.hyper_steps_per_update as f64 * outputs * (s * s * s / 3.0 + 2.0 * s * s * s + s * s * (entry + kernel_params * 4.0));
-            // Planning: every rollout step adds the kernel row against Z for each output.
-            plan_flops += iterations * pop * horizon * outputs * m * (entry + 2.0);
+            // Planning: every rollout step adds the kernel row against Z for each output, and
+            // so does each step of the policy prior's rollout where it is corrected.
+            let corrected_rows = iterations * pop * horizon + if p.correct_policy_prior { n_pi * (horizon - 1.0).max(0.0) } else { 0.0 };
+            plan_flops += corrected_rows * outputs * m * (entry + 2.0);
             // The correction's scratch: the population's kernel rows against Z.
             one_plan_bytes += pop * m * 2.0 * F32;
             if latent > 0.0 {
@@ -150,7 +152,7 @@ impl SessionCost {
                 gp_bytes += (sa * h + h + (h + 1.0) * outputs * latent) * (3.0 * F64 + F32) + n * outputs * latent * F64 + 2.0 * 4096.0 * h * F64;
                 refit_flops += n * per_row;
                 update_flops += g.hyper_steps_per_update as f64 * 3.0 * s * per_row;
-                plan_flops += iterations * pop * horizon * per_row;
+                plan_flops += corrected_rows * per_row;
                 one_plan_bytes += pop * (h + outputs * latent) * 2.0 * F32;
             }
         }

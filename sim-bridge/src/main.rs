@@ -171,6 +171,10 @@ struct RunArgs {
     /// of its own. 0 (the configs'): the raw state-action row.
     #[arg(long, value_name = "L")]
     dkl_latent: Option<u32>,
+    /// Roll the planner's policy-prior trajectories through the GP-corrected model (the
+    /// reference rolls them through the MLPs alone).
+    #[arg(long)]
+    correct_policy_prior: bool,
     #[arg(long, value_enum, default_value_t = Protocol::Gpmpc)]
     protocol: Protocol,
     #[arg(long, value_enum, default_value_t = ResetProtocol::SameSeed)]
@@ -299,6 +303,7 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
         file.agent.gp.per_output_inducing |= l > 0;
         file.agent.validate().map_err(|e| anyhow::anyhow!("--dkl-latent: {e}"))?;
     }
+    file.agent.planner.correct_policy_prior |= args.correct_policy_prior;
     if let Some(m) = &args.mode {
         file.agent.mode = if m == "lockstep" { Mode::Lockstep } else { Mode::Realtime };
     } else if args.realtime {
@@ -362,7 +367,7 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
         Protocol::Reference => (vec![-1.0; env.action_dim()], vec![1.0; env.action_dim()]),
     };
     errln!(
-        "{} seed {}: protocol {protocol} (action bounds low {:?} high {:?}, updates {}, {reset} resets), kernel {}{}",
+        "{} seed {}: protocol {protocol} (action bounds low {:?} high {:?}, updates {}, {reset} resets), kernel {}{}{}",
         args.env,
         args.seed,
         action_low,
@@ -372,7 +377,8 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
         match file.agent.gp.dkl_latent_dim {
             0 => String::new(),
             l => format!(" on {l} deep-kernel features per output"),
-        }
+        },
+        if file.agent.planner.correct_policy_prior { ", policy prior rolled through the corrected model" } else { "" }
     );
     if embedded.is_some() {
         // The wall times of this run's CSV are this machine's: results-table compares a run's

@@ -81,6 +81,9 @@ pub struct PlannerConfig {
     pub std_schedule_end: f32,
     pub std_schedule_steps: u32,
     pub discount: f32,
+    /// Whether the policy-prior trajectories are rolled through the corrected model (the
+    /// reference rolls them through the MLPs alone and corrects only the returns).
+    pub correct_policy_prior: bool,
 }
 
 impl Default for PlannerConfig {
@@ -99,6 +102,7 @@ impl Default for PlannerConfig {
             std_schedule_end: 0.05,
             std_schedule_steps: 2000,
             discount: 0.99,
+            correct_policy_prior: false,
         }
     }
 }

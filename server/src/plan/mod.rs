@@ -135,6 +135,9 @@ struct PlanWorkspace {
     z: Mat<f32>,
     z_next: Mat<f32>,
     x: Mat<f32>,
+    /// The prior's reward correction, computed beside its state correction and not used.
+    r: Mat<f32>,
+    correction: CorrectionScratch,
     /// The population's terminal policy noise (`pop × act_dim`).
     noise: Mat<f32>,
     returns: Vec<f32>,
@@ -176,6 +179,8 @@ impl Default for PlanWorkspace {
             z: empty(),
             z_next: empty(),
             x: empty(),
+            r: empty(),
+            correction: CorrectionScratch::default(),
             noise: empty(),
             returns: Vec::new(),
             order: Vec::new(),
@@ -487,7 +492,9 @@ pub fn plan_batch<R: Rng>(model: &Snapshot, cfg: &PlannerConfig, reqs: &[PlanReq
         .collect())
 }
 
-/// The policy-prior trajectories, rolled once with the policy plus small noise.
+/// The policy-prior trajectories, rolled once with the policy plus small noise, through the
+/// MLPs alone or, with `correct_policy_prior`, through the corrected dynamics (the returns
+/// come later, from the population's rollout).
 fn policy_prior(model: &Snapshot, cfg: &PlannerConfig, req: &PlanRequest<'_>, rng: &mut impl Rng, ws: &mut PlanWorkspace) -> Result<(), PlanError> {
     let (h, n_pi) = (cfg.horizon as usize, cfg.num_policy_trajectories as usize);
     if n_pi == 0 {
@@ -500,6 +507,10 @@ fn policy_prior(model: &Snapshot, cfg: &PlannerConfig, req: &PlanRequest<'_>, rn
         if t + 1 < h {
             state_action_into(ws.z.as_ref(), ws.pi_actions[t].as_ref(), &mut ws.x);
             model.dynamics.forward_into(ws.x.as_ref(), &mut ws.scratch, &mut ws.z_next);
+            if let (true, Some(c)) = (cfg.correct_policy_prior, &model.correction) {
+                shape(&mut ws.r, n_pi, 1);
+                c.apply(ws.x.as_ref(), &mut ws.z_next, &mut ws.r, &mut ws.correction);
+            }
             std::mem::swap(&mut ws.z, &mut ws.z_next);
         }
     }
@@ -768,6 +779,37 @@ mod tests {
                 let want = plan(model, &cfg.planner, r, &mut rand_pcg::Pcg64::seed_from_u64(100 + p as u64)).unwrap();
                 assert_eq!((&got.sequence, &got.mean, got.value.to_bits()), (&want.sequence, &want.mean, want.value.to_bits()), "plan {p} of {n}");
             }
+        }
+    }
+
+    /// With `correct_policy_prior`, the prior's actions after the first are the policy's at
+    /// the corrected states; without it, at the MLP's.
+    #[test]
+    fn the_policy_prior_rolls_through_the_corrected_model_when_asked() {
+        let (cfg, _, corrected) = pendulum_models();
+        let correction = corrected.correction.as_deref().unwrap();
+        let obs = [0.6f32, -0.8, 1.5];
+        let req = request(&obs, true);
+        let n_pi = cfg.planner.num_policy_trajectories as usize;
+        for on in [false, true] {
+            let planner = PlannerConfig { correct_policy_prior: on, ..cfg.planner.clone() };
+            let mut ws = PlanWorkspace::default();
+            ws.pi_actions = (0..planner.horizon).map(|_| Mat::zeros(n_pi, 1)).collect();
+            policy_prior(&corrected, &planner, &req, &mut rand_pcg::Pcg64::seed_from_u64(3), &mut ws).unwrap();
+            // By hand: the first step's actions, then the state they lead to and the next actions.
+            let (mut rng, mut scratch) = (rand_pcg::Pcg64::seed_from_u64(3), MlpScratch::default());
+            let (mut z, mut a0, mut x, mut z1, mut r, mut a1) = (empty(), empty(), empty(), empty(), Mat::zeros(n_pi, 1), empty());
+            broadcast(&mut z, n_pi, &obs);
+            policy_actions(&corrected, z.as_ref(), planner.min_std, &mut scratch, &mut a0, &mut rng);
+            state_action_into(z.as_ref(), a0.as_ref(), &mut x);
+            corrected.dynamics.forward_into(x.as_ref(), &mut scratch, &mut z1);
+            let mlp_only = z1.clone();
+            correction.apply(x.as_ref(), &mut z1, &mut r, &mut CorrectionScratch::default());
+            assert!((&z1 - &mlp_only).norm_max() > 1e-3, "the correction moves the state");
+            let next = if on { &z1 } else { &mlp_only };
+            policy_actions(&corrected, next.as_ref(), planner.min_std, &mut scratch, &mut a1, &mut rng);
+            assert_eq!(ws.pi_actions[0], a0, "correct_policy_prior {on}");
+            assert_eq!(ws.pi_actions[1], a1, "correct_policy_prior {on}");
         }
     }
 

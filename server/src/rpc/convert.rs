@@ -22,7 +22,8 @@ fn apply_planner(d: &mut crate::config::PlannerConfig, p: &pb::PlannerConfig) {
         std_schedule_start,
         std_schedule_end,
         std_schedule_steps,
-        discount
+        discount,
+        correct_policy_prior
     );
 }
 
@@ -152,6 +153,7 @@ impl AgentConfig {
                 std_schedule_end: Some(p.std_schedule_end),
                 std_schedule_steps: Some(p.std_schedule_steps),
                 discount: Some(p.discount),
+                correct_policy_prior: Some(p.correct_policy_prior),
             }),
             model: Some(pb::ModelConfig { hidden_dim: Some(self.model.hidden_dim) }),
             training: Some(pb::TrainingConfig {
@@ -215,6 +217,7 @@ impl AgentConfig {
             std_schedule_end: p.std_schedule_end,
             std_schedule_steps: p.std_schedule_steps,
             discount: p.discount,
+            correct_policy_prior: p.correct_policy_prior,
             hidden_dim: self.model.hidden_dim,
             batch_size: t.batch_size,
             learning_rate: t.learning_rate,
