@@ -59,7 +59,14 @@ struct RunStats {
     /// H-step state MSE on the last episode: MLPs alone, and with the correction.
     error_mlp: Option<f64>,
     error_corrected: Option<f64>,
+    /// The model's H-step state MSE (corrected where it is) averaged over the last
+    /// [`RECENT`] episodes that have one: one held-out episode is few transitions (Reacher's
+    /// are 50), so this is the steadier figure.
+    error_recent: Option<f64>,
 }
+
+/// Episodes of [`RunStats::error_recent`].
+const RECENT: usize = 5;
 
 fn stats(rows: &[EpisodeRow]) -> Option<RunStats> {
     let last = rows.last()?;
@@ -68,6 +75,7 @@ fn stats(rows: &[EpisodeRow]) -> Option<RunStats> {
     let last10 = tail.iter().map(|r| r.episode_reward).sum::<f64>() / tail.len() as f64;
     let all = rows.iter().map(|r| r.episode_reward).sum::<f64>() / rows.len() as f64;
     let h = last.held_out.as_ref();
+    let recent: Vec<f64> = rows.iter().rev().filter_map(|r| r.held_out.as_ref()).take(RECENT).map(|h| h.corrected.unwrap_or(h.mlp).state_h).collect();
     Some(RunStats {
         best,
         last10,
@@ -76,6 +84,7 @@ fn stats(rows: &[EpisodeRow]) -> Option<RunStats> {
         machine: None,
         error_mlp: h.map(|h| h.mlp.state_h),
         error_corrected: h.and_then(|h| h.corrected.map(|c| c.state_h)),
+        error_recent: (!recent.is_empty()).then(|| recent.iter().sum::<f64>() / recent.len() as f64),
     })
 }
 
@@ -199,7 +208,7 @@ type Groups = BTreeMap<(String, String, String), Vec<(u64, RunStats)>>;
 /// held-out H-step state error (the corrected model's against TD-MPC's MLPs).
 fn paired_with_baseline(groups: &Groups) -> String {
     let mut out = String::from(
-        "Against our TD-MPC on the same seeds (same initial states), per seed GP minus TD-MPC:\n\n| task | method | protocol | seeds paired | best-so-far, GP − TD-MPC | seeds with a higher best | held-out H-step state MSE, GP ÷ TD-MPC | seeds with a lower error | better in both |\n|---|---|---|---|---|---|---|---|---|\n",
+        "Against our TD-MPC on the same seeds (same initial states), per seed GP minus TD-MPC:\n\n| task | method | protocol | seeds paired | best-so-far, GP − TD-MPC | seeds with a higher best | held-out H-step state MSE, GP ÷ TD-MPC | seeds with a lower error | better in both | the same MSE over the last 5 episodes, GP ÷ TD-MPC |\n|---|---|---|---|---|---|---|---|---|---|\n",
     );
     for ((env, method, protocol), runs) in groups {
         let Some(baseline) = groups.get(&(env.clone(), "NA".to_string(), protocol.clone())) else { continue };
@@ -220,6 +229,11 @@ fn paired_with_baseline(groups: &Groups) -> String {
             }
             None => ("—".into(), "—".into(), None),
         };
+        let recent: Option<Vec<(f64, f64)>> = pairs.iter().map(|(r, b)| Some((r.error_recent?, b.error_recent?))).collect();
+        let recent = recent.map_or("—".into(), |e| {
+            let (ours, theirs) = e.iter().fold((0.0, 0.0), |(a, b), (x, y)| (a + x, b + y));
+            format!("{:.2}", ours / theirs)
+        });
         let mean_gain = best.iter().sum::<f64>() > 0.0;
         let both = match lower_error {
             Some(lower_error) => {
@@ -233,7 +247,7 @@ fn paired_with_baseline(groups: &Groups) -> String {
         };
         let seeds: Vec<String> = runs.iter().filter(|(seed, _)| baseline.iter().any(|(s, _)| s == seed)).map(|(s, _)| s.to_string()).collect();
         out.push_str(&format!(
-            "| {env} | {method} | {protocol} | {} | {} | {higher} of {} | {ratio} | {lower} | {both} |\n",
+            "| {env} | {method} | {protocol} | {} | {} | {higher} of {} | {ratio} | {lower} | {both} | {recent} |\n",
             seeds.join(", "),
             mean_sd(&best, 1),
             pairs.len()
@@ -354,20 +368,25 @@ mod tests {
         let header = "episode,step,env_step,total_time,episode_reward,num_inducing_points,protocol,mlp_state_mse_1,mlp_reward_mse_1,mlp_state_mse_h,mlp_reward_mse_h,corrected_state_mse_1,corrected_reward_mse_1,corrected_state_mse_h,corrected_reward_mse_h";
         for (method, seed, best, mlp, corrected) in runs {
             let base = dir.join(format!("gpmpc_{method}_reference_{seed}"));
-            let corrected = if corrected.is_empty() { ",,,".to_string() } else { format!("0,0,{corrected},0") };
-            let csv = format!("{header}\n1,200,200,1.0,{best},0,reference,,,,,,,,\n2,400,400,2.0,-1000.0,0,reference,0,0,{mlp},0,{corrected}\n");
+            let (earlier, corrected) =
+                if corrected.is_empty() { (",,,".to_string(), ",,,".to_string()) } else { ("0,0,1.0,0".to_string(), format!("0,0,{corrected},0")) };
+            // An earlier episode's errors of 1.0 enter the mean over the last 5 episodes only.
+            let csv = format!(
+                "{header}\n1,200,200,1.0,{best},0,reference,,,,,,,,\n2,400,400,2.0,-1000.0,0,reference,0,0,1.0,0,{earlier}\n3,600,600,3.0,-1000.0,0,reference,0,0,{mlp},0,{corrected}\n"
+            );
             std::fs::write(base.with_extension("csv"), csv).unwrap();
         }
         let t = table(&root, &root.join("no-reference")).unwrap();
         std::fs::remove_dir_all(&root).unwrap();
         let row = |method: &str| {
             let line = t.lines().skip_while(|l| !l.starts_with("Against")).find(|l| l.starts_with(&format!("| Pendulum-v1 | {method} |")));
-            line.map(|l| l.split('|').map(str::trim).skip(4).take(6).collect::<Vec<_>>().join(" / "))
+            line.map(|l| l.split('|').map(str::trim).skip(4).take(7).collect::<Vec<_>>().join(" / "))
         };
         // RBF on seeds 1 and 2 only (seed 3 has no TD-MPC run): best +10 and −10; errors
-        // 0.1 against 0.4 and 0.3 against 0.2, in all 0.4 against 0.6.
-        assert_eq!(row("RBF").as_deref(), Some("1, 2 / 0.0 ± 14.1 / 1 of 2 / 0.67 / 1 of 2 / no"), "{t}");
-        assert_eq!(row("Matern").as_deref(), Some("2 / 100.0 / 1 of 1 / 3.50 / 0 of 1 / no"), "{t}");
+        // 0.1 against 0.4 and 0.3 against 0.2, in all 0.4 against 0.6; over the last 5
+        // episodes (0.55 + 0.65) against (0.7 + 0.6).
+        assert_eq!(row("RBF").as_deref(), Some("1, 2 / 0.0 ± 14.1 / 1 of 2 / 0.67 / 1 of 2 / no / 0.92"), "{t}");
+        assert_eq!(row("Matern").as_deref(), Some("2 / 100.0 / 1 of 1 / 3.50 / 0 of 1 / no / 1.42"), "{t}");
         assert_eq!(row("NA"), None, "{t}");
     }
 
