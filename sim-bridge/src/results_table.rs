@@ -204,8 +204,8 @@ type Groups = BTreeMap<(String, String, String), Vec<(u64, RunStats)>>;
 /// Each method against our TD-MPC (`NA`) on the seeds both ran, per task and protocol: the
 /// runs of one seed reset to the same initial states, so the seed-to-seed spread (Pendulum's
 /// seeds 3 and 4 start where no method beats −470) cancels in the paired differences.
-/// "better in both" is the GP issue's test: a higher mean best-so-far and a lower mean
-/// held-out H-step state error (the corrected model's against TD-MPC's MLPs).
+/// "better in both" is the test the correction has to pass: a higher mean best-so-far and a
+/// lower mean held-out H-step state error (the corrected model's against TD-MPC's MLPs).
 fn paired_with_baseline(groups: &Groups) -> String {
     let mut out = String::from(
         "Against our TD-MPC on the same seeds (same initial states), per seed GP minus TD-MPC:\n\n| task | method | protocol | seeds paired | best-so-far, GP − TD-MPC | seeds with a higher best | held-out H-step state MSE, GP ÷ TD-MPC | seeds with a lower error | better in both | the same MSE over the last 5 episodes, GP ÷ TD-MPC |\n|---|---|---|---|---|---|---|---|---|---|\n",
@@ -222,29 +222,16 @@ fn paired_with_baseline(groups: &Groups) -> String {
         let best: Vec<f64> = pairs.iter().map(|(r, b)| r.best - b.best).collect();
         let higher = best.iter().filter(|d| **d > 0.0).count();
         let errors: Option<Vec<(f64, f64)>> = pairs.iter().map(|(r, b)| Some((r.error_corrected.or(r.error_mlp)?, b.error_mlp?))).collect();
-        let (ratio, lower, lower_error) = match errors {
-            Some(e) => {
-                let (ours, theirs) = e.iter().fold((0.0, 0.0), |(a, b), (x, y)| (a + x, b + y));
-                (format!("{:.2}", ours / theirs), format!("{} of {}", e.iter().filter(|(x, y)| x < y).count(), e.len()), Some(ours < theirs))
-            }
-            None => ("—".into(), "—".into(), None),
+        // Σ GP ÷ Σ TD-MPC: the ratio of the means over the paired seeds.
+        let ratio_of_sums = |e: &[(f64, f64)]| e.iter().map(|p| p.0).sum::<f64>() / e.iter().map(|p| p.1).sum::<f64>();
+        let (ratio, lower) = match &errors {
+            Some(e) => (format!("{:.2}", ratio_of_sums(e)), format!("{} of {}", e.iter().filter(|(x, y)| x < y).count(), e.len())),
+            None => ("—".into(), "—".into()),
         };
         let recent: Option<Vec<(f64, f64)>> = pairs.iter().map(|(r, b)| Some((r.error_recent?, b.error_recent?))).collect();
-        let recent = recent.map_or("—".into(), |e| {
-            let (ours, theirs) = e.iter().fold((0.0, 0.0), |(a, b), (x, y)| (a + x, b + y));
-            format!("{:.2}", ours / theirs)
-        });
+        let recent = recent.map_or("—".into(), |e| format!("{:.2}", ratio_of_sums(&e)));
         let mean_gain = best.iter().sum::<f64>() > 0.0;
-        let both = match lower_error {
-            Some(lower_error) => {
-                if mean_gain && lower_error {
-                    "yes"
-                } else {
-                    "no"
-                }
-            }
-            None => "—",
-        };
+        let both = errors.map_or("—", |e| if mean_gain && ratio_of_sums(&e) < 1.0 { "yes" } else { "no" });
         let seeds: Vec<String> = runs.iter().filter(|(seed, _)| baseline.iter().any(|(s, _)| s == seed)).map(|(s, _)| s.to_string()).collect();
         out.push_str(&format!(
             "| {env} | {method} | {protocol} | {} | {} | {higher} of {} | {ratio} | {lower} | {both} | {recent} |\n",
