@@ -135,8 +135,6 @@ struct PlanWorkspace {
     z: Mat<f32>,
     z_next: Mat<f32>,
     x: Mat<f32>,
-    /// The prior's reward correction, computed beside its state correction and not used.
-    r: Mat<f32>,
     correction: CorrectionScratch,
     /// The population's terminal policy noise (`pop × act_dim`).
     noise: Mat<f32>,
@@ -179,7 +177,6 @@ impl Default for PlanWorkspace {
             z: empty(),
             z_next: empty(),
             x: empty(),
-            r: empty(),
             correction: CorrectionScratch::default(),
             noise: empty(),
             returns: Vec::new(),
@@ -508,8 +505,7 @@ fn policy_prior(model: &Snapshot, cfg: &PlannerConfig, req: &PlanRequest<'_>, rn
             state_action_into(ws.z.as_ref(), ws.pi_actions[t].as_ref(), &mut ws.x);
             model.dynamics.forward_into(ws.x.as_ref(), &mut ws.scratch, &mut ws.z_next);
             if let (true, Some(c)) = (cfg.correct_policy_prior, &model.correction) {
-                shape(&mut ws.r, n_pi, 1);
-                c.apply(ws.x.as_ref(), &mut ws.z_next, &mut ws.r, &mut ws.correction);
+                c.apply_to_state(ws.x.as_ref(), &mut ws.z_next, &mut ws.correction);
             }
             std::mem::swap(&mut ws.z, &mut ws.z_next);
         }

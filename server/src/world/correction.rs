@@ -330,6 +330,16 @@ impl Correction {
     /// Adds the corrections to the MLP's predictions for the state-action rows `x`: output b
     /// < obs_dim to column b of `next_state`, the last output to `reward`'s only column.
     pub fn apply(&self, x: MatRef<'_, f32>, next_state: &mut Mat<f32>, reward: &mut Mat<f32>, scratch: &mut CorrectionScratch) {
+        self.add_outputs(x, next_state, Some(reward), scratch);
+    }
+
+    /// Adds the state outputs' corrections only, where no reward is predicted (the policy
+    /// prior's rollout).
+    pub fn apply_to_state(&self, x: MatRef<'_, f32>, next_state: &mut Mat<f32>, scratch: &mut CorrectionScratch) {
+        self.add_outputs(x, next_state, None, scratch);
+    }
+
+    fn add_outputs(&self, x: MatRef<'_, f32>, next_state: &mut Mat<f32>, reward: Option<&mut Mat<f32>>, scratch: &mut CorrectionScratch) {
         let ds = next_state.ncols();
         debug_assert_eq!(x.ncols(), self.in_dim());
         debug_assert_eq!(self.outputs(), ds + 1);
@@ -337,7 +347,9 @@ impl Correction {
             for b in 0..ds {
                 self.add_output(b, x, next_state.col_as_slice_mut(b), scratch);
             }
-            self.add_output(ds, x, reward.col_as_slice_mut(0), scratch);
+            if let Some(reward) = reward {
+                self.add_output(ds, x, reward.col_as_slice_mut(0), scratch);
+            }
             return;
         };
         let mut features = std::mem::replace(&mut scratch.features, Mat::zeros(0, 0));
@@ -346,7 +358,9 @@ impl Correction {
         for b in 0..ds {
             self.add_output(b, features.as_ref().subcols(b * l, l), next_state.col_as_slice_mut(b), scratch);
         }
-        self.add_output(ds, features.as_ref().subcols(ds * l, l), reward.col_as_slice_mut(0), scratch);
+        if let Some(reward) = reward {
+            self.add_output(ds, features.as_ref().subcols(ds * l, l), reward.col_as_slice_mut(0), scratch);
+        }
         scratch.features = features;
     }
 }
