@@ -215,7 +215,8 @@ fn paired_with_baseline(groups: &Groups) -> String {
         if method == "NA" {
             continue;
         }
-        let pairs: Vec<(&RunStats, &RunStats)> = runs.iter().filter_map(|(seed, r)| baseline.iter().find(|(s, _)| s == seed).map(|(_, b)| (r, b))).collect();
+        let (seeds, pairs): (Vec<String>, Vec<(&RunStats, &RunStats)>) =
+            runs.iter().filter_map(|(seed, r)| baseline.iter().find(|(s, _)| s == seed).map(|(_, b)| (seed.to_string(), (r, b)))).unzip();
         if pairs.is_empty() {
             continue;
         }
@@ -232,7 +233,6 @@ fn paired_with_baseline(groups: &Groups) -> String {
         let recent = recent.map_or("—".into(), |e| format!("{:.2}", ratio_of_sums(&e)));
         let mean_gain = best.iter().sum::<f64>() > 0.0;
         let both = errors.map_or("—", |e| if mean_gain && ratio_of_sums(&e) < 1.0 { "yes" } else { "no" });
-        let seeds: Vec<String> = runs.iter().filter(|(seed, _)| baseline.iter().any(|(s, _)| s == seed)).map(|(s, _)| s.to_string()).collect();
         out.push_str(&format!(
             "| {env} | {method} | {protocol} | {} | {} | {higher} of {} | {ratio} | {lower} | {both} | {recent} |\n",
             seeds.join(", "),
@@ -257,6 +257,14 @@ pub fn write_into(readme: &Path, table: &str) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A scratch `results/` with one task folder, named for the test and this process.
+    fn results_dir(test: &str, env: &str) -> (std::path::PathBuf, std::path::PathBuf) {
+        let root = std::env::temp_dir().join(format!("{test}-{}", std::process::id()));
+        let dir = root.join(env);
+        std::fs::create_dir_all(&dir).unwrap();
+        (root, dir)
+    }
 
     #[test]
     fn run_names_and_figures() {
@@ -284,9 +292,7 @@ mod tests {
 
     #[test]
     fn a_run_whose_log_has_not_ended_is_left_out() {
-        let root = std::env::temp_dir().join(format!("results-table-{}", std::process::id()));
-        let dir = root.join("Pendulum-v1");
-        std::fs::create_dir_all(&dir).unwrap();
+        let (root, dir) = results_dir("results-table", "Pendulum-v1");
         let csv = "episode,step,env_step,total_time,episode_reward,num_inducing_points\n1,200,200,1.0,-100.0,0\n";
         for (seed, log) in [(1, "episode 1 reward -100.0\nCSV: gpmpc_NA_reference_1.csv\n"), (2, "episode 1 reward -100.0\n")] {
             std::fs::write(dir.join(format!("gpmpc_NA_reference_{seed}.csv")), csv).unwrap();
@@ -304,9 +310,7 @@ mod tests {
 
     #[test]
     fn wall_ratios_compare_runs_of_one_machine() {
-        let root = std::env::temp_dir().join(format!("results-table-machines-{}", std::process::id()));
-        let dir = root.join("Reacher-v5");
-        std::fs::create_dir_all(&dir).unwrap();
+        let (root, dir) = results_dir("results-table-machines", "Reacher-v5");
         // (method, seed, machine, wall): TD-MPC ran once on each machine, 3× slower on B.
         let runs = [
             ("NA", 1, Some("A"), 100.0),
@@ -340,9 +344,7 @@ mod tests {
 
     #[test]
     fn methods_are_paired_with_td_mpc_by_seed() {
-        let root = std::env::temp_dir().join(format!("results-table-paired-{}", std::process::id()));
-        let dir = root.join("Pendulum-v1");
-        std::fs::create_dir_all(&dir).unwrap();
+        let (root, dir) = results_dir("results-table-paired", "Pendulum-v1");
         // (method, seed, best reward, held-out state error of the MLPs, with the correction).
         let runs = [
             ("NA", 1, -100.0, "0.4", ""),
