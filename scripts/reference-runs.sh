@@ -5,7 +5,8 @@
 #   gpmpc_<METHOD>_reference_<SEED>.csv / .log, and gpmpc_<METHOD>_reference.png over the seeds.
 # Usage: scripts/reference-runs.sh ENV KERNEL SEED...   (KERNEL: none | rbf | matern32 | ... |
 # dkl-rbf | dkl-matern32 | ...; a +prior suffix, e.g. matern32+prior, rolls the planner's
-# policy prior through the corrected model: method Matern-prior)
+# policy prior through the corrected model: method Matern-prior; +lsdata starts the ARD
+# lengthscales at each input's spread: method Matern-lsdata)
 # A seed whose log already ends with the run's summary is skipped, so a stopped matrix resumes
 # where it stopped. SIM_BRIDGE overrides the binary (default target/release/sim-bridge).
 set -euo pipefail
@@ -16,6 +17,8 @@ dkl=()
 extra=(); suffix=
 if [[ "$kernel" == *+prior ]]; then
   kernel="${kernel%+prior}"; extra=(--correct-policy-prior); suffix=-prior
+elif [[ "$kernel" == *+lsdata ]]; then
+  kernel="${kernel%+lsdata}"; extra=(--lengthscales-from-data); suffix=-lsdata
 fi
 if [[ "$kernel" == dkl-* ]]; then
   kernel="${kernel#dkl-}"; dkl=(--dkl-latent 3); prefix=dkl_

@@ -416,6 +416,30 @@ fn time_n(n: usize, mut f: impl FnMut()) -> Vec<Duration> {
     v
 }
 
+/// `f` and `g` timed alternately, `n` calls each after 10 unmeasured pairs, sorted: a cost
+/// and its floor measured so, pair by pair, see the same drift of this machine's rate (on a
+/// shared 2-vCPU host, 50-call medians taken one after the other wander by 10–20%). Also the
+/// process CPU seconds per call of `f`.
+fn time_interleaved(n: usize, mut f: impl FnMut(), mut g: impl FnMut()) -> (Vec<Duration>, Vec<Duration>, f64) {
+    for _ in 0..n.min(10) {
+        f();
+        g();
+    }
+    let (mut tf, mut tg, mut cpu) = (Vec::with_capacity(n), Vec::with_capacity(n), 0.0);
+    for _ in 0..n {
+        let (t, c) = (Instant::now(), process_cpu_seconds());
+        f();
+        tf.push(t.elapsed());
+        cpu += process_cpu_seconds() - c;
+        let t = Instant::now();
+        g();
+        tg.push(t.elapsed());
+    }
+    tf.sort();
+    tg.sort();
+    (tf, tg, cpu / n.max(1) as f64)
+}
+
 /// Milliseconds per call over `calls` calls, after as many unmeasured ones.
 fn ms_per_call(calls: usize, f: &mut dyn FnMut()) -> f64 {
     for _ in 0..calls {
@@ -614,18 +638,17 @@ pub async fn run(iters: usize, json: Option<PathBuf>, only: Option<Part>, refere
         let obs: Vec<f32> = (0..ds).map(|i| (i as f32 * 0.37).sin()).collect();
         let snapshot = session.current_snapshot();
         let flops = plan::plan_matmul_flops(&snapshot, &cfg.planner);
-        let bare = pool.install(|| time_n(iters, || plan::matmul_floor(&snapshot, &cfg.planner)));
-        let bare1 = pool1.install(|| time_n(iters, || plan::matmul_floor(&snapshot, &cfg.planner)));
-        let inproc = pool.install(|| {
-            time_n(iters, || {
-                session.plan(&obs, false, true, Default::default()).expect("no deadline");
-            })
-        });
-        let inproc1 = pool1.install(|| {
-            time_n(iters, || {
-                session.plan(&obs, false, true, Default::default()).expect("no deadline");
-            })
-        });
+        let plan_and_floor = || {
+            time_interleaved(
+                iters,
+                || {
+                    session.plan(&obs, false, true, Default::default()).expect("no deadline");
+                },
+                || plan::matmul_floor(&snapshot, &cfg.planner),
+            )
+        };
+        let (inproc, bare, _) = pool.install(plan_and_floor);
+        let (inproc1, bare1, _) = pool1.install(plan_and_floor);
         if ds == 3 {
             let single = percentile(&inproc, 0.5);
             for n in [1usize, 8, 32] {
@@ -738,7 +761,8 @@ pub async fn run(iters: usize, json: Option<PathBuf>, only: Option<Part>, refere
         let base: Snapshot = (*session.current_snapshot()).clone();
         session.shutdown();
         let obs: Vec<f32> = (0..ds).map(|i| (i as f32 * 0.37).sin()).collect();
-        // Wall times, and CPU milliseconds per plan over the same calls.
+        // Wall times of the plan and of its products alone, interleaved, and CPU milliseconds
+        // per plan.
         let time_plan = |snap: &Snapshot| {
             let mut rng = rand_pcg::Pcg64::seed_from_u64(3);
             let req = PlanRequest {
@@ -751,18 +775,19 @@ pub async fn run(iters: usize, json: Option<PathBuf>, only: Option<Part>, refere
                 best_effort_by: None,
                 iteration_estimate: None,
             };
-            let cpu0 = process_cpu_seconds();
-            let t = pool.install(|| {
-                time_n(iters, || {
-                    plan::plan(snap, &cfg.planner, &req, &mut rng).expect("no deadline");
-                })
+            let (t, floor, cpu_s) = pool.install(|| {
+                time_interleaved(
+                    iters,
+                    || {
+                        plan::plan(snap, &cfg.planner, &req, &mut rng).expect("no deadline");
+                    },
+                    || plan::matmul_floor(snap, &cfg.planner),
+                )
             });
-            let cpu_ms = (process_cpu_seconds() - cpu0) * 1e3 / (iters + iters.min(10)) as f64;
-            (t, cpu_ms)
+            (t, percentile(&floor, 0.5), cpu_s * 1e3)
         };
-        let (plain_t, plain_cpu) = time_plan(&base);
+        let (plain_t, plain_floor, plain_cpu) = time_plan(&base);
         let plain = percentile(&plain_t, 0.5);
-        let plain_floor = percentile(&pool.install(|| time_n(iters, || plan::matmul_floor(&base, &cfg.planner))), 0.5);
         outln!(
             "{:<18} plan without correction median {:.2} ms | its products alone {:.2} ms: {:.2}x the floor",
             label,
@@ -775,8 +800,7 @@ pub async fn run(iters: usize, json: Option<PathBuf>, only: Option<Part>, refere
                 let r = pool.install(|| timed_refit(kind, 4 * m, ds + da, ds + 1, m, 0, latent))?;
                 let mut snap = base.clone();
                 snap.correction = Some(std::sync::Arc::new(r.correction));
-                let (t, cpu) = time_plan(&snap);
-                let floor = percentile(&pool.install(|| time_n(iters, || plan::matmul_floor(&snap, &cfg.planner))), 0.5);
+                let (t, floor, cpu) = time_plan(&snap);
                 let c = CorrectedPlan {
                     shape: label.into(),
                     kernel: if latent > 0 { format!("{kind:?}+DKL{latent}") } else { format!("{kind:?}") },

@@ -175,6 +175,10 @@ struct RunArgs {
     /// reference rolls them through the MLPs alone).
     #[arg(long)]
     correct_policy_prior: bool,
+    /// Start each input's ARD lengthscale at its spread in the first MLL subsample (the
+    /// reference starts every input at 0.693).
+    #[arg(long)]
+    lengthscales_from_data: bool,
     #[arg(long, value_enum, default_value_t = Protocol::Gpmpc)]
     protocol: Protocol,
     #[arg(long, value_enum, default_value_t = ResetProtocol::SameSeed)]
@@ -304,6 +308,7 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
         file.agent.validate().map_err(|e| anyhow::anyhow!("--dkl-latent: {e}"))?;
     }
     file.agent.planner.correct_policy_prior |= args.correct_policy_prior;
+    file.agent.gp.lengthscales_from_data |= args.lengthscales_from_data;
     if let Some(m) = &args.mode {
         file.agent.mode = if m == "lockstep" { Mode::Lockstep } else { Mode::Realtime };
     } else if args.realtime {
@@ -367,7 +372,7 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
         Protocol::Reference => (vec![-1.0; env.action_dim()], vec![1.0; env.action_dim()]),
     };
     errln!(
-        "{} seed {}: protocol {protocol} (action bounds low {:?} high {:?}, updates {}, {reset} resets), kernel {}{}{}",
+        "{} seed {}: protocol {protocol} (action bounds low {:?} high {:?}, updates {}, {reset} resets), kernel {}{}{}{}",
         args.env,
         args.seed,
         action_low,
@@ -378,7 +383,8 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
             0 => String::new(),
             l => format!(" on {l} deep-kernel features per output"),
         },
-        if file.agent.planner.correct_policy_prior { ", policy prior rolled through the corrected model" } else { "" }
+        if file.agent.planner.correct_policy_prior { ", policy prior rolled through the corrected model" } else { "" },
+        if file.agent.gp.lengthscales_from_data { ", lengthscales from the data" } else { "" }
     );
     if embedded.is_some() {
         // The wall times of this run's CSV are this machine's: results-table compares a run's

@@ -166,18 +166,47 @@ const FEW_COORDINATES_TILE: (usize, usize) = (64, 1);
 /// From this many coordinates on, the expanded kernel sums use [`WIDE_TILE`].
 const WIDE_TILE_MIN_DIM: usize = 8;
 
+/// 2^y for y ≤ 0, to a relative error below 3e-7 on [−126, 0] (2^−126 below it): the
+/// profiles' exponential. Base 2 with the profile's constant folded into y needs no
+/// Cody–Waite reduction (y − round(y) is exact), and a degree-5 minimax polynomial of 2^f on
+/// [−½, ½] is as precise in f32 as the degree-6 one of e^r that [`exp_approx`] evaluates: 13
+/// operations per pair where e^x takes 20, which is most of a kernel sum's cost at the few
+/// coordinates of Pendulum and of a deep kernel's features.
+#[inline(always)]
+// The linear coefficient is the minimax one, near ln 2 but not it.
+#[allow(clippy::approx_constant)]
+fn exp2_nonpositive(y: f32) -> f32 {
+    const MAGIC: f32 = 12_582_912.0;
+    let y = y.max(-126.0);
+    let t = y + MAGIC;
+    let f = y - (t - MAGIC);
+    // Minimax in the relative error with p(0) = 1, so a point on an inducing point gets 1.
+    let mut p = 1.326_472_7e-3_f32;
+    p = p.mul_add(f, 9.671_513e-3);
+    p = p.mul_add(f, 5.550_733_6e-2);
+    p = p.mul_add(f, 2.402_224_2e-1);
+    p = p.mul_add(f, 6.931_470_0e-1);
+    p = p.mul_add(f, 1.0);
+    // round(y) + 127 is in [1, 127]; the shift drops the magic constant's bits.
+    p * f32::from_bits(t.to_bits().wrapping_add(127) << 23)
+}
+
+/// The profile at the squared distance `r2`, which the expanded form may round to slightly
+/// below 0: harmless in the RBF's exponent, clamped before the Matérn profiles' square roots.
 #[inline(always)]
 fn profile_value(p: Profile, r2: f32) -> f32 {
+    use std::f32::consts::LOG2_E;
     match p {
-        Profile::Rbf => exp_approx(-0.5 * r2),
-        Profile::Matern12 => exp_approx(-r2.sqrt()),
+        Profile::Rbf => exp2_nonpositive(r2 * (-0.5 * LOG2_E)),
+        Profile::Matern12 => exp2_nonpositive(-LOG2_E * r2.max(0.0).sqrt()),
         Profile::Matern32 => {
-            let r = 3f32.sqrt() * r2.sqrt();
-            (1.0 + r) * exp_approx(-r)
+            let r = (3.0 * r2.max(0.0)).sqrt();
+            (1.0 + r) * exp2_nonpositive(-LOG2_E * r)
         }
         Profile::Matern52 => {
-            let r = 5f32.sqrt() * r2.sqrt();
-            (1.0 + r + (5.0 / 3.0) * r2) * exp_approx(-r)
+            let r2 = r2.max(0.0);
+            let r = (5.0 * r2).sqrt();
+            (1.0 + r + (5.0 / 3.0) * r2) * exp2_nonpositive(-LOG2_E * r)
         }
     }
 }
@@ -286,7 +315,7 @@ fn ksum_tile<const B: usize, const J: usize>(p: Profile, x: &[f32], x_sq: &[f32]
     for j in 0..J {
         let wj = z.w[j0 + j];
         for l in 0..B {
-            acc[l] = wj.mul_add(profile_value(p, r2[j][l].max(0.0)), acc[l]);
+            acc[l] = wj.mul_add(profile_value(p, r2[j][l]), acc[l]);
         }
     }
 }
@@ -376,6 +405,18 @@ mod tests {
             worst = worst.max((exp_approx(x) as f64 - want).abs() / want);
         }
         assert!(worst < 3e-7, "worst relative error {worst}");
+    }
+
+    #[test]
+    fn exp2_matches_libm_to_float_precision() {
+        let mut worst = 0.0f64;
+        for y in (-126_000..=0).map(|i| (i as f32 * 0.001).max(-126.0)) {
+            let want = (y as f64).exp2();
+            worst = worst.max((exp2_nonpositive(y) as f64 - want).abs() / want);
+        }
+        assert!(worst < 3e-7, "worst relative error {worst}");
+        assert_eq!(exp2_nonpositive(0.0), 1.0);
+        assert_eq!(exp2_nonpositive(-1e9), (-126f32).exp2());
     }
 
     #[test]
