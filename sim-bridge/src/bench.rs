@@ -114,7 +114,9 @@ struct BestEffortFigures {
 /// plan's round trip has too (the answer has the same size).
 #[derive(Serialize)]
 struct TransportFigures {
+    /// Calls paired; `late` more outlasted the deadline and are left out.
     calls: usize,
+    late: usize,
     grpc_median_ms: f64,
     in_process_median_ms: f64,
     /// The median and 90th percentile of the paired differences, gRPC − in-process.
@@ -137,9 +139,19 @@ async fn transport_figures(client: &mut GpmpcClient, session_id: &str, session: 
     let req = best_effort_request(session_id, obs);
     let deadline = Some(Duration::from_millis(2));
     let (mut grpc, mut local, mut added) = (Vec::with_capacity(calls), Vec::with_capacity(calls), Vec::with_capacity(calls));
+    let mut late = 0;
     for i in 0..calls + 10 {
         let t = Instant::now();
-        let r = client.plan_with(req.clone(), deadline).await?;
+        let r = match client.plan_with(req.clone(), deadline).await {
+            Ok(r) => r,
+            // The 2 ms deadline also bounds the call: a hiccup of this shared host can outlast
+            // it, and such a call has no answer to pair.
+            Err(s) if s.code() == tonic::Code::DeadlineExceeded => {
+                late += 1;
+                continue;
+            }
+            Err(s) => return Err(s.into()),
+        };
         let g = t.elapsed();
         anyhow::ensure!(r.iterations == 0, "a 2 ms best-effort plan ran {} MPPI iterations: no fallback to pair with", r.iterations);
         let t = Instant::now();
@@ -155,8 +167,10 @@ async fn transport_figures(client: &mut GpmpcClient, session_id: &str, session: 
     for v in [&mut grpc, &mut local, &mut added] {
         v.sort();
     }
+    anyhow::ensure!(late * 10 <= calls, "{late} of {} best-effort calls outlasted their 2 ms deadline: no transport figure", calls + 10);
     Ok(TransportFigures {
-        calls,
+        calls: grpc.len(),
+        late,
         grpc_median_ms: percentile(&grpc, 0.5),
         in_process_median_ms: percentile(&local, 0.5),
         added_median_ms: percentile(&added, 0.5),
@@ -704,12 +718,13 @@ pub async fn run(iters: usize, json: Option<PathBuf>, only: Option<Part>, refere
             best_effort = best_effort_figures(&mut client, &created.session_id, &obs, iters.min(100)).await?;
             let t = transport_figures(&mut client, &created.session_id, &session, &obs, 500).await?;
             outln!(
-                "gRPC round trip adds {:.3} ms p50 ({:.3} ms p90) to a plan: a best-effort plan answered by the policy fallback, {:.3} ms over gRPC against {:.3} ms in-process, paired over {} calls",
+                "gRPC round trip adds {:.3} ms p50 ({:.3} ms p90) to a plan: a best-effort plan answered by the policy fallback, {:.3} ms over gRPC against {:.3} ms in-process, paired over {} calls ({} late, left out)",
                 t.added_median_ms,
                 t.added_p90_ms,
                 t.grpc_median_ms,
                 t.in_process_median_ms,
-                t.calls
+                t.calls,
+                t.late
             );
             transport = Some(t);
         }
