@@ -432,7 +432,7 @@ fn time_n(n: usize, mut f: impl FnMut()) -> Vec<Duration> {
 
 /// `f` and `g` timed alternately, `n` calls each after 10 unmeasured pairs, sorted: a cost
 /// and its floor measured so, pair by pair, see the same drift of this machine's rate (on a
-/// shared 2-vCPU host, 50-call medians taken one after the other wander by 10–20%). Also the
+/// shared 2-vCPU host, 50-call medians taken one after the other differ by up to 26%). Also the
 /// process CPU seconds per call of `f`.
 fn time_interleaved(n: usize, mut f: impl FnMut(), mut g: impl FnMut()) -> (Vec<Duration>, Vec<Duration>, f64) {
     for _ in 0..n.min(10) {
