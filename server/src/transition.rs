@@ -36,9 +36,17 @@ impl ActionBounds<'_> {
         }
     }
 
-    /// The inverse of [`Self::normalize`], clamped into the box.
-    pub fn denormalize(&self, action: &[f32]) -> Vec<f32> {
-        action.iter().zip(self.low.iter().zip(self.high)).map(|(a, (lo, hi))| (lo + (a + 1.0) * 0.5 * (hi - lo)).clamp(*lo, *hi)).collect()
+    /// The inverse of [`Self::normalize`], clamped into the box if `clip`.
+    pub fn denormalize(&self, action: &[f32], clip: bool) -> Vec<f32> {
+        let scale = |(a, (lo, hi)): (&f32, (&f32, &f32))| {
+            let v = lo + (a + 1.0) * 0.5 * (hi - lo);
+            if clip {
+                v.clamp(*lo, *hi)
+            } else {
+                v
+            }
+        };
+        action.iter().zip(self.low.iter().zip(self.high)).map(scale).collect()
     }
 }
 
@@ -52,8 +60,9 @@ mod tests {
         let b = ActionBounds { low: &low, high: &high };
         assert_eq!(b.normalize(&[-2.0, 10.0]).unwrap(), vec![-1.0, 1.0]);
         assert_eq!(b.normalize(&[0.0, 5.0]).unwrap(), vec![0.0, 0.0]);
-        assert_eq!(b.denormalize(&[0.5, -1.0]), vec![1.0, 0.0]);
-        assert_eq!(b.denormalize(&[3.0, -7.0]), vec![2.0, 0.0], "clamped into the box");
+        assert_eq!(b.denormalize(&[0.5, -1.0], true), vec![1.0, 0.0]);
+        assert_eq!(b.denormalize(&[3.0, -7.0], true), vec![2.0, 0.0], "clamped into the box");
+        assert_eq!(b.normalize(&b.denormalize(&[3.0, -7.0], false)).unwrap(), vec![3.0, -7.0], "unclipped, outside it");
         assert_eq!(b.normalize(&[0.0, f32::MAX]), Err(1));
     }
 }

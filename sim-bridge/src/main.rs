@@ -47,8 +47,13 @@ enum Protocol {
     Gpmpc,
     /// The GP-TD-MPC report's: actions clamped to [-1, 1] whatever the env's box (the session
     /// is created with those bounds), updates only between episodes in the reference's blocks
-    /// (the first planned episode runs untrained), every episode reset with the run's seed.
+    /// (the first planned episode runs untrained), every episode reset with the run's seed;
+    /// the exploring action clipped into [-1, 1] (where the reference leaves it unclipped).
     Reference,
+    /// The reference's protocol with its exploring action as the reference gives it: the drawn
+    /// elite's first action plus noise, unclipped, applied to the env (which clips what it
+    /// applies, its control cost on the action as given) and stored so.
+    ReferenceUnclipped,
 }
 
 impl Protocol {
@@ -56,6 +61,7 @@ impl Protocol {
         match self {
             Protocol::Gpmpc => "gpmpc",
             Protocol::Reference => "reference",
+            Protocol::ReferenceUnclipped => "reference-unclipped",
         }
     }
 }
@@ -317,9 +323,10 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
     if args.realtime && file.agent.mode == Mode::Lockstep {
         bail!("--realtime paces the simulator, but a lockstep plan waits for training: use --mode realtime");
     }
-    if args.protocol == Protocol::Reference {
+    if args.protocol != Protocol::Gpmpc {
+        file.agent.planner.clip_action &= args.protocol == Protocol::Reference;
         if args.reset != ResetProtocol::SameSeed {
-            bail!("--protocol reference resets every episode with the run's seed; it cannot be combined with --reset fresh");
+            bail!("--protocol {} resets every episode with the run's seed; it cannot be combined with --reset fresh", args.protocol.as_str());
         }
         file.agent.training.update_schedule = UpdateSchedule::BetweenEpisodes;
     }
@@ -365,14 +372,14 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
         ResetProtocol::Fresh => "fresh",
     };
     let protocol = args.protocol.as_str();
-    let label = if args.protocol == Protocol::Reference { protocol } else { reset };
+    let label = if args.protocol == Protocol::Gpmpc { reset } else { protocol };
     let name = args.name.clone().unwrap_or_else(|| format!("{}-seed{}-{label}", args.env, args.seed));
     let (action_low, action_high) = match args.protocol {
         Protocol::Gpmpc => (env.action_low(), env.action_high()),
-        Protocol::Reference => (vec![-1.0; env.action_dim()], vec![1.0; env.action_dim()]),
+        Protocol::Reference | Protocol::ReferenceUnclipped => (vec![-1.0; env.action_dim()], vec![1.0; env.action_dim()]),
     };
     errln!(
-        "{} seed {}: protocol {protocol} (action bounds low {:?} high {:?}, updates {}, {reset} resets), kernel {}{}{}{}",
+        "{} seed {}: protocol {protocol} (action bounds low {:?} high {:?}, updates {}, {reset} resets), kernel {}{}{}{}{}",
         args.env,
         args.seed,
         action_low,
@@ -384,7 +391,8 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
             l => format!(" on {l} deep-kernel features per output"),
         },
         if file.agent.planner.correct_policy_prior { ", policy prior rolled through the corrected model" } else { "" },
-        if file.agent.gp.lengthscales_from_data { ", lengthscales from the data" } else { "" }
+        if file.agent.gp.lengthscales_from_data { ", lengthscales from the data" } else { "" },
+        if file.agent.planner.clip_action { "" } else { ", exploring actions unclipped" }
     );
     if embedded.is_some() {
         // The wall times of this run's CSV are this machine's: results-table compares a run's

@@ -70,7 +70,7 @@ fn read_csv(path: &Path) -> Vec<Row> {
         .map(|l| {
             let f: Vec<&str> = l.split(',').collect();
             assert_eq!(f.len(), 15, "{l:?}");
-            assert!(f[6] == "gpmpc" || f[6] == "reference", "{l:?}");
+            assert!(["gpmpc", "reference", "reference-unclipped"].contains(&f[6]), "{l:?}");
             assert!(f[7..].iter().all(|v| v.is_empty() || v.parse::<f64>().is_ok_and(f64::is_finite)), "{l:?}");
             let p = |i: usize| f[i].parse::<u64>().unwrap_or_else(|e| panic!("{l:?} field {i}: {e}"));
             let x = |i: usize| f[i].parse::<f64>().unwrap_or_else(|e| panic!("{l:?} field {i}: {e}"));
@@ -175,6 +175,33 @@ fn lockstep_runs_are_reproducible_for_a_seed() {
     assert!(oc.status.success(), "{}", text(&oc));
     let rc: Vec<f64> = check_run_csv(&c.join("run.csv")).iter().map(|r| r.episode_reward).collect();
     assert_ne!(ra, rc, "seeds 3 and 4 gave the same rewards");
+}
+
+/// The protocol column of a run CSV, one value for the whole run.
+fn protocol_of(path: &Path) -> String {
+    let text = std::fs::read_to_string(path).unwrap();
+    let values: std::collections::BTreeSet<String> = text.lines().skip(1).map(|l| l.split(',').nth(6).unwrap().to_string()).collect();
+    assert_eq!(values.len(), 1, "{text}");
+    values.into_iter().next().unwrap()
+}
+
+#[test]
+fn the_unclipped_reference_protocol_applies_the_noisy_action_as_given() {
+    // Pendulum clips its torque at ±2 and the reference protocol's bounds are ±1: the same
+    // seed's seeding episode (uniform actions in ±1) is the same under both, and its planned
+    // episode differs once an exploring action past ±1 reaches the env unclipped.
+    let (a, b) = (TempDir::new("sim-ref-clipped"), TempDir::new("sim-ref-unclipped"));
+    let oa = sim_bridge(a.path(), &small_run(), &["--protocol", "reference"]);
+    assert!(oa.status.success(), "{}", text(&oa));
+    let ob = sim_bridge(b.path(), &small_run(), &["--protocol", "reference-unclipped"]);
+    assert!(ob.status.success(), "{}", text(&ob));
+    assert!(String::from_utf8_lossy(&ob.stderr).contains("protocol reference-unclipped"), "{}", text(&ob));
+    assert_eq!(protocol_of(&a.join("run.csv")), "reference");
+    assert_eq!(protocol_of(&b.join("run.csv")), "reference-unclipped");
+    let ra: Vec<f64> = check_run_csv(&a.join("run.csv")).iter().map(|r| r.episode_reward).collect();
+    let rb: Vec<f64> = check_run_csv(&b.join("run.csv")).iter().map(|r| r.episode_reward).collect();
+    assert_eq!(ra[0], rb[0], "the seeding episodes differ");
+    assert_ne!(ra[1], rb[1], "the planned episode applied the same actions clipped and unclipped");
 }
 
 #[test]

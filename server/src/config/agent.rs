@@ -84,6 +84,11 @@ pub struct PlannerConfig {
     /// Whether the policy-prior trajectories are rolled through the corrected model (the
     /// reference rolls them through the MLPs alone and corrects only the returns).
     pub correct_policy_prior: bool,
+    /// Whether an exploring plan's action (the drawn elite's first action plus noise of its
+    /// std) is clipped into the bounds. The reference returns it unclipped, leaving the env to
+    /// clip what it applies (its control costs are then on the unclipped action), and trains
+    /// on the unclipped value.
+    pub clip_action: bool,
 }
 
 impl Default for PlannerConfig {
@@ -103,6 +108,7 @@ impl Default for PlannerConfig {
             std_schedule_steps: 2000,
             discount: 0.99,
             correct_policy_prior: false,
+            clip_action: true,
         }
     }
 }

@@ -370,7 +370,7 @@ fn plan_in(model: &Snapshot, cfg: &PlannerConfig, req: &PlanRequest<'_>, rng: &m
         return Ok(policy_fallback(model, cfg, req.observation));
     }
     let iteration_time = Some(started.elapsed() / finished);
-    Ok(choose(model, req, ws, mean, &std, k, finished, iteration_time, rng))
+    Ok(choose(model, req, ws, mean, &std, k, finished, iteration_time, cfg.clip_action, rng))
 }
 
 fn elites(cfg: &PlannerConfig) -> usize {
@@ -399,7 +399,7 @@ fn start_distribution(model: &Snapshot, cfg: &PlannerConfig, req: &PlanRequest<'
 }
 
 /// The output: one kept elite sequence, drawn by score when exploring (its first action with
-/// exploration noise), else the best one.
+/// exploration noise, clipped to [-1, 1] if `clip`), else the best one.
 #[allow(clippy::too_many_arguments)]
 fn choose(
     model: &Snapshot,
@@ -410,6 +410,7 @@ fn choose(
     k: usize,
     finished: u32,
     iteration_time: Option<Duration>,
+    clip: bool,
     rng: &mut impl Rng,
 ) -> PlanOutcome {
     let da = model.act_dim;
@@ -431,7 +432,10 @@ fn choose(
     let mut sequence = ws.elite_seqs[pick * h * da..(pick + 1) * h * da].to_vec();
     for (j, a) in sequence[..da].iter_mut().enumerate() {
         let noise = if req.explore { std[j] * rng.sample::<f32, _>(StandardNormal) } else { 0.0 };
-        *a = (*a + noise).clamp(-1.0, 1.0);
+        *a += noise;
+        if clip {
+            *a = a.clamp(-1.0, 1.0);
+        }
     }
     PlanOutcome { action: sequence[..da].to_vec(), sequence, mean, value: ws.elite_returns[pick], iterations: finished, iteration_time }
 }
@@ -485,7 +489,7 @@ pub fn plan_batch<R: Rng>(model: &Snapshot, cfg: &PlannerConfig, reqs: &[PlanReq
         .iter()
         .zip(dists)
         .zip(reqs.iter().zip(rngs.iter_mut()))
-        .map(|((ws, (mean, std)), (req, rng))| choose(model, req, ws, mean, &std, k, cfg.iterations, None, rng))
+        .map(|((ws, (mean, std)), (req, rng))| choose(model, req, ws, mean, &std, k, cfg.iterations, None, cfg.clip_action, rng))
         .collect())
 }
 
@@ -836,6 +840,35 @@ mod tests {
             let o = plan(&model, &cfg, &noisy, &mut rng).unwrap();
             assert!(o.action.iter().all(|a| (-1.0..=1.0).contains(a)));
         }
+    }
+
+    #[test]
+    fn unclipped_exploration_returns_the_noisy_action_that_clipping_clamps() {
+        // The toy model's best action is 1, so the elites sit at the bound and its noise
+        // pushes about half the draws past it.
+        let model = toy_model();
+        let clipped = AgentConfig::default().planner;
+        let unclipped = PlannerConfig { clip_action: false, ..clipped.clone() };
+        let obs = [0.3f32];
+        let req = PlanRequest {
+            observation: &obs,
+            warm_start: None,
+            std_floor: 0.3,
+            explore: true,
+            deadline: None,
+            abandoned: None,
+            best_effort_by: None,
+            iteration_estimate: None,
+        };
+        let mut outside = 0;
+        for seed in 0..20 {
+            let a = plan(&model, &clipped, &req, &mut rand_pcg::Pcg64::seed_from_u64(seed)).unwrap();
+            let b = plan(&model, &unclipped, &req, &mut rand_pcg::Pcg64::seed_from_u64(seed)).unwrap();
+            assert_eq!(a.action, b.action.iter().map(|v| v.clamp(-1.0, 1.0)).collect::<Vec<_>>(), "seed {seed}");
+            assert_eq!(a.sequence[1..], b.sequence[1..], "only the noisy first action differs");
+            outside += b.action.iter().filter(|v| v.abs() > 1.0).count();
+        }
+        assert!(outside >= 5, "{outside} of 20 unclipped actions outside [-1, 1]");
     }
 
     #[test]

@@ -23,7 +23,8 @@ fn apply_planner(d: &mut crate::config::PlannerConfig, p: &pb::PlannerConfig) {
         std_schedule_end,
         std_schedule_steps,
         discount,
-        correct_policy_prior
+        correct_policy_prior,
+        clip_action
     );
 }
 
@@ -154,6 +155,7 @@ impl AgentConfig {
                 std_schedule_steps: Some(p.std_schedule_steps),
                 discount: Some(p.discount),
                 correct_policy_prior: Some(p.correct_policy_prior),
+                clip_action: Some(p.clip_action),
             }),
             model: Some(pb::ModelConfig { hidden_dim: Some(self.model.hidden_dim) }),
             training: Some(pb::TrainingConfig {
@@ -218,6 +220,7 @@ impl AgentConfig {
             std_schedule_steps: p.std_schedule_steps,
             discount: p.discount,
             correct_policy_prior: p.correct_policy_prior,
+            clip_action: p.clip_action,
             hidden_dim: self.model.hidden_dim,
             batch_size: t.batch_size,
             learning_rate: t.learning_rate,

@@ -195,6 +195,7 @@ mod props {
             std_schedule_end: f[5],
             discount: f[6],
             correct_policy_prior: None,
+            clip_action: None,
         });
         let training = (proptest::collection::vec(opt_u32(), 4), proptest::collection::vec(opt_f32(), 10)).prop_map(|(u, f)| pb::TrainingConfig {
             batch_size: u[0],

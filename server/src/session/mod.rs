@@ -442,9 +442,10 @@ impl Session {
     fn planned(&self, snapshot: &Snapshot, observation: &[f32], out: &plan::PlanOutcome, configured_iterations: u32) -> PlanResult {
         let (predicted_states, predicted_rewards) = plan::predict_along(snapshot, observation, &out.sequence);
         let bounds = self.spec.bounds();
+        let clip = self.config().planner.clip_action;
         PlanResult {
-            action: bounds.denormalize(&out.action),
-            sequence: out.sequence.chunks_exact(self.spec.act_dim).flat_map(|a| bounds.denormalize(a)).collect(),
+            action: bounds.denormalize(&out.action, clip),
+            sequence: out.sequence.chunks_exact(self.spec.act_dim).flat_map(|a| bounds.denormalize(a, clip)).collect(),
             predicted_states,
             predicted_rewards,
             model_version: snapshot.version,
