@@ -7,6 +7,8 @@
 # dkl-rbf | dkl-matern32 | ...; a +prior suffix, e.g. matern32+prior, rolls the planner's
 # policy prior through the corrected model: method Matern-prior; +lsdata starts the ARD
 # lengthscales at each input's spread: method Matern-lsdata)
+# PROTOCOL=reference-unclipped runs `--protocol reference-unclipped` (the exploring action
+# applied and stored unclipped, as the reference does) into gpmpc_<METHOD>_reference-unclipped_*.
 # A seed whose log already ends with the run's summary is skipped, so a stopped matrix resumes
 # where it stopped. SIM_BRIDGE overrides the binary (default target/release/sim-bridge).
 set -euo pipefail
@@ -27,18 +29,19 @@ case "$kernel" in
   none) method=NA ;; rbf) method=RBF ;; matern32|matern) method=Matern ;; sm) method=SM ;; *) method="$kernel" ;;
 esac
 method="${prefix:-}$method$suffix"
+protocol="${PROTOCOL:-reference}"
 bin="${SIM_BRIDGE:-target/release/sim-bridge}"
 [ -x "$bin" ] || cargo build --release -p sim-bridge
 mkdir -p "results/$env_id"
 for seed in "$@"; do
-  base="results/$env_id/gpmpc_${method}_reference_${seed}"
+  base="results/$env_id/gpmpc_${method}_${protocol}_${seed}"
   if [ -f "$base.log" ] && grep -q '^CSV: ' "$base.log"; then
     echo "$base: done, skipped"
     continue
   fi
-  "$bin" run --env "$env_id" --seed "$seed" --protocol reference --kernel "$kernel" "${dkl[@]}" "${extra[@]}" --quiet \
+  "$bin" run --env "$env_id" --seed "$seed" --protocol "$protocol" --kernel "$kernel" "${dkl[@]}" "${extra[@]}" --quiet \
     --csv "$base.csv" > "$base.log" 2>&1 || { echo "$base: failed, see $base.log"; exit 1; }
   tail -n 3 "$base.log"
 done
-"$bin" plot --env "$env_id" --methods "$method" --out "results/$env_id/gpmpc_${method}_reference.png" \
-  --runs results/"$env_id"/gpmpc_"${method}"_reference_*.csv
+"$bin" plot --env "$env_id" --methods "$method" --out "results/$env_id/gpmpc_${method}_${protocol}.png" \
+  --runs results/"$env_id"/gpmpc_"${method}"_"${protocol}"_*.csv
