@@ -202,6 +202,11 @@ pub fn reference_methods(dir: &Path) -> Result<Vec<String>> {
 /// All seeds' curves of one method from `dir` (e.g. `.../curves/Pendulum-v1`), ordered by
 /// seed. `method` is matched whole: "RBF" does not pick up "dkl_RBF".
 pub fn load_reference_curves(dir: &Path, method: &str) -> Result<Vec<Vec<EpisodeRow>>> {
+    Ok(load_reference_runs(dir, method)?.into_iter().map(|(_, rows)| rows).collect())
+}
+
+/// [`load_reference_curves`] with each curve's seed, in seed order.
+pub fn load_reference_runs(dir: &Path, method: &str) -> Result<Vec<(u64, Vec<EpisodeRow>)>> {
     let mut files: Vec<(u64, PathBuf)> = std::fs::read_dir(dir)
         .with_context(|| format!("reading {}", dir.display()))?
         .filter_map(|e| e.ok())
@@ -217,7 +222,7 @@ pub fn load_reference_curves(dir: &Path, method: &str) -> Result<Vec<Vec<Episode
         bail!("no {REF_PREFIX}{method}_<SEED>.csv in {}; methods there: {}", dir.display(), reference_methods(dir)?.join(", "));
     }
     files.sort();
-    files.iter().map(|(_, p)| read_metrics_csv(p)).collect()
+    files.into_iter().map(|(seed, p)| Ok((seed, read_metrics_csv(&p)?))).collect()
 }
 
 /// Cumulative maximum of `episode_reward` (NaN rewards are passed over).
