@@ -850,16 +850,7 @@ mod tests {
         let clipped = AgentConfig::default().planner;
         let unclipped = PlannerConfig { clip_action: false, ..clipped.clone() };
         let obs = [0.3f32];
-        let req = PlanRequest {
-            observation: &obs,
-            warm_start: None,
-            std_floor: 0.3,
-            explore: true,
-            deadline: None,
-            abandoned: None,
-            best_effort_by: None,
-            iteration_estimate: None,
-        };
+        let req = PlanRequest { std_floor: 0.3, ..request(&obs, true) };
         let mut outside = 0;
         for seed in 0..20 {
             let a = plan(&model, &clipped, &req, &mut rand_pcg::Pcg64::seed_from_u64(seed)).unwrap();
