@@ -15,7 +15,7 @@ use parking_lot::{Mutex, RwLock};
 use rand::{Rng, RngCore, SeedableRng};
 use rand_pcg::Pcg64;
 
-use crate::config::{AgentConfig, TrainingConfig};
+use crate::config::{AgentConfig, PlannerConfig, TrainingConfig};
 use crate::cost::{Budget, OverBudget, SessionCost};
 use crate::plan::{self, PlanError, PlanRequest};
 use crate::store::LogError;
@@ -344,7 +344,7 @@ impl Session {
             if let Some(t) = out.iteration_time {
                 self.record_iteration_time(t);
             }
-            let result = self.planned(&snapshot, observation, &out, cfg.planner.iterations);
+            let result = self.planned(&snapshot, observation, &out, &cfg.planner);
             self.planner.lock().warm_start = Some(out.mean);
             result
         };
@@ -384,7 +384,7 @@ impl Session {
                 })
                 .collect();
             let outs = plan::plan_batch(&snapshot, &cfg.planner, &reqs, &mut rngs)?;
-            outs.iter().zip(observations).map(|(out, o)| self.planned(&snapshot, o, out, cfg.planner.iterations)).collect()
+            outs.iter().zip(observations).map(|(out, o)| self.planned(&snapshot, o, out, &cfg.planner)).collect()
         };
         let elapsed = started.elapsed();
         self.latencies.lock().record(elapsed.as_micros() as u64);
@@ -435,14 +435,15 @@ impl Session {
     pub fn policy_action(&self, observation: &[f32]) -> PlanResult {
         let snapshot = self.training.snapshot();
         let cfg = self.config();
-        self.planned(&snapshot, observation, &plan::policy_fallback(&snapshot, &cfg.planner, observation), cfg.planner.iterations)
+        self.planned(&snapshot, observation, &plan::policy_fallback(&snapshot, &cfg.planner, observation), &cfg.planner)
     }
 
-    /// A planner outcome in the session's bounds, with the model's predictions along it.
-    fn planned(&self, snapshot: &Snapshot, observation: &[f32], out: &plan::PlanOutcome, configured_iterations: u32) -> PlanResult {
+    /// A planner outcome in the session's bounds, with the model's predictions along it;
+    /// `planner` is the configuration the plan ran with.
+    fn planned(&self, snapshot: &Snapshot, observation: &[f32], out: &plan::PlanOutcome, planner: &PlannerConfig) -> PlanResult {
         let (predicted_states, predicted_rewards) = plan::predict_along(snapshot, observation, &out.sequence);
         let bounds = self.spec.bounds();
-        let clip = self.config().planner.clip_action;
+        let clip = planner.clip_action;
         PlanResult {
             action: bounds.denormalize(&out.action, clip),
             sequence: out.sequence.chunks_exact(self.spec.act_dim).flat_map(|a| bounds.denormalize(a, clip)).collect(),
@@ -453,7 +454,7 @@ impl Session {
             value: out.value,
             random: false,
             iterations: out.iterations,
-            cut_short: out.iterations < configured_iterations,
+            cut_short: out.iterations < planner.iterations,
         }
     }
 
