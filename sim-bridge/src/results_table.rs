@@ -49,6 +49,7 @@ fn machine_of(csv: &Path) -> Option<String> {
 }
 
 /// One run's figures.
+#[derive(Clone)]
 struct RunStats {
     best: f64,
     last10: f64,
@@ -170,8 +171,11 @@ pub fn table(results: &Path, reference: &Path) -> Result<String> {
     for runs in groups.values_mut() {
         runs.sort_by_key(|(seed, _)| *seed);
     }
+    // The reference's runs of each task and method, read once for both tables that use them.
+    let theirs: BTreeMap<(String, String), Vec<(u64, RunStats)>> =
+        groups.keys().map(|(env, method, _)| ((env.clone(), method.clone()), reference_stats(reference, env, method))).collect();
     let paired = paired_with_baseline(&groups);
-    let against_reference = paired_with_reference(&groups, reference);
+    let against_reference = paired_with_reference(&groups, &theirs);
     let mut out = String::new();
     out.push_str("| task | method | protocol | seeds | best-so-far at the last episode | mean of the last 10 episodes | mean of all episodes | held-out H-step state MSE, MLP | the same, MLP + GP | wall s | wall / our TD-MPC | reference seeds | reference best-so-far | reference last 10 | reference all | reference wall s |\n");
     out.push_str("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n");
@@ -187,7 +191,7 @@ pub fn table(results: &Path, reference: &Path) -> Result<String> {
             Some(b) if one_machine => format!("{:.2}", mean_wall / b),
             _ => "—".into(),
         };
-        let reference_runs: Vec<RunStats> = reference_stats(reference, &env, &method).into_iter().map(|(_, s)| s).collect();
+        let reference_runs: Vec<RunStats> = theirs[&(env.clone(), method.clone())].iter().map(|(_, s)| s.clone()).collect();
         let [rb, rl, ra, rw] = if reference_runs.is_empty() { ["—".to_string(), "—".into(), "—".into(), "—".into()] } else { cells(&reference_runs) };
         let rn = if reference_runs.is_empty() { "—".to_string() } else { reference_runs.len().to_string() };
         out.push_str(&format!(
@@ -212,7 +216,7 @@ fn reference_stats(reference: &Path, env: &str, method: &str) -> Vec<(u64, RunSt
 /// envs reproduce Gymnasium's seeded resets bit for bit, so a seed's runs of both start every
 /// episode from the same state: the difference per seed is like for like, and a gap that
 /// recurs over seeds and methods points at the implementation rather than at the starts.
-fn paired_with_reference(groups: &Groups, reference: &Path) -> String {
+fn paired_with_reference(groups: &Groups, theirs: &BTreeMap<(String, String), Vec<(u64, RunStats)>>) -> String {
     let mut out = String::from(
         "Against the reference's runs of the same method and seed (the same initial states), per seed ours minus the reference's:\n\n| task | method | protocol | seeds paired | best-so-far, ours − reference | seeds ahead | mean of all episodes, ours − reference |\n|---|---|---|---|---|---|---|\n",
     );
@@ -220,7 +224,7 @@ fn paired_with_reference(groups: &Groups, reference: &Path) -> String {
         if !protocol.starts_with("reference") {
             continue;
         }
-        let theirs = reference_stats(reference, env, method);
+        let theirs = &theirs[&(env.clone(), method.clone())];
         let pairs: Vec<(u64, &RunStats, &RunStats)> =
             runs.iter().filter_map(|(seed, ours)| theirs.iter().find(|(s, _)| s == seed).map(|(_, r)| (*seed, ours, r))).collect();
         if pairs.is_empty() {
