@@ -57,6 +57,7 @@ struct Row {
     total_time: f64,
     episode_reward: f64,
     num_inducing_points: u64,
+    protocol: String,
 }
 
 /// Reads the metrics CSV, checking its header (the reference's six columns, then ours) and
@@ -74,7 +75,7 @@ fn read_csv(path: &Path) -> Vec<Row> {
             assert!(f[7..].iter().all(|v| v.is_empty() || v.parse::<f64>().is_ok_and(f64::is_finite)), "{l:?}");
             let p = |i: usize| f[i].parse::<u64>().unwrap_or_else(|e| panic!("{l:?} field {i}: {e}"));
             let x = |i: usize| f[i].parse::<f64>().unwrap_or_else(|e| panic!("{l:?} field {i}: {e}"));
-            Row { episode: p(0), step: p(1), env_step: p(2), total_time: x(3), episode_reward: x(4), num_inducing_points: p(5) }
+            Row { episode: p(0), step: p(1), env_step: p(2), total_time: x(3), episode_reward: x(4), num_inducing_points: p(5), protocol: f[6].to_string() }
         })
         .collect()
 }
@@ -177,14 +178,6 @@ fn lockstep_runs_are_reproducible_for_a_seed() {
     assert_ne!(ra, rc, "seeds 3 and 4 gave the same rewards");
 }
 
-/// The protocol column of a run CSV, one value for the whole run.
-fn protocol_of(path: &Path) -> String {
-    let text = std::fs::read_to_string(path).unwrap();
-    let values: std::collections::BTreeSet<String> = text.lines().skip(1).map(|l| l.split(',').nth(6).unwrap().to_string()).collect();
-    assert_eq!(values.len(), 1, "{text}");
-    values.into_iter().next().unwrap()
-}
-
 #[test]
 fn the_unclipped_reference_protocol_applies_the_noisy_action_as_given() {
     // Pendulum clips its torque at ±2 and the reference protocol's bounds are ±1: the same
@@ -196,10 +189,11 @@ fn the_unclipped_reference_protocol_applies_the_noisy_action_as_given() {
     let ob = sim_bridge(b.path(), &small_run(), &["--protocol", "reference-unclipped"]);
     assert!(ob.status.success(), "{}", text(&ob));
     assert!(String::from_utf8_lossy(&ob.stderr).contains("protocol reference-unclipped"), "{}", text(&ob));
-    assert_eq!(protocol_of(&a.join("run.csv")), "reference");
-    assert_eq!(protocol_of(&b.join("run.csv")), "reference-unclipped");
-    let ra: Vec<f64> = check_run_csv(&a.join("run.csv")).iter().map(|r| r.episode_reward).collect();
-    let rb: Vec<f64> = check_run_csv(&b.join("run.csv")).iter().map(|r| r.episode_reward).collect();
+    let (rows_a, rows_b) = (check_run_csv(&a.join("run.csv")), check_run_csv(&b.join("run.csv")));
+    assert!(rows_a.iter().all(|r| r.protocol == "reference"), "{rows_a:?}");
+    assert!(rows_b.iter().all(|r| r.protocol == "reference-unclipped"), "{rows_b:?}");
+    let ra: Vec<f64> = rows_a.iter().map(|r| r.episode_reward).collect();
+    let rb: Vec<f64> = rows_b.iter().map(|r| r.episode_reward).collect();
     assert_eq!(ra[0], rb[0], "the seeding episodes differ");
     assert_ne!(ra[1], rb[1], "the planned episode applied the same actions clipped and unclipped");
 }
