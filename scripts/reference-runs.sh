@@ -6,7 +6,8 @@
 # Usage: scripts/reference-runs.sh ENV KERNEL SEED...   (KERNEL: none | rbf | matern32 | ... |
 # dkl-rbf | dkl-matern32 | ...; a +prior suffix, e.g. matern32+prior, rolls the planner's
 # policy prior through the corrected model: method Matern-prior; +lsdata starts the ARD
-# lengthscales at each input's spread: method Matern-lsdata)
+# lengthscales at each input's spread: method Matern-lsdata; +softplus steps the
+# hyperparameters in GPyTorch's raw softplus coordinates: method RBF-softplus)
 # PROTOCOL=reference-unclipped runs `--protocol reference-unclipped` (the exploring action
 # applied and stored unclipped, as the reference does) into gpmpc_<METHOD>_reference-unclipped_*.
 # A seed whose log already ends with the run's summary is skipped, so a stopped matrix resumes
@@ -21,6 +22,8 @@ if [[ "$kernel" == *+prior ]]; then
   kernel="${kernel%+prior}"; extra=(--correct-policy-prior); suffix=-prior
 elif [[ "$kernel" == *+lsdata ]]; then
   kernel="${kernel%+lsdata}"; extra=(--lengthscales-from-data); suffix=-lsdata
+elif [[ "$kernel" == *+softplus ]]; then
+  kernel="${kernel%+softplus}"; extra=(--softplus-hyperparameters); suffix=-softplus
 fi
 if [[ "$kernel" == dkl-* ]]; then
   kernel="${kernel#dkl-}"; dkl=(--dkl-latent 3); prefix=dkl_

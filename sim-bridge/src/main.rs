@@ -185,6 +185,10 @@ struct RunArgs {
     /// reference starts every input at 0.693).
     #[arg(long)]
     lengthscales_from_data: bool,
+    /// Step the GP hyperparameters in GPyTorch's raw softplus coordinates, as the reference
+    /// does (default: their logs).
+    #[arg(long)]
+    softplus_hyperparameters: bool,
     #[arg(long, value_enum, default_value_t = Protocol::Gpmpc)]
     protocol: Protocol,
     #[arg(long, value_enum, default_value_t = ResetProtocol::SameSeed)]
@@ -315,6 +319,7 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
     }
     file.agent.planner.correct_policy_prior |= args.correct_policy_prior;
     file.agent.gp.lengthscales_from_data |= args.lengthscales_from_data;
+    file.agent.gp.softplus_hyperparameters |= args.softplus_hyperparameters;
     if let Some(m) = &args.mode {
         file.agent.mode = if m == "lockstep" { Mode::Lockstep } else { Mode::Realtime };
     } else if args.realtime {
@@ -379,7 +384,7 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
         Protocol::Reference | Protocol::ReferenceUnclipped => (vec![-1.0; env.action_dim()], vec![1.0; env.action_dim()]),
     };
     errln!(
-        "{} seed {}: protocol {protocol} (action bounds low {:?} high {:?}, updates {}, {reset} resets), kernel {}{}{}{}{}",
+        "{} seed {}: protocol {protocol} (action bounds low {:?} high {:?}, updates {}, {reset} resets), kernel {}{}{}{}{}{}",
         args.env,
         args.seed,
         action_low,
@@ -392,6 +397,7 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
         },
         if file.agent.planner.correct_policy_prior { ", policy prior rolled through the corrected model" } else { "" },
         if file.agent.gp.lengthscales_from_data { ", lengthscales from the data" } else { "" },
+        if file.agent.gp.softplus_hyperparameters { ", hyperparameters stepped in softplus coordinates" } else { "" },
         if file.agent.planner.clip_action { "" } else { ", exploring actions unclipped" }
     );
     if embedded.is_some() {

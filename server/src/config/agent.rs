@@ -214,6 +214,10 @@ pub struct GpConfig {
     /// hyperparameter step's subsample (false: GPyTorch's 0.693 for every input, the
     /// reference's, which on raw inputs of unequal scales starts far from any fit).
     pub lengthscales_from_data: bool,
+    /// Adam steps each positive hyperparameter (output scale, lengthscales, noise above its
+    /// floor) in GPyTorch's raw coordinate softplus⁻¹(θ), as the reference does (false: in
+    /// log θ, where a step scales θ by the same factor at every size).
+    pub softplus_hyperparameters: bool,
     /// Deep kernel learning: features per output from a shared extractor (0: the GPs take
     /// the raw state-action row; the reference's DKL uses 3, its `pendulum_dkl_2d` 2).
     pub dkl_latent_dim: u32,
@@ -237,6 +241,7 @@ impl Default for GpConfig {
             hyper_steps_per_update: 1,
             per_output_inducing: false,
             lengthscales_from_data: false,
+            softplus_hyperparameters: false,
             dkl_latent_dim: 0,
             dkl_hidden_dim: 256,
             dkl_weight_decay: 0.0,

@@ -251,12 +251,10 @@ impl DeepKernel {
         let (results, mut grad) = self.loss_grads(&model.gps, x, y, parallel);
         let all_ok = results.iter().all(|r| r.is_ok());
         let mut out = Vec::with_capacity(results.len());
+        let space = model.space;
         for ((gp, adam), r) in model.gps.iter_mut().zip(model.adams.iter_mut()).zip(results) {
             out.push(r.map(|(mll, g)| {
-                let neg: Vec<f64> = g.iter().map(|v| -v).collect();
-                let mut p = gp.params();
-                adam.step(&mut p, &neg);
-                gp.set_params(&p);
+                gp.ascend(adam, space, &g);
                 mll
             }));
         }
@@ -402,7 +400,7 @@ mod tests {
             let deep_x: Vec<_> = (0..b).map(|o| feature_slice(feats.as_ref(), o, latent)).collect();
             let (dc, _) = refit_per_output(&mut deep, &deep_x, y.as_ref(), &cfg, &mut Pcg64Mcg::seed_from_u64(9)).unwrap();
             for o in 0..b {
-                let mut single = MultiOutputGp { gps: vec![plain.gps[o].clone()], adams: vec![plain.adams[o].clone()] };
+                let mut single = MultiOutputGp { gps: vec![plain.gps[o].clone()], adams: vec![plain.adams[o].clone()], space: plain.space };
                 let yo = Mat::from_fn(n, 1, |i, _| y[(i, o)]);
                 let (pc, _) = refit(&mut single, feature_slice(projected.as_ref(), o, latent), yo.as_ref(), &cfg, &mut Pcg64Mcg::seed_from_u64(9)).unwrap();
                 let q = Mat::from_fn(15, latent, |_, _| rng.random_range(-1.0..1.0));

@@ -181,15 +181,42 @@ impl ExactGp {
         Ok((mll, grad, grad_x))
     }
 
-    /// One Adam step maximising the MLL (minimising −MLL, as torch does); returns the MLL at
-    /// the parameters before the step. On error the parameters are left unchanged.
-    pub fn adam_step(&mut self, adam: &mut Adam, x: MatRef<'_, f64>, y: &[f64]) -> Result<f64, GpError> {
+    /// One Adam step maximising the MLL (minimising −MLL, as torch does) in `space`; returns
+    /// the MLL at the parameters before the step. On error the parameters are left unchanged.
+    pub fn adam_step(&mut self, adam: &mut Adam, space: HyperSpace, x: MatRef<'_, f64>, y: &[f64]) -> Result<f64, GpError> {
         let (mll, grad) = self.mll_grad(x, y)?;
-        let neg: Vec<f64> = grad.iter().map(|g| -g).collect();
-        let mut p = self.params();
-        adam.step(&mut p, &neg);
-        self.set_params(&p);
+        self.ascend(adam, space, &grad);
         Ok(mll)
+    }
+
+    /// One Adam step up `grad`, the MLL's gradient with respect to [`ExactGp::params`], taken
+    /// in `space`'s coordinates (Adam's moments live there).
+    pub fn ascend(&mut self, adam: &mut Adam, space: HyperSpace, grad: &[f64]) {
+        let mean = self.kernel.num_params();
+        let mut p = self.params();
+        let mut neg: Vec<f64> = grad.iter().map(|g| -g).collect();
+        if space == HyperSpace::Log {
+            adam.step(&mut p, &neg);
+            self.set_params(&p);
+            return;
+        }
+        // Every parameter but the mean is the log of a positive θ; GPyTorch holds
+        // raw = softplus⁻¹(θ), so ∂/∂raw = ∂/∂log θ · sigmoid(raw) / θ, sigmoid(raw) = 1 − e^−θ.
+        for (i, (v, g)) in p.iter_mut().zip(neg.iter_mut()).enumerate() {
+            if i != mean {
+                let theta = v.exp();
+                *g *= -(-theta).exp_m1() / theta;
+                *v = inverse_softplus(theta);
+            }
+        }
+        adam.step(&mut p, &neg);
+        for (i, v) in p.iter_mut().enumerate() {
+            if i != mean {
+                // The floor keeps a parameter Adam drove to softplus's underflow finite.
+                *v = softplus(*v).max(f64::MIN_POSITIVE).ln();
+            }
+        }
+        self.set_params(&p);
     }
 
     /// Conditions on (X, y) for exact posterior predictions.
@@ -203,6 +230,33 @@ impl ExactGp {
         }
         Ok(ExactPosterior { kernel: self.kernel.clone(), mean: self.mean, x: self.kernel.prepare(x), chol, alpha })
     }
+}
+
+/// The coordinates Adam steps an exact GP's positive hyperparameters in (the mean is always
+/// stepped as it is).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum HyperSpace {
+    /// Their logs: a step moves θ by a factor, the same for every scale.
+    #[default]
+    Log,
+    /// GPyTorch's raw parameters, θ = softplus(raw) (the noise: 1e-4 + softplus(raw)), as the
+    /// reference steps them: a step moves a θ above ~1 by about the learning rate, so a
+    /// lengthscale that must grow grows linearly, not geometrically.
+    Softplus,
+}
+
+/// ln(1 + eˣ) without overflow.
+fn softplus(x: f64) -> f64 {
+    if x > 0.0 {
+        x + (-x).exp().ln_1p()
+    } else {
+        x.exp().ln_1p()
+    }
+}
+
+/// softplus⁻¹(θ) = ln(e^θ − 1) for θ > 0, without overflow.
+fn inverse_softplus(theta: f64) -> f64 {
+    theta + (-(-theta).exp_m1()).ln()
 }
 
 /// (1/n)(−½ rᵀα − ½ log|K̂| − n/2 log 2π).
@@ -304,6 +358,8 @@ impl Adam {
 pub struct MultiOutputGp {
     pub gps: Vec<ExactGp>,
     pub adams: Vec<Adam>,
+    /// Where Adam steps every GP's hyperparameters.
+    pub space: HyperSpace,
 }
 
 impl MultiOutputGp {
@@ -311,7 +367,7 @@ impl MultiOutputGp {
     pub fn new(kernel: Kernel, outputs: usize, lr: f64) -> Self {
         let gp = ExactGp::new(kernel);
         let adams = (0..outputs).map(|_| Adam::new(gp.num_params(), lr)).collect();
-        Self { gps: vec![gp; outputs], adams }
+        Self { gps: vec![gp; outputs], adams, space: HyperSpace::Log }
     }
 
     pub fn outputs(&self) -> usize {
@@ -333,9 +389,10 @@ impl MultiOutputGp {
     pub fn adam_step_per_output(&mut self, xs: &[MatRef<'_, f64>], y: MatRef<'_, f64>, parallel: bool) -> Vec<Result<f64, GpError>> {
         assert_eq!(y.ncols(), self.outputs(), "one target column per output");
         assert_eq!(xs.len(), self.outputs(), "one input matrix per output");
+        let space = self.space;
         let step = |((gp, adam), b): ((&mut ExactGp, &mut Adam), usize)| {
             let yb: Vec<f64> = (0..y.nrows()).map(|i| y[(i, b)]).collect();
-            gp.adam_step(adam, xs[b], &yb)
+            gp.adam_step(adam, space, xs[b], &yb)
         };
         if parallel {
             self.gps.par_iter_mut().zip(self.adams.par_iter_mut()).zip(0..xs.len()).map(step).collect()
@@ -496,11 +553,47 @@ pub(crate) mod tests {
         let mut adam = Adam::new(gp.num_params(), 0.05);
         let first = gp.mll(x.as_ref(), &y).unwrap();
         for _ in 0..150 {
-            gp.adam_step(&mut adam, x.as_ref(), &y).unwrap();
+            gp.adam_step(&mut adam, HyperSpace::Log, x.as_ref(), &y).unwrap();
         }
         let last = gp.mll(x.as_ref(), &y).unwrap();
         assert!(last > first + 0.3, "mll {first} -> {last}");
         assert!(gp.noise() < 0.1, "noise should fall toward the data's 0.05/√3 level, got {}", gp.noise());
+    }
+
+    #[test]
+    fn softplus_steps_are_torchs_adam_on_gpytorchs_raw_parameters() {
+        // GPyTorch's parameters of the same GP: raw = softplus⁻¹(θ) for the output scale,
+        // lengthscales and noise − 1e-4, the mean as it is; torch's Adam steps them on the
+        // gradient of −MLL with respect to raw (by the chain rule through θ = softplus(raw)).
+        let (x, y) = toy_data(24, 2, 21);
+        let mut gp = gp_with(KernelKind::Matern32, 2, 8);
+        let mean = gp.kernel.num_params();
+        let sp = |r: f64| (1.0 + r.exp()).ln();
+        let mut raw: Vec<f64> = gp.params().iter().enumerate().map(|(i, &v)| if i == mean { v } else { v.exp().exp_m1().ln() }).collect();
+        let mut adam = Adam::new(gp.num_params(), 0.05);
+        let mut torch = Adam::new(gp.num_params(), 0.05);
+        for _ in 0..3 {
+            let (_, grad) = gp.mll_grad(x.as_ref(), &y).unwrap();
+            // ∂MLL/∂raw = ∂MLL/∂log θ · (dθ/draw) / θ with dθ/draw = e^raw / (1 + e^raw).
+            let neg: Vec<f64> =
+                grad.iter().zip(&raw).enumerate().map(|(i, (g, &r))| if i == mean { -g } else { -g * (r.exp() / (1.0 + r.exp())) / sp(r) }).collect();
+            torch.step(&mut raw, &neg);
+            gp.adam_step(&mut adam, HyperSpace::Softplus, x.as_ref(), &y).unwrap();
+            for (i, (&p, &r)) in gp.params().iter().zip(&raw).enumerate() {
+                let want = if i == mean { r } else { sp(r).ln() };
+                assert!((p - want).abs() < 1e-12, "{}: {p} vs {want}", gp.param_names()[i]);
+            }
+        }
+        // The two coordinates give different steps from the same start (not a relabelling).
+        let mut logs = gp_with(KernelKind::Matern32, 2, 8);
+        logs.adam_step(&mut Adam::new(logs.num_params(), 0.05), HyperSpace::Log, x.as_ref(), &y).unwrap();
+        let mut soft = gp_with(KernelKind::Matern32, 2, 8);
+        soft.adam_step(&mut Adam::new(soft.num_params(), 0.05), HyperSpace::Softplus, x.as_ref(), &y).unwrap();
+        assert!((logs.params()[1] - soft.params()[1]).abs() > 1e-3, "{:?} vs {:?}", logs.params(), soft.params());
+        // Far out on either side the transforms stay finite and invert each other.
+        for theta in [1e-30, 1e-8, 0.693, 5.0, 800.0] {
+            assert!((softplus(inverse_softplus(theta)) / theta - 1.0).abs() < 1e-12, "θ = {theta}");
+        }
     }
 
     #[test]
@@ -523,7 +616,7 @@ pub(crate) mod tests {
         huge.set_params(&p);
         let mut adam = Adam::new(huge.num_params(), 0.1);
         let before = huge.params();
-        assert!(huge.adam_step(&mut adam, x.as_ref(), &y).is_err());
+        assert!(huge.adam_step(&mut adam, HyperSpace::Log, x.as_ref(), &y).is_err());
         assert_eq!(huge.params(), before);
         assert!(gp.mll(x.as_ref().subrows(0, 0), &[]).is_err());
     }
@@ -538,7 +631,7 @@ pub(crate) mod tests {
             let res = multi.adam_step(x.as_ref(), y.as_ref(), step % 2 == 1);
             for (b, (gp, adam)) in singles.iter_mut().enumerate() {
                 let yb: Vec<f64> = (0..30).map(|i| y[(i, b)]).collect();
-                let m = gp.adam_step(adam, x.as_ref(), &yb).unwrap();
+                let m = gp.adam_step(adam, HyperSpace::Log, x.as_ref(), &yb).unwrap();
                 assert_eq!(res[b].as_ref().unwrap(), &m);
                 assert_eq!(gp.params(), multi.gps[b].params());
             }

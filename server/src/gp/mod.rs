@@ -25,7 +25,7 @@ pub mod refit;
 
 pub use cache::{CacheOptions, VariationalCache};
 pub use dkl::{feature_slice, DeepKernel, FeatureExtractor};
-pub use exact::{Adam, ExactGp, ExactPosterior, MultiOutputGp, NOISE_FLOOR};
+pub use exact::{Adam, ExactGp, ExactPosterior, HyperSpace, MultiOutputGp, NOISE_FLOOR};
 pub use inducing::{farthest_point_sampling, pivoted_cholesky, pivoted_cholesky_kernel, pivoted_cholesky_shared, PivotedCholesky};
 pub use kernel::{Kernel, KernelKind, MAX_SM_COMPONENTS};
 pub use linalg::{psd_safe_cholesky, Cholesky, GpError, JitterLadder};

@@ -43,7 +43,7 @@ impl AgentConfig {
     pub fn with_runtime_changes(&self, c: &pb::AgentConfig) -> Result<Self, ConfigError> {
         let fixed = c.model.as_ref().and_then(|m| first_set!(m, "model": hidden_dim))
             .or_else(|| c.training.as_ref().and_then(|t| first_set!(t, "training": batch_size, learning_rate, grad_clip_norm, tau, rho, reward_coef, value_coef, consistency_coef, per_alpha, per_beta, seed_steps, initial_updates, updates_per_step, replay_capacity, update_schedule)))
-            .or_else(|| c.gp.as_ref().and_then(|g| first_set!(g, "gp": kernel, num_inducing_points, error_tolerance, mll_subsample, fps_candidates, refit_every, learning_rate, hyper_steps_per_update, per_output_inducing, lengthscales_from_data, dkl_latent_dim, dkl_hidden_dim, dkl_weight_decay)));
+            .or_else(|| c.gp.as_ref().and_then(|g| first_set!(g, "gp": kernel, num_inducing_points, error_tolerance, mll_subsample, fps_candidates, refit_every, learning_rate, hyper_steps_per_update, per_output_inducing, lengthscales_from_data, softplus_hyperparameters, dkl_latent_dim, dkl_hidden_dim, dkl_weight_decay)));
         if let Some(field) = fixed {
             return Err(ConfigError::new(field, "cannot change while the session serves (it shapes or trains the model); create a new session for it"));
         }
@@ -116,6 +116,7 @@ impl AgentConfig {
                     hyper_steps_per_update,
                     per_output_inducing,
                     lengthscales_from_data,
+                    softplus_hyperparameters,
                     dkl_latent_dim,
                     dkl_hidden_dim,
                     dkl_weight_decay
@@ -187,6 +188,7 @@ impl AgentConfig {
                 hyper_steps_per_update: Some(self.gp.hyper_steps_per_update),
                 per_output_inducing: Some(self.gp.per_output_inducing),
                 lengthscales_from_data: Some(self.gp.lengthscales_from_data),
+                softplus_hyperparameters: Some(self.gp.softplus_hyperparameters),
                 dkl_latent_dim: Some(self.gp.dkl_latent_dim),
                 dkl_hidden_dim: Some(self.gp.dkl_hidden_dim),
                 dkl_weight_decay: Some(self.gp.dkl_weight_decay),
@@ -248,6 +250,7 @@ impl AgentConfig {
             gp_hyper_steps_per_update: self.gp.hyper_steps_per_update,
             gp_per_output_inducing: self.gp.per_output_inducing,
             gp_lengthscales_from_data: self.gp.lengthscales_from_data,
+            gp_softplus_hyperparameters: self.gp.softplus_hyperparameters,
             gp_dkl_latent_dim: self.gp.dkl_latent_dim,
             gp_dkl_hidden_dim: self.gp.dkl_hidden_dim,
             gp_dkl_weight_decay: self.gp.dkl_weight_decay,

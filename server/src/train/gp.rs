@@ -20,7 +20,8 @@ use serde::{Deserialize, Serialize};
 use super::replay::ReplayBuffer;
 use crate::config::GpConfig;
 use crate::gp::{
-    psd_safe_cholesky, refit, refit_per_output, CacheOptions, DeepKernel, GpError, InducingMode, Kernel, KernelKind, MultiOutputGp, RefitConfig, RefitReport,
+    psd_safe_cholesky, refit, refit_per_output, CacheOptions, DeepKernel, GpError, HyperSpace, InducingMode, Kernel, KernelKind, MultiOutputGp, RefitConfig,
+    RefitReport,
 };
 use crate::world::correction::Correction;
 use crate::world::infer::MlpScratch;
@@ -123,8 +124,10 @@ impl GpFitter {
             DeepKernel::new(in_dim, cfg.dkl_hidden_dim as usize, latent, outputs, cfg.learning_rate, cfg.dkl_weight_decay, &mut init)
         });
         let kernel_dim = if latent > 0 { latent } else { in_dim };
+        let mut model = MultiOutputGp::new(Kernel::new(kind, kernel_dim), outputs, cfg.learning_rate);
+        model.space = if cfg.softplus_hyperparameters { HyperSpace::Softplus } else { HyperSpace::Log };
         Self {
-            model: MultiOutputGp::new(Kernel::new(kind, kernel_dim), outputs, cfg.learning_rate),
+            model,
             dkl,
             refit_cfg,
             subsample: cfg.mll_subsample as usize,
