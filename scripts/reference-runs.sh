@@ -31,7 +31,9 @@ fi
 case "$kernel" in
   none) method=NA ;; rbf) method=RBF ;; matern32|matern) method=Matern ;; sm) method=SM ;; *) method="$kernel" ;;
 esac
-method="${prefix:-}$method$suffix"
+# A variant's plot stands beside the reference's runs of the method it varies.
+reference_method="${prefix:-}$method"
+method="$reference_method$suffix"
 protocol="${PROTOCOL:-reference}"
 bin="${SIM_BRIDGE:-target/release/sim-bridge}"
 [ -x "$bin" ] || cargo build --release -p sim-bridge
@@ -46,5 +48,5 @@ for seed in "$@"; do
     --csv "$base.csv" > "$base.log" 2>&1 || { echo "$base: failed, see $base.log"; exit 1; }
   tail -n 3 "$base.log"
 done
-"$bin" plot --env "$env_id" --methods "$method" --out "results/$env_id/gpmpc_${method}_${protocol}.png" \
+"$bin" plot --env "$env_id" --methods "$reference_method" --out "results/$env_id/gpmpc_${method}_${protocol}.png" \
   --runs results/"$env_id"/gpmpc_"${method}"_"${protocol}"_*.csv

@@ -570,6 +570,9 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
         status.plan_latency_p50_us,
         status.plan_latency_p99_us
     );
+    if let Some(gp) = status.gp.as_ref().filter(|g| !g.noise.is_empty()) {
+        outln!("{}", gp_hyperparameters_line(gp));
+    }
     if args.realtime {
         outln!("realtime pacing: {:.1} ms per decision, {missed_deadlines} of {sent} deadlines missed (previous action held)", period.as_secs_f64() * 1e3);
     }
@@ -697,6 +700,21 @@ fn summarize(label: &str, runs: &[&[EpisodeRow]]) {
         mean(|x| x.2),
         finals.len()
     );
+}
+
+/// The last refit's hyperparameters, one figure per output (next-state dimensions, then the
+/// reward): what the held-out error alone cannot say about why a correction helps or not.
+fn gp_hyperparameters_line(gp: &proto::GpStatus) -> String {
+    let list = |v: &[f64]| v.iter().map(|x| format!("{x:.2e}")).collect::<Vec<_>>().join(" ");
+    let mut line =
+        format!("GP hyperparameters at the last refit, per output (next state, then reward): noise {}; outputscale {}", list(&gp.noise), list(&gp.outputscale));
+    let k = gp.lengthscale_inputs as usize;
+    if k > 0 {
+        let (min, max): (Vec<f64>, Vec<f64>) =
+            gp.lengthscales.chunks(k).map(|l| l.iter().fold((f64::INFINITY, 0.0f64), |(lo, hi), &x| (lo.min(x), hi.max(x)))).unzip();
+        line += &format!("; lengthscales over the {k} inputs, smallest {}; largest {}", list(&min), list(&max));
+    }
+    line
 }
 
 fn plot_runs(env: &str, runs: &[PathBuf], out: &Path, methods: &[String], reference_dir: &Path) -> anyhow::Result<()> {

@@ -251,10 +251,17 @@ async fn lockstep_plans_wait_for_the_trainer() {
 }
 
 /// A GP-corrected lockstep session: a refit follows every episode end and the plan that opens
-/// the next episode waits for it; status reports it; plans stay finite and inside the bounds.
+/// the next episode waits for it; status reports it and the hyperparameters it used; plans
+/// stay finite and inside the bounds. Its hyperparameters step in softplus coordinates.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn gp_corrected_lockstep_session_refits_after_each_episode() {
-    let gp = proto::GpConfig { kernel: Some("matern32".into()), num_inducing_points: Some(24), mll_subsample: Some(32), ..Default::default() };
+    let gp = proto::GpConfig {
+        kernel: Some("matern32".into()),
+        num_inducing_points: Some(24),
+        mll_subsample: Some(32),
+        softplus_hyperparameters: Some(true),
+        ..Default::default()
+    };
     refits_after_each_episode(gp, "gp-lock").await;
 }
 
@@ -296,9 +303,12 @@ async fn refits_after_each_episode(gp: proto::GpConfig, name: &str) {
     let created = c.create_session(pendulum_spec(name, cfg)).await.unwrap();
     let eff = created.config.as_ref().unwrap();
     assert_eq!(
-        (eff.gp_kernel.as_str(), eff.gp_dkl_latent_dim, eff.gp_dkl_hidden_dim),
-        (gp.kernel.as_deref().unwrap(), gp.dkl_latent_dim.unwrap_or(0), gp.dkl_hidden_dim.unwrap_or(256))
+        (eff.gp_kernel.as_str(), eff.gp_dkl_latent_dim, eff.gp_dkl_hidden_dim, eff.gp_softplus_hyperparameters),
+        (gp.kernel.as_deref().unwrap(), gp.dkl_latent_dim.unwrap_or(0), gp.dkl_hidden_dim.unwrap_or(256), gp.softplus_hyperparameters.unwrap_or(false))
     );
+    // Each output's kernel sees the state-action row (3 + 1), or its deep-kernel features.
+    let inputs = gp.dkl_latent_dim.unwrap_or(4);
+    let mut previous: Option<proto::GpStatus> = None;
     let id = created.session_id;
     let status = c.status(&id).await.unwrap();
     let gp = status.gp.expect("a GP session reports its correction");
@@ -332,6 +342,14 @@ async fn refits_after_each_episode(gp: proto::GpConfig, name: &str) {
         assert_eq!(gp.num_inducing_points.len(), 4, "3 next-state outputs + reward");
         assert!(gp.num_inducing_points.iter().all(|&m| (1..=24).contains(&m)), "{gp:?}");
         assert!(gp.last_refit_seconds > 0.0 && gp.last_mll.is_finite(), "{gp:?}");
+        assert_eq!((gp.noise.len(), gp.outputscale.len(), gp.lengthscale_inputs, gp.lengthscales.len()), (4, 4, inputs, 4 * inputs as usize), "{gp:?}");
+        assert!(gp.noise.iter().all(|&v| v.is_finite() && v > 1e-4), "the noise stays above its floor: {gp:?}");
+        assert!(gp.outputscale.iter().chain(&gp.lengthscales).all(|&v| v.is_finite() && v > 0.0), "{gp:?}");
+        if let Some(before) = &previous {
+            // An episode's updates each took a hyperparameter step before this refit.
+            assert!(gp.noise != before.noise && gp.lengthscales != before.lengthscales, "{gp:?} vs {before:?}");
+        }
+        previous = Some(gp);
         assert_eq!(s.updates_done, s.updates_due);
         assert_eq!(p.model_version, s.model_version, "the plan used the refit's snapshot");
     }

@@ -398,6 +398,10 @@ impl PlannerService {
                 refit_transitions: g.refit_transitions,
                 last_error: g.last_error,
                 hyper_steps_failed: g.hyper_steps_failed,
+                noise: g.noise,
+                outputscale: g.outputscale,
+                lengthscale_inputs: g.lengthscales.first().map_or(0, |l| l.len() as u32),
+                lengthscales: g.lengthscales.concat(),
             }),
             checkpoint_model_version: s.checkpoint_version,
             held_out: s.held_out.map(|h| pb::HeldOutError {

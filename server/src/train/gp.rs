@@ -43,6 +43,14 @@ pub struct GpStatus {
     pub refit_transitions: u64,
     pub last_error: String,
     pub hyper_steps_failed: u64,
+    /// Per output, the hyperparameters of the latest refit's GPs: the noise variance σ_n², the
+    /// output scale σ² and the ARD lengthscales (empty for the spectral mixture).
+    #[serde(default)]
+    pub noise: Vec<f64>,
+    #[serde(default)]
+    pub outputscale: Vec<f64>,
+    #[serde(default)]
+    pub lengthscales: Vec<Vec<f64>>,
 }
 
 /// The fitter's trainable state, as a checkpoint keeps it: per output the GP's parameters
@@ -247,6 +255,16 @@ impl GpFitter {
                 self.last_mll = Some(ok.iter().sum::<f64>() / ok.len() as f64);
             }
         }
+    }
+
+    /// Per output: σ_n², σ² and the ARD lengthscales (empty for the spectral mixture).
+    pub fn hyperparameters(&self) -> (Vec<f64>, Vec<f64>, Vec<Vec<f64>>) {
+        let gps = &self.model.gps;
+        (
+            gps.iter().map(|g| g.noise()).collect(),
+            gps.iter().map(|g| g.kernel.outputscale()).collect(),
+            gps.iter().map(|g| g.kernel.lengthscales().unwrap_or_default()).collect(),
+        )
     }
 
     /// Before the first step: every output's ARD lengthscales to the standard deviations of
