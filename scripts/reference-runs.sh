@@ -4,10 +4,11 @@
 # the reference's length with the configs/<Env>.toml settings, into results/<Env>/:
 #   gpmpc_<METHOD>_reference_<SEED>.csv / .log, and gpmpc_<METHOD>_reference.png over the seeds.
 # Usage: scripts/reference-runs.sh ENV KERNEL SEED...   (KERNEL: none | rbf | matern32 | ... |
-# dkl-rbf | dkl-matern32 | ...; a +prior suffix, e.g. matern32+prior, rolls the planner's
-# policy prior through the corrected model: method Matern-prior; +lsdata starts the ARD
-# lengthscales at each input's spread: method Matern-lsdata; +softplus steps the
-# hyperparameters in GPyTorch's raw softplus coordinates: method RBF-softplus)
+# dkl-rbf | dkl-matern32 | ...; variants as +suffixes, combinable, e.g. rbf+softplus+hyper4:
+# +prior rolls the planner's policy prior through the corrected model (method Matern-prior),
+# +lsdata starts the ARD lengthscales at each input's spread (Matern-lsdata), +softplus steps
+# the hyperparameters in GPyTorch's raw softplus coordinates (RBF-softplus), +hyperN takes N
+# hyperparameter steps per world-model update instead of 1 (RBF-softplus-hyper4))
 # PROTOCOL=reference-unclipped runs `--protocol reference-unclipped` (the exploring action
 # applied and stored unclipped, as the reference does) into gpmpc_<METHOD>_reference-unclipped_*.
 # A seed whose log already ends with the run's summary is skipped, so a stopped matrix resumes
@@ -18,13 +19,22 @@ env_id="$1"; kernel="$2"; shift 2
 # dkl-<KERNEL>: deep kernel learning on 3 features per output (the reference's DKL runs).
 dkl=()
 extra=(); suffix=
-if [[ "$kernel" == *+prior ]]; then
-  kernel="${kernel%+prior}"; extra=(--correct-policy-prior); suffix=-prior
-elif [[ "$kernel" == *+lsdata ]]; then
-  kernel="${kernel%+lsdata}"; extra=(--lengthscales-from-data); suffix=-lsdata
-elif [[ "$kernel" == *+softplus ]]; then
-  kernel="${kernel%+softplus}"; extra=(--softplus-hyperparameters); suffix=-softplus
-fi
+IFS=+ read -ra variants <<< "$kernel"
+kernel="${variants[0]}"
+for variant in "${variants[@]:1}"; do
+  case "$variant" in
+    prior) extra+=(--correct-policy-prior) ;;
+    lsdata) extra+=(--lengthscales-from-data) ;;
+    softplus) extra+=(--softplus-hyperparameters) ;;
+    hyper[1-9]*)
+      # The env's config with the steps per update set under [agent.gp].
+      config="$(mktemp)"; trap 'rm -f "$config"' EXIT
+      sed "/^\[agent.gp\]/a hyper_steps_per_update = ${variant#hyper}" "configs/$env_id.toml" > "$config"
+      extra+=(--config "$config") ;;
+    *) echo "unknown variant +$variant (prior, lsdata, softplus, hyperN)" >&2; exit 2 ;;
+  esac
+  suffix+="-$variant"
+done
 if [[ "$kernel" == dkl-* ]]; then
   kernel="${kernel#dkl-}"; dkl=(--dkl-latent 3); prefix=dkl_
 fi
