@@ -171,9 +171,12 @@ pub fn table(results: &Path, reference: &Path) -> Result<String> {
     for runs in groups.values_mut() {
         runs.sort_by_key(|(seed, _)| *seed);
     }
-    // The reference's runs of each task and method, read once for both tables that use them.
-    let theirs: BTreeMap<(String, String), Vec<(u64, RunStats)>> =
-        groups.keys().map(|(env, method, _)| ((env.clone(), method.clone()), reference_stats(reference, env, method))).collect();
+    // The reference's runs of each task and method, read once for both tables that use them; a
+    // variant of ours (`RBF-softplus`) stands beside the reference's runs of the method it varies.
+    let theirs: BTreeMap<(String, String), Vec<(u64, RunStats)>> = groups
+        .keys()
+        .map(|(env, method, _)| ((env.clone(), method.clone()), reference_stats(reference, env, method.split('-').next().unwrap_or(method))))
+        .collect();
     let paired = paired_with_baseline(&groups);
     let against_reference = paired_with_reference(&groups, &theirs);
     let mut out = String::new();
@@ -214,8 +217,9 @@ fn reference_stats(reference: &Path, env: &str, method: &str) -> Vec<(u64, RunSt
 /// Per task, method and reference-like protocol, our runs against the reference's runs of the
 /// same method and seed. The reference resets every episode with `env.reset(seed=seed)` and our
 /// envs reproduce Gymnasium's seeded resets bit for bit, so a seed's runs of both start every
-/// episode from the same state: the difference per seed is like for like, and a gap that
-/// recurs over seeds and methods points at the implementation rather than at the starts.
+/// episode from the same state; the networks' initial weights and the seed episodes' actions
+/// come from each implementation's own generator, so a seed's difference carries those draws
+/// too, and only a gap that recurs over seeds points at the implementation.
 fn paired_with_reference(groups: &Groups, theirs: &BTreeMap<(String, String), Vec<(u64, RunStats)>>) -> String {
     let mut out = String::from(
         "Against the reference's runs of the same method and seed (the same initial states), per seed ours minus the reference's:\n\n| task | method | protocol | seeds paired | best-so-far, ours − reference | seeds ahead | mean of all episodes, ours − reference |\n|---|---|---|---|---|---|---|\n",
@@ -441,6 +445,7 @@ mod tests {
             ("gpmpc_NA_reference_2.csv", [-80.0, -70.0]),
             ("gpmpc_NA_same-seed_1.csv", [-60.0, -30.0]),
             ("gpmpc_RBF_reference_1.csv", [-60.0, -30.0]),
+            ("gpmpc_NA-softplus_reference_1.csv", [-60.0, -35.0]),
         ] {
             std::fs::write(dir.join(name), csv(&rewards)).unwrap();
         }
@@ -451,8 +456,13 @@ mod tests {
         std::fs::remove_dir_all(&root).unwrap();
         let rows: Vec<&str> = t.lines().skip_while(|l| !l.starts_with("Against the reference's")).filter(|l| l.starts_with("| Pusher-v5")).collect();
         // Seed 1: best −40 against −45 (+5), all −50 against −57.5 (+7.5); seed 2: −70 against
-        // −60 (−10), −75 against −67.5 (−7.5). Seed 3 has no run of ours.
-        assert_eq!(rows, ["| Pusher-v5 | NA | reference | 1, 2 | -2.5 ± 10.6 | 1 of 2 | 0.0 ± 10.6 |"], "{t}");
+        // −60 (−10), −75 against −67.5 (−7.5). Seed 3 has no run of ours. The variant of NA
+        // stands beside the reference's NA: −35 against −45, −47.5 against −57.5.
+        assert_eq!(
+            rows,
+            ["| Pusher-v5 | NA | reference | 1, 2 | -2.5 ± 10.6 | 1 of 2 | 0.0 ± 10.6 |", "| Pusher-v5 | NA-softplus | reference | 1 | 10.0 | 1 of 1 | 10.0 |"],
+            "{t}"
+        );
     }
 
     #[test]
