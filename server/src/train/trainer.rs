@@ -223,7 +223,6 @@ impl Trainer {
         st.last_mll = fitter.last_mll.unwrap_or(f64::NAN);
         st.hyper_steps_failed = fitter.failed_steps;
         let mut published = false;
-        let hyperparameters = fitter.hyperparameters();
         match outcome {
             Ok((mut snap, (correction, report, stored))) => {
                 snap.correction = Some(Arc::new(correction));
@@ -235,7 +234,7 @@ impl Trainer {
                     st.last_refit_s = report.total_s;
                     crate::metrics::observe_gp_refit(Duration::from_secs_f64(report.total_s));
                     st.refit_transitions = stored;
-                    (st.noise, st.outputscale, st.lengthscales) = hyperparameters;
+                    (st.noise, st.outputscale, st.lengthscales) = fitter.hyperparameters();
                     st.last_error.clear();
                     tracing::info!(version = self.version, transitions = stored, seconds = report.total_s, inducing = ?st.num_inducing, "GP refit published");
                     shared.publish(snap);
