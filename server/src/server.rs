@@ -79,6 +79,7 @@ pub async fn start(config: ServerConfig) -> anyhow::Result<RunningServer> {
         }
         None => None,
     };
+    crate::sched::record_base_nice();
     crate::sched::set_trainer_nice(config.trainer_nice);
     let plan_nice = config.plan_nice;
     let durability = match &config.data_dir {

@@ -539,12 +539,15 @@ fn thread_nices(pid: u32, prefix: &str) -> Vec<i64> {
 
 /// A real-time session's training (its updates' row blocks and GP work on its own pool) runs
 /// below the planning pool, so it never slows plans; a lockstep session's does not, since its
-/// plans wait for it.
+/// plans wait for it. The default increments (5 and 15) count from the nice value the server
+/// started at, the test's own (it may run under `nice`).
 #[cfg(target_os = "linux")]
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn training_threads_run_below_planning_unless_plans_wait_for_them() {
     let _one = ONE_AT_A_TIME.lock().await;
-    for (mode, want) in [(proto::Mode::Realtime, 15), (proto::Mode::Lockstep, 0)] {
+    let base = thread_nices(std::process::id(), "")[0];
+    let below = |increment: i64| (base + increment).min(19);
+    for (mode, want) in [(proto::Mode::Realtime, below(15)), (proto::Mode::Lockstep, base)] {
         let server = common::ServerProcess::start(&[]);
         let mut c = server.client().await;
         c.create_session(pendulum_spec("nice", small_config(mode, 100))).await.unwrap();
@@ -560,6 +563,6 @@ async fn training_threads_run_below_planning_unless_plans_wait_for_them() {
         assert!(pool.len() >= 2, "{mode:?}: the session's training pool has threads: {pool:?}");
         assert!(pool.iter().all(|&n| n == want), "{mode:?}: training threads at nice {pool:?}, want {want}");
         let planning = thread_nices(pid, "plan-");
-        assert!(!planning.is_empty() && planning.iter().all(|&n| n == 5), "planning threads at nice {planning:?}, want 5");
+        assert!(!planning.is_empty() && planning.iter().all(|&n| n == below(5)), "planning threads at nice {planning:?}, want {}", below(5));
     }
 }

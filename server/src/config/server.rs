@@ -190,10 +190,12 @@ pub struct ServerConfig {
     pub plan_threads: usize,
     /// Address of the Prometheus `/metrics` HTTP endpoint; none: not served.
     pub metrics_listen: Option<SocketAddr>,
-    /// Nice value of the planning threads (0..=19): below the RPC threads, so that answers
-    /// (refusals above all) are not queued behind plans on saturated cores.
+    /// How far below the RPC threads the planning threads run (0..=19, added to the nice value
+    /// the server started at, as `nice -n`; at most 19), so that answers (refusals above all)
+    /// are not queued behind plans on saturated cores.
     pub plan_nice: i32,
-    /// Nice value of the trainer threads (0..=19): below planning, so training yields to plans.
+    /// The same for the trainer threads of real-time sessions: below planning, so training
+    /// yields to plans.
     pub trainer_nice: i32,
     pub limits: Limits,
     /// Where sessions are kept (transition logs, checkpoints) and restored from at start.
