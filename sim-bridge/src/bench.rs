@@ -111,7 +111,10 @@ struct BestEffortFigures {
 /// along it, over gRPC, paired call by call with the same answer computed in-process. The
 /// work is ~0.5 ms, so a full plan's drift (tens of ms between minutes) does not swamp the
 /// difference; what it adds is the transport, validation, admission and conversion a full
-/// plan's round trip has too (the answer has the same size).
+/// plan's round trip has too (the answer has the same size). The pairs alternate which of
+/// the two runs first: whichever runs second finds the networks' weights warm in the caches,
+/// which on a 2-vCPU Zen 1 moved the median difference by ~0.3 ms (0.33–0.42 ms with gRPC
+/// first, 0.64–0.76 ms with in-process first), so each order is reported as well as both.
 #[derive(Serialize)]
 struct TransportFigures {
     /// Calls paired; `late` more outlasted the deadline and are left out.
@@ -122,6 +125,9 @@ struct TransportFigures {
     /// The median and 90th percentile of the paired differences, gRPC − in-process.
     added_median_ms: f64,
     added_p90_ms: f64,
+    /// The median difference over the pairs where the gRPC call ran first, and second.
+    added_median_grpc_first_ms: f64,
+    added_median_in_process_first_ms: f64,
 }
 
 /// An exploring plan of `obs` that answers with what it has when its deadline comes.
@@ -139,8 +145,16 @@ async fn transport_figures(client: &mut GpmpcClient, session_id: &str, session: 
     let req = best_effort_request(session_id, obs);
     let deadline = Some(Duration::from_millis(2));
     let (mut grpc, mut local, mut added) = (Vec::with_capacity(calls), Vec::with_capacity(calls), Vec::with_capacity(calls));
+    let (mut added_grpc_first, mut added_in_process_first) = (Vec::new(), Vec::new());
+    let in_process = || {
+        let t = Instant::now();
+        std::hint::black_box(session.policy_action(obs));
+        t.elapsed()
+    };
     let mut late = 0;
     for i in 0..calls + 10 {
+        let grpc_first = i % 2 == 0;
+        let before = (!grpc_first).then(in_process);
         let t = Instant::now();
         let r = match client.plan_with(req.clone(), deadline).await {
             Ok(r) => r,
@@ -154,17 +168,17 @@ async fn transport_figures(client: &mut GpmpcClient, session_id: &str, session: 
         };
         let g = t.elapsed();
         anyhow::ensure!(r.iterations == 0, "a 2 ms best-effort plan ran {} MPPI iterations: no fallback to pair with", r.iterations);
-        let t = Instant::now();
-        std::hint::black_box(session.policy_action(obs));
-        let l = t.elapsed();
+        let l = before.unwrap_or_else(in_process);
         // The first calls warm both paths up.
         if i >= 10 {
             grpc.push(g);
             local.push(l);
             added.push(g.saturating_sub(l));
+            let by_order = if grpc_first { &mut added_grpc_first } else { &mut added_in_process_first };
+            by_order.push(g.saturating_sub(l));
         }
     }
-    for v in [&mut grpc, &mut local, &mut added] {
+    for v in [&mut grpc, &mut local, &mut added, &mut added_grpc_first, &mut added_in_process_first] {
         v.sort();
     }
     anyhow::ensure!(late * 10 <= calls, "{late} of {} best-effort calls outlasted their 2 ms deadline: no transport figure", calls + 10);
@@ -175,6 +189,8 @@ async fn transport_figures(client: &mut GpmpcClient, session_id: &str, session: 
         in_process_median_ms: percentile(&local, 0.5),
         added_median_ms: percentile(&added, 0.5),
         added_p90_ms: percentile(&added, 0.9),
+        added_median_grpc_first_ms: percentile(&added_grpc_first, 0.5),
+        added_median_in_process_first_ms: percentile(&added_in_process_first, 0.5),
     })
 }
 
@@ -718,9 +734,11 @@ pub async fn run(iters: usize, json: Option<PathBuf>, only: Option<Part>, refere
             best_effort = best_effort_figures(&mut client, &created.session_id, &obs, iters.min(100)).await?;
             let t = transport_figures(&mut client, &created.session_id, &session, &obs, 500).await?;
             outln!(
-                "gRPC round trip adds {:.3} ms p50 ({:.3} ms p90) to a plan: a best-effort plan answered by the policy fallback, {:.3} ms over gRPC against {:.3} ms in-process, paired over {} calls ({} late, left out)",
+                "gRPC round trip adds {:.3} ms p50 ({:.3} ms p90; {:.3} ms p50 when the gRPC call runs first, {:.3} ms when second) to a plan: a best-effort plan answered by the policy fallback, {:.3} ms over gRPC against {:.3} ms in-process, paired over {} calls ({} late, left out)",
                 t.added_median_ms,
                 t.added_p90_ms,
+                t.added_median_grpc_first_ms,
+                t.added_median_in_process_first_ms,
                 t.grpc_median_ms,
                 t.in_process_median_ms,
                 t.calls,
