@@ -3,7 +3,7 @@
 //! a plan on a saturated machine; trainers run below planning, so one session's training does
 //! not slow another session's plans. Linux `nice` values per thread (Linux gives each thread
 //! its own nice value; elsewhere this is a no-op). The configured values are increments over
-//! the nice value the server started at, as `nice -n` is: a server started under `nice 10`
+//! the nice value the server started at, as `nice -n` is: a server started under `nice -n 10`
 //! keeps its order (RPC threads 10, planning 15, training 19) instead of asking for values
 //! above its own, which an unprivileged process may not take. Lowering needs no privilege.
 
