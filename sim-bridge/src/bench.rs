@@ -171,11 +171,12 @@ async fn transport_figures(client: &mut GpmpcClient, session_id: &str, session: 
         let l = before.unwrap_or_else(in_process);
         // The first calls warm both paths up.
         if i >= 10 {
+            let d = g.saturating_sub(l);
             grpc.push(g);
             local.push(l);
-            added.push(g.saturating_sub(l));
+            added.push(d);
             let by_order = if grpc_first { &mut added_grpc_first } else { &mut added_in_process_first };
-            by_order.push(g.saturating_sub(l));
+            by_order.push(d);
         }
     }
     for v in [&mut grpc, &mut local, &mut added, &mut added_grpc_first, &mut added_in_process_first] {
