@@ -524,12 +524,15 @@ fn streamed_arbitrary_transitions_reach_the_replay_only_when_valid() {
 fn thread_nices(pid: u32, prefix: &str) -> Vec<i64> {
     let mut nices = Vec::new();
     for task in std::fs::read_dir(format!("/proc/{pid}/task")).expect("the server's threads") {
-        let dir = task.expect("a thread").path();
-        let name = std::fs::read_to_string(dir.join("comm")).unwrap_or_default();
+        // A thread may end between the listing and the reads (the runtime's blocking threads
+        // come and go); an unreadable entry is a thread that is gone.
+        let Ok(task) = task else { continue };
+        let dir = task.path();
+        let Ok(name) = std::fs::read_to_string(dir.join("comm")) else { continue };
         if !name.trim().starts_with(prefix) {
             continue;
         }
-        let stat = std::fs::read_to_string(dir.join("stat")).expect("thread stat");
+        let Ok(stat) = std::fs::read_to_string(dir.join("stat")) else { continue };
         // Fields after the parenthesised name start at field 3 (state); nice is field 19.
         let after = stat.rsplit(')').next().expect("stat fields");
         nices.push(after.split_whitespace().nth(16).expect("nice field").parse().expect("a number"));
