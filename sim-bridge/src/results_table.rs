@@ -6,8 +6,9 @@
 //! of the model that planned the last episode (MLPs alone and with the correction), and the
 //! mean wall time and its ratio to our TD-MPC's under the same protocol on the same machine
 //! (the `machine:` line of each run's log), beside the
-//! reference's same cells (its published runs in `reference/curves/`); and a second table
-//! of each method against our TD-MPC on the seeds both ran.
+//! reference's same cells (its published runs in `reference/curves/`); a second table of each
+//! method against our TD-MPC on the seeds both ran, and a third against the reference's run of
+//! the same method and seed.
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -255,10 +256,12 @@ type Groups = BTreeMap<(String, String, String), Vec<(u64, RunStats)>>;
 /// runs of one seed reset to the same initial states, so the seed-to-seed spread (Pendulum's
 /// seeds 3 and 4 start where no method beats −470) cancels in the paired differences.
 /// "better in both" is the test the correction has to pass: a higher mean best-so-far and a
-/// lower mean held-out H-step state error (the corrected model's against TD-MPC's MLPs).
+/// lower mean held-out H-step state error (the corrected model's against TD-MPC's MLPs). The
+/// paired mean of the last 10 episodes stands beside it: where every method reaches a seed's
+/// ceiling (Pendulum) best-so-far cannot separate them, and the reward before the ceiling can.
 fn paired_with_baseline(groups: &Groups) -> String {
     let mut out = String::from(
-        "Against our TD-MPC on the same seeds (same initial states), per seed GP minus TD-MPC:\n\n| task | method | protocol | seeds paired | best-so-far, GP − TD-MPC | seeds with a higher best | held-out H-step state MSE, GP ÷ TD-MPC | seeds with a lower error | better in both | the same MSE over the last 5 episodes, GP ÷ TD-MPC |\n|---|---|---|---|---|---|---|---|---|---|\n",
+        "Against our TD-MPC on the same seeds (same initial states), per seed GP minus TD-MPC:\n\n| task | method | protocol | seeds paired | best-so-far, GP − TD-MPC | seeds with a higher best | held-out H-step state MSE, GP ÷ TD-MPC | seeds with a lower error | better in both | the same MSE over the last 5 episodes, GP ÷ TD-MPC | mean of the last 10 episodes, GP − TD-MPC | seeds ahead over the last 10 |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n",
     );
     for ((env, method, protocol), runs) in groups {
         let Some(baseline) = groups.get(&(env.clone(), "NA".to_string(), protocol.clone())) else { continue };
@@ -281,13 +284,16 @@ fn paired_with_baseline(groups: &Groups) -> String {
         };
         let recent: Option<Vec<(f64, f64)>> = pairs.iter().map(|(r, b)| Some((r.error_recent?, b.error_recent?))).collect();
         let recent = recent.map_or("—".into(), |e| format!("{:.2}", ratio_of_sums(&e)));
+        let last10: Vec<f64> = pairs.iter().map(|(r, b)| r.last10 - b.last10).collect();
+        let ahead = last10.iter().filter(|d| **d > 0.0).count();
         let mean_gain = best.iter().sum::<f64>() > 0.0;
         let both = errors.map_or("—", |e| if mean_gain && ratio_of_sums(&e) < 1.0 { "yes" } else { "no" });
         out.push_str(&format!(
-            "| {env} | {method} | {protocol} | {} | {} | {higher} of {} | {ratio} | {lower} | {both} | {recent} |\n",
+            "| {env} | {method} | {protocol} | {} | {} | {higher} of {n} | {ratio} | {lower} | {both} | {recent} | {} | {ahead} of {n} |\n",
             seeds.join(", "),
             mean_sd(&best, 1),
-            pairs.len()
+            mean_sd(&last10, 1),
+            n = pairs.len()
         ));
     }
     out
@@ -419,13 +425,14 @@ mod tests {
         std::fs::remove_dir_all(&root).unwrap();
         let row = |method: &str| {
             let line = t.lines().skip_while(|l| !l.starts_with("Against")).find(|l| l.starts_with(&format!("| Pendulum-v1 | {method} |")));
-            line.map(|l| l.split('|').map(str::trim).skip(4).take(7).collect::<Vec<_>>().join(" / "))
+            line.map(|l| l.split('|').map(str::trim).skip(4).take(9).collect::<Vec<_>>().join(" / "))
         };
         // RBF on seeds 1 and 2 only (seed 3 has no TD-MPC run): best +10 and −10; errors
         // 0.1 against 0.4 and 0.3 against 0.2, in all 0.4 against 0.6; over the last 5
-        // episodes (0.55 + 0.65) against (0.7 + 0.6).
-        assert_eq!(row("RBF").as_deref(), Some("1, 2 / 0.0 ± 14.1 / 1 of 2 / 0.67 / 1 of 2 / no / 0.92"), "{t}");
-        assert_eq!(row("Matern").as_deref(), Some("2 / 100.0 / 1 of 1 / 3.50 / 0 of 1 / no / 1.42"), "{t}");
+        // episodes (0.55 + 0.65) against (0.7 + 0.6); over the last 10 (all three episodes)
+        // +10/3 and −10/3. Matérn's seed 2: +100/3 over the last 10.
+        assert_eq!(row("RBF").as_deref(), Some("1, 2 / 0.0 ± 14.1 / 1 of 2 / 0.67 / 1 of 2 / no / 0.92 / 0.0 ± 4.7 / 1 of 2"), "{t}");
+        assert_eq!(row("Matern").as_deref(), Some("2 / 100.0 / 1 of 1 / 3.50 / 0 of 1 / no / 1.42 / 33.3 / 1 of 1"), "{t}");
         assert_eq!(row("NA"), None, "{t}");
     }
 
