@@ -110,6 +110,11 @@ fn mean_sd(v: &[f64], digits: usize) -> String {
     format!("{mean:.digits$} ± {sd:.digits$}")
 }
 
+/// The cells of a per-seed difference: "mean ± sd" over the seeds, and "k of n" seeds above zero.
+fn paired_cells(diffs: &[f64]) -> (String, String) {
+    (mean_sd(diffs, 1), format!("{} of {}", diffs.iter().filter(|d| **d > 0.0).count(), diffs.len()))
+}
+
 fn cells(runs: &[RunStats]) -> [String; 4] {
     let pick = |f: fn(&RunStats) -> f64| runs.iter().map(f).collect::<Vec<_>>();
     [
@@ -238,14 +243,8 @@ fn paired_with_reference(groups: &Groups, theirs: &BTreeMap<(String, String), Ve
         let best: Vec<f64> = pairs.iter().map(|(_, o, r)| o.best - r.best).collect();
         let all: Vec<f64> = pairs.iter().map(|(_, o, r)| o.all - r.all).collect();
         let seeds: Vec<String> = pairs.iter().map(|(s, _, _)| s.to_string()).collect();
-        out.push_str(&format!(
-            "| {env} | {method} | {protocol} | {} | {} | {} of {} | {} |\n",
-            seeds.join(", "),
-            mean_sd(&best, 1),
-            best.iter().filter(|d| **d > 0.0).count(),
-            pairs.len(),
-            mean_sd(&all, 1)
-        ));
+        let (best, ahead) = paired_cells(&best);
+        out.push_str(&format!("| {env} | {method} | {protocol} | {} | {best} | {ahead} | {} |\n", seeds.join(", "), mean_sd(&all, 1)));
     }
     out
 }
@@ -274,7 +273,6 @@ fn paired_with_baseline(groups: &Groups) -> String {
             continue;
         }
         let best: Vec<f64> = pairs.iter().map(|(r, b)| r.best - b.best).collect();
-        let higher = best.iter().filter(|d| **d > 0.0).count();
         let errors: Option<Vec<(f64, f64)>> = pairs.iter().map(|(r, b)| Some((r.error_corrected.or(r.error_mlp)?, b.error_mlp?))).collect();
         // Σ GP ÷ Σ TD-MPC: the ratio of the means over the paired seeds.
         let ratio_of_sums = |e: &[(f64, f64)]| e.iter().map(|p| p.0).sum::<f64>() / e.iter().map(|p| p.1).sum::<f64>();
@@ -285,15 +283,12 @@ fn paired_with_baseline(groups: &Groups) -> String {
         let recent: Option<Vec<(f64, f64)>> = pairs.iter().map(|(r, b)| Some((r.error_recent?, b.error_recent?))).collect();
         let recent = recent.map_or("—".into(), |e| format!("{:.2}", ratio_of_sums(&e)));
         let last10: Vec<f64> = pairs.iter().map(|(r, b)| r.last10 - b.last10).collect();
-        let ahead = last10.iter().filter(|d| **d > 0.0).count();
         let mean_gain = best.iter().sum::<f64>() > 0.0;
         let both = errors.map_or("—", |e| if mean_gain && ratio_of_sums(&e) < 1.0 { "yes" } else { "no" });
+        let ((best, higher), (last10, ahead)) = (paired_cells(&best), paired_cells(&last10));
         out.push_str(&format!(
-            "| {env} | {method} | {protocol} | {} | {} | {higher} of {n} | {ratio} | {lower} | {both} | {recent} | {} | {ahead} of {n} |\n",
-            seeds.join(", "),
-            mean_sd(&best, 1),
-            mean_sd(&last10, 1),
-            n = pairs.len()
+            "| {env} | {method} | {protocol} | {} | {best} | {higher} | {ratio} | {lower} | {both} | {recent} | {last10} | {ahead} |\n",
+            seeds.join(", ")
         ));
     }
     out
