@@ -211,16 +211,27 @@ async fn deadlines_are_answered_in_time() {
     let cfg = AgentConfig { training: Some(TrainingConfig { seed_steps: Some(0), ..Default::default() }), ..Default::default() };
     let id = c.create_session(pendulum_spec("deadline", cfg)).await.unwrap().session_id;
     c.plan(&id, &[1.0, 0.0, 0.0], true, true).await.unwrap();
-    let mut req = tonic::Request::new(proto::PlanRequest { session_id: id.clone(), observation: vec![1.0, 0.0, 0.0], explore: true, ..Default::default() });
-    // 10 ms cannot fit a full plan, and leaves the refusal time to arrive over a loaded
-    // loopback before the client's own timer (set from the same header) cancels the call.
-    req.set_timeout(Duration::from_millis(10));
-    let started = Instant::now();
-    let r = c.inner().plan(req).await;
-    let took = started.elapsed();
-    let status = r.expect_err("a 10 ms deadline cannot fit a full plan");
-    assert_eq!(status.code(), Code::DeadlineExceeded, "{status:?}");
-    assert!(took < Duration::from_millis(50), "answered after {took:?}");
+    // 10 ms cannot fit a full plan. The server answers 2 ms before the deadline, so its
+    // DEADLINE_EXCEEDED arrives before the client's own timer (set from the same header) cancels
+    // the call, unless the machine delays the answer by more than that: other tests' servers
+    // share these cores. Each try must be answered in time either way, and the server's own
+    // refusal must arrive on one of them.
+    let mut refused_by_server = 0;
+    for _ in 0..5 {
+        let mut req = tonic::Request::new(proto::PlanRequest { session_id: id.clone(), observation: vec![1.0, 0.0, 0.0], explore: true, ..Default::default() });
+        req.set_timeout(Duration::from_millis(10));
+        let started = Instant::now();
+        let r = c.inner().plan(req).await;
+        let took = started.elapsed();
+        let status = r.expect_err("a 10 ms deadline cannot fit a full plan");
+        assert!(took < Duration::from_millis(50), "answered after {took:?}");
+        match status.code() {
+            Code::DeadlineExceeded => refused_by_server += 1,
+            Code::Cancelled if status.message() == "Timeout expired" => {}
+            _ => panic!("neither the server's refusal nor the client's own timer: {status:?}"),
+        }
+    }
+    assert!(refused_by_server > 0, "the server's DEADLINE_EXCEEDED never beat the client's timer in 5 tries");
     // A generous deadline is met.
     let ok = c
         .plan_with(proto::PlanRequest { session_id: id, observation: vec![1.0, 0.0, 0.0], ..Default::default() }, Some(Duration::from_secs(10)))

@@ -3,7 +3,8 @@
 //! the deadline, whatever the call is doing (its body still arriving, waiting for a lockstep
 //! trainer, planning). tonic starts its own timer for the same header and answers CANCELLED when
 //! it fires; this layer's timer ends [`DEADLINE_MARGIN`] earlier and sits inside tonic's, so it
-//! is polled first and the caller always reads DEADLINE_EXCEEDED. The handlers read the same
+//! is polled first and the caller reads DEADLINE_EXCEEDED, unless the machine delays the answer
+//! by more than the margin and the caller's own timer fires first. The handlers read the same
 //! instant from the request's extensions ([`CallDeadline`]) to stop their work in time.
 
 use std::task::{Context, Poll};
