@@ -464,11 +464,14 @@ fn error_chain(e: &dyn std::error::Error) -> String {
     s
 }
 
+/// The message of a `DEADLINE_EXCEEDED` that the client's own timer raised, not the server.
+pub const CLIENT_TIMER_MESSAGE: &str = "deadline exceeded (client-side timer)";
+
 /// tonic's client-side deadline timer answers `CANCELLED "Timeout expired"`; map it to the
 /// `DEADLINE_EXCEEDED` the server would have sent.
 fn normalize_deadline(s: Status) -> Status {
     if s.code() == Code::Cancelled && s.message() == "Timeout expired" {
-        Status::deadline_exceeded("deadline exceeded (client-side timer)")
+        Status::deadline_exceeded(CLIENT_TIMER_MESSAGE)
     } else {
         s
     }

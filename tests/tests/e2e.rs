@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 
 use common::{pendulum_spec, small_config, transition, ServerProcess};
 use gpmpc_client::proto::{self, AgentConfig, TrainingConfig};
-use gpmpc_client::{GpmpcClient, SessionSpec};
+use gpmpc_client::{GpmpcClient, SessionSpec, CLIENT_TIMER_MESSAGE};
 use tonic::Code;
 
 fn assert_code<T: std::fmt::Debug>(r: Result<T, tonic::Status>, code: Code, field: &str) {
@@ -218,17 +218,15 @@ async fn deadlines_are_answered_in_time() {
     // refusal must arrive on one of them.
     let mut refused_by_server = 0;
     for _ in 0..5 {
-        let mut req = tonic::Request::new(proto::PlanRequest { session_id: id.clone(), observation: vec![1.0, 0.0, 0.0], explore: true, ..Default::default() });
-        req.set_timeout(Duration::from_millis(10));
+        let req = proto::PlanRequest { session_id: id.clone(), observation: vec![1.0, 0.0, 0.0], explore: true, ..Default::default() };
         let started = Instant::now();
-        let r = c.inner().plan(req).await;
+        let r = c.plan_with(req, Some(Duration::from_millis(10))).await;
         let took = started.elapsed();
         let status = r.expect_err("a 10 ms deadline cannot fit a full plan");
         assert!(took < Duration::from_millis(50), "answered after {took:?}");
-        match status.code() {
-            Code::DeadlineExceeded => refused_by_server += 1,
-            Code::Cancelled if status.message() == "Timeout expired" => {}
-            _ => panic!("neither the server's refusal nor the client's own timer: {status:?}"),
+        assert_eq!(status.code(), Code::DeadlineExceeded, "{status:?}");
+        if status.message() != CLIENT_TIMER_MESSAGE {
+            refused_by_server += 1;
         }
     }
     assert!(refused_by_server > 0, "the server's DEADLINE_EXCEEDED never beat the client's timer in 5 tries");
