@@ -8,7 +8,9 @@
 # +prior rolls the planner's policy prior through the corrected model (method Matern-prior),
 # +lsdata starts the ARD lengthscales at each input's spread (Matern-lsdata), +softplus steps
 # the hyperparameters in GPyTorch's raw softplus coordinates (RBF-softplus), +hyperN takes N
-# hyperparameter steps per world-model update instead of 1 (RBF-softplus-hyper4))
+# hyperparameter steps per world-model update instead of 1 (RBF-softplus-hyper4), +perout
+# gives each output its own inducing points under its own kernel, as the reference's Z_b
+# (RBF-perout))
 # PROTOCOL=reference-unclipped runs `--protocol reference-unclipped` (the exploring action
 # applied and stored unclipped, as the reference does) into gpmpc_<METHOD>_reference-unclipped_*.
 # A seed whose log already ends with the run's summary is skipped, so a stopped matrix resumes
@@ -19,6 +21,7 @@ env_id="$1"; kernel="$2"; shift 2
 # dkl-<KERNEL>: deep kernel learning on 3 features per output (the reference's DKL runs).
 dkl=()
 extra=(); suffix=
+gp_settings=()  # lines for the env's [agent.gp] table
 IFS=+ read -ra variants <<< "$kernel"
 kernel="${variants[0]}"
 for variant in "${variants[@]:1}"; do
@@ -26,15 +29,21 @@ for variant in "${variants[@]:1}"; do
     prior) extra+=(--correct-policy-prior) ;;
     lsdata) extra+=(--lengthscales-from-data) ;;
     softplus) extra+=(--softplus-hyperparameters) ;;
-    hyper[1-9]*)
-      # The env's config with the steps per update set under [agent.gp].
-      config="$(mktemp)"; trap 'rm -f "$config"' EXIT
-      sed "/^\[agent.gp\]/a hyper_steps_per_update = ${variant#hyper}" "configs/$env_id.toml" > "$config"
-      extra+=(--config "$config") ;;
-    *) echo "unknown variant +$variant (prior, lsdata, softplus, hyperN)" >&2; exit 2 ;;
+    hyper[1-9]*) gp_settings+=("hyper_steps_per_update = ${variant#hyper}") ;;
+    perout) gp_settings+=("per_output_inducing = true") ;;
+    *) echo "unknown variant +$variant (prior, lsdata, softplus, hyperN, perout)" >&2; exit 2 ;;
   esac
   suffix+="-$variant"
 done
+if [ ${#gp_settings[@]} -gt 0 ]; then
+  # The env's config with the variants' settings added under [agent.gp].
+  config="$(mktemp)"; trap 'rm -f "$config"' EXIT
+  cp "configs/$env_id.toml" "$config"
+  for setting in "${gp_settings[@]}"; do
+    sed -i "/^\[agent.gp\]/a $setting" "$config"
+  done
+  extra+=(--config "$config")
+fi
 if [[ "$kernel" == dkl-* ]]; then
   kernel="${kernel#dkl-}"; dkl=(--dkl-latent 3); prefix=dkl_
 fi
