@@ -183,7 +183,7 @@ pub fn table(results: &Path, reference: &Path) -> Result<String> {
         .keys()
         .map(|(env, method, _)| ((env.clone(), method.clone()), reference_stats(reference, env, method.split('-').next().unwrap_or(method))))
         .collect();
-    let paired = paired_with_baseline(&groups);
+    let paired = paired_with_baseline(&groups, &theirs);
     let against_reference = paired_with_reference(&groups, &theirs);
     let mut out = String::new();
     out.push_str("| task | method | protocol | seeds | best-so-far at the last episode | mean of the last 10 episodes | mean of all episodes | held-out H-step state MSE, MLP | the same, MLP + GP | wall s | wall / our TD-MPC | reference seeds | reference best-so-far | reference last 10 | reference all | reference wall s |\n");
@@ -258,9 +258,12 @@ type Groups = BTreeMap<(String, String, String), Vec<(u64, RunStats)>>;
 /// lower mean held-out H-step state error (the corrected model's against TD-MPC's MLPs). The
 /// paired mean of the last 10 episodes stands beside it: where every method reaches a seed's
 /// ceiling (Pendulum) best-so-far cannot separate them, and the reward before the ceiling can.
-fn paired_with_baseline(groups: &Groups) -> String {
+/// The last two columns are the reference's own best-so-far difference, its method minus its
+/// TD-MPC on the same seeds: what the correction earned in the implementation the goals come
+/// from.
+fn paired_with_baseline(groups: &Groups, theirs: &BTreeMap<(String, String), Vec<(u64, RunStats)>>) -> String {
     let mut out = String::from(
-        "Against our TD-MPC on the same seeds (same initial states), per seed GP minus TD-MPC:\n\n| task | method | protocol | seeds paired | best-so-far, GP − TD-MPC | seeds with a higher best | held-out H-step state MSE, GP ÷ TD-MPC | seeds with a lower error | better in both | the same MSE over the last 5 episodes, GP ÷ TD-MPC | mean of the last 10 episodes, GP − TD-MPC | seeds ahead over the last 10 |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n",
+        "Against our TD-MPC on the same seeds (same initial states), per seed GP minus TD-MPC:\n\n| task | method | protocol | seeds paired | best-so-far, GP − TD-MPC | seeds with a higher best | held-out H-step state MSE, GP ÷ TD-MPC | seeds with a lower error | better in both | the same MSE over the last 5 episodes, GP ÷ TD-MPC | mean of the last 10 episodes, GP − TD-MPC | seeds ahead over the last 10 | the reference's best-so-far, its method − its TD-MPC, same seeds | its seeds with a higher best |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n",
     );
     for ((env, method, protocol), runs) in groups {
         let Some(baseline) = groups.get(&(env.clone(), "NA".to_string(), protocol.clone())) else { continue };
@@ -286,12 +289,26 @@ fn paired_with_baseline(groups: &Groups) -> String {
         let mean_gain = best.iter().sum::<f64>() > 0.0;
         let both = errors.map_or("—", |e| if mean_gain && ratio_of_sums(&e) < 1.0 { "yes" } else { "no" });
         let ((best, higher), (last10, ahead)) = (paired_cells(&best), paired_cells(&last10));
+        let (their_gain, their_higher) = reference_gain(theirs, env, method, &seeds);
         out.push_str(&format!(
-            "| {env} | {method} | {protocol} | {} | {best} | {higher} | {ratio} | {lower} | {both} | {recent} | {last10} | {ahead} |\n",
+            "| {env} | {method} | {protocol} | {} | {best} | {higher} | {ratio} | {lower} | {both} | {recent} | {last10} | {ahead} | {their_gain} | {their_higher} |\n",
             seeds.join(", ")
         ));
     }
     out
+}
+
+/// The reference's best-so-far, its runs of `method` minus its TD-MPC's, over those of `seeds`
+/// where it has both: the cells of [`paired_cells`], or dashes where it has no pair.
+fn reference_gain(theirs: &BTreeMap<(String, String), Vec<(u64, RunStats)>>, env: &str, method: &str, seeds: &[String]) -> (String, String) {
+    let runs = |m: &str| theirs.get(&(env.to_string(), m.to_string())).map_or(&[][..], Vec::as_slice);
+    let best_of = |runs: &[(u64, RunStats)], seed: u64| runs.iter().find(|(s, _)| *s == seed).map(|(_, r)| r.best);
+    let diffs: Vec<f64> =
+        seeds.iter().filter_map(|s| s.parse::<u64>().ok()).filter_map(|seed| Some(best_of(runs(method), seed)? - best_of(runs("NA"), seed)?)).collect();
+    if diffs.is_empty() {
+        return ("—".into(), "—".into());
+    }
+    paired_cells(&diffs)
 }
 
 /// Replaces what lies between the markers in `readme` with `table` (the markers must be there).
@@ -454,17 +471,34 @@ mod tests {
         for (seed, rewards) in [(1, [-70.0, -45.0]), (2, [-75.0, -60.0]), (3, [-10.0, -5.0])] {
             std::fs::write(reference.join("Pusher-v5").join(format!("metrics_gp_td_mpc_NA_{seed}.csv")), csv(&rewards)).unwrap();
         }
+        // Theirs: RBF seeds 1 and 3; only seed 1 is one of ours.
+        for (seed, rewards) in [(1, [-70.0, -42.0]), (3, [-10.0, -1.0])] {
+            std::fs::write(reference.join("Pusher-v5").join(format!("metrics_gp_td_mpc_RBF_{seed}.csv")), csv(&rewards)).unwrap();
+        }
         let t = table(&root, &reference).unwrap();
         std::fs::remove_dir_all(&root).unwrap();
         let rows: Vec<&str> = t.lines().skip_while(|l| !l.starts_with("Against the reference's")).filter(|l| l.starts_with("| Pusher-v5")).collect();
         // Seed 1: best −40 against −45 (+5), all −50 against −57.5 (+7.5); seed 2: −70 against
         // −60 (−10), −75 against −67.5 (−7.5). Seed 3 has no run of ours. The variant of NA
-        // stands beside the reference's NA: −35 against −45, −47.5 against −57.5.
+        // stands beside the reference's NA: −35 against −45, −47.5 against −57.5. RBF seed 1:
+        // −30 against −42, −45 against −56.
         assert_eq!(
             rows,
-            ["| Pusher-v5 | NA | reference | 1, 2 | -2.5 ± 10.6 | 1 of 2 | 0.0 ± 10.6 |", "| Pusher-v5 | NA-softplus | reference | 1 | 10.0 | 1 of 1 | 10.0 |"],
+            [
+                "| Pusher-v5 | NA | reference | 1, 2 | -2.5 ± 10.6 | 1 of 2 | 0.0 ± 10.6 |",
+                "| Pusher-v5 | NA-softplus | reference | 1 | 10.0 | 1 of 1 | 10.0 |",
+                "| Pusher-v5 | RBF | reference | 1 | 12.0 | 1 of 1 | 11.0 |"
+            ],
             "{t}"
         );
+        // Against our TD-MPC, the reference's own gain stands beside ours on the same seeds: its
+        // RBF's −42 against its TD-MPC's −45 on seed 1 (its seed 3 has no run of ours).
+        let gain = |method: &str| {
+            let line = t.lines().skip_while(|l| !l.starts_with("Against our TD-MPC")).find(|l| l.starts_with(&format!("| Pusher-v5 | {method} |")));
+            line.map(|l| l.split('|').map(str::trim).skip(13).take(2).collect::<Vec<_>>().join(" / "))
+        };
+        assert_eq!(gain("RBF").as_deref(), Some("3.0 / 1 of 1"), "{t}");
+        assert_eq!(gain("NA-softplus").as_deref(), Some("0.0 / 0 of 1"), "the reference's NA against itself: {t}");
     }
 
     #[test]
