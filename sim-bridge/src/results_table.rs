@@ -235,8 +235,7 @@ fn paired_with_reference(groups: &Groups, theirs: &BTreeMap<(String, String), Ve
             continue;
         }
         let theirs = &theirs[&(env.clone(), method.clone())];
-        let pairs: Vec<(u64, &RunStats, &RunStats)> =
-            runs.iter().filter_map(|(seed, ours)| theirs.iter().find(|(s, _)| s == seed).map(|(_, r)| (*seed, ours, r))).collect();
+        let pairs: Vec<(u64, &RunStats, &RunStats)> = runs.iter().filter_map(|(seed, ours)| Some((*seed, ours, run_of_seed(theirs, *seed)?))).collect();
         if pairs.is_empty() {
             continue;
         }
@@ -270,8 +269,8 @@ fn paired_with_baseline(groups: &Groups, theirs: &BTreeMap<(String, String), Vec
         if method == "NA" {
             continue;
         }
-        let (seeds, pairs): (Vec<String>, Vec<(&RunStats, &RunStats)>) =
-            runs.iter().filter_map(|(seed, r)| baseline.iter().find(|(s, _)| s == seed).map(|(_, b)| (seed.to_string(), (r, b)))).unzip();
+        let (seeds, pairs): (Vec<u64>, Vec<(&RunStats, &RunStats)>) =
+            runs.iter().filter_map(|(seed, r)| Some((*seed, (r, run_of_seed(baseline, *seed)?)))).unzip();
         if pairs.is_empty() {
             continue;
         }
@@ -292,7 +291,7 @@ fn paired_with_baseline(groups: &Groups, theirs: &BTreeMap<(String, String), Vec
         let (their_gain, their_higher) = reference_gain(theirs, env, method, &seeds);
         out.push_str(&format!(
             "| {env} | {method} | {protocol} | {} | {best} | {higher} | {ratio} | {lower} | {both} | {recent} | {last10} | {ahead} | {their_gain} | {their_higher} |\n",
-            seeds.join(", ")
+            seeds.iter().map(u64::to_string).collect::<Vec<_>>().join(", ")
         ));
     }
     out
@@ -300,15 +299,18 @@ fn paired_with_baseline(groups: &Groups, theirs: &BTreeMap<(String, String), Vec
 
 /// The reference's best-so-far, its runs of `method` minus its TD-MPC's, over those of `seeds`
 /// where it has both: the cells of [`paired_cells`], or dashes where it has no pair.
-fn reference_gain(theirs: &BTreeMap<(String, String), Vec<(u64, RunStats)>>, env: &str, method: &str, seeds: &[String]) -> (String, String) {
+fn reference_gain(theirs: &BTreeMap<(String, String), Vec<(u64, RunStats)>>, env: &str, method: &str, seeds: &[u64]) -> (String, String) {
     let runs = |m: &str| theirs.get(&(env.to_string(), m.to_string())).map_or(&[][..], Vec::as_slice);
-    let best_of = |runs: &[(u64, RunStats)], seed: u64| runs.iter().find(|(s, _)| *s == seed).map(|(_, r)| r.best);
-    let diffs: Vec<f64> =
-        seeds.iter().filter_map(|s| s.parse::<u64>().ok()).filter_map(|seed| Some(best_of(runs(method), seed)? - best_of(runs("NA"), seed)?)).collect();
+    let diffs: Vec<f64> = seeds.iter().filter_map(|&seed| Some(run_of_seed(runs(method), seed)?.best - run_of_seed(runs("NA"), seed)?.best)).collect();
     if diffs.is_empty() {
         return ("—".into(), "—".into());
     }
     paired_cells(&diffs)
+}
+
+/// The run of `seed` among `runs`, if there is one.
+fn run_of_seed(runs: &[(u64, RunStats)], seed: u64) -> Option<&RunStats> {
+    runs.iter().find(|(s, _)| *s == seed).map(|(_, r)| r)
 }
 
 /// Replaces what lies between the markers in `readme` with `table` (the markers must be there).
