@@ -7,8 +7,9 @@
 //! mean wall time and its ratio to our TD-MPC's under the same protocol on the same machine
 //! (the `machine:` line of each run's log), beside the
 //! reference's same cells (its published runs in `reference/curves/`); a second table of each
-//! method against our TD-MPC on the seeds both ran, and a third against the reference's run of
-//! the same method and seed.
+//! method against our TD-MPC on the seeds both ran, a third against the reference's run of
+//! the same method and seed, and a fourth of the goals per task: our best GP cell beside the
+//! reference's best, and the GP methods better than our TD-MPC in both reward and model error.
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -185,6 +186,7 @@ pub fn table(results: &Path, reference: &Path) -> Result<String> {
         .collect();
     let paired = paired_with_baseline(&groups, &theirs);
     let against_reference = paired_with_reference(&groups, &theirs);
+    let goals_table = goals(&groups, reference);
     let mut out = String::new();
     out.push_str("| task | method | protocol | seeds | best-so-far at the last episode | mean of the last 10 episodes | mean of all episodes | held-out H-step state MSE, MLP | the same, MLP + GP | wall s | wall / our TD-MPC | reference seeds | reference best-so-far | reference last 10 | reference all | reference wall s |\n");
     out.push_str("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n");
@@ -212,6 +214,8 @@ pub fn table(results: &Path, reference: &Path) -> Result<String> {
     out.push_str(&paired);
     out.push('\n');
     out.push_str(&against_reference);
+    out.push('\n');
+    out.push_str(&goals_table);
     Ok(out)
 }
 
@@ -265,35 +269,127 @@ fn paired_with_baseline(groups: &Groups, theirs: &BTreeMap<(String, String), Vec
         "Against our TD-MPC on the same seeds (same initial states), per seed GP minus TD-MPC:\n\n| task | method | protocol | seeds paired | best-so-far, GP − TD-MPC | seeds with a higher best | held-out H-step state MSE, GP ÷ TD-MPC | seeds with a lower error | better in both | the same MSE over the last 5 episodes, GP ÷ TD-MPC | mean of the last 10 episodes, GP − TD-MPC | seeds ahead over the last 10 | the reference's best-so-far, its method − its TD-MPC, same seeds | its seeds with a higher best |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n",
     );
     for ((env, method, protocol), runs) in groups {
-        let Some(baseline) = groups.get(&(env.clone(), "NA".to_string(), protocol.clone())) else { continue };
-        if method == "NA" {
-            continue;
-        }
-        let (seeds, pairs): (Vec<u64>, Vec<(&RunStats, &RunStats)>) =
-            runs.iter().filter_map(|(seed, r)| Some((*seed, (r, run_of_seed(baseline, *seed)?)))).unzip();
-        if pairs.is_empty() {
-            continue;
-        }
-        let best: Vec<f64> = pairs.iter().map(|(r, b)| r.best - b.best).collect();
-        let errors: Option<Vec<(f64, f64)>> = pairs.iter().map(|(r, b)| Some((r.error_corrected.or(r.error_mlp)?, b.error_mlp?))).collect();
-        // Σ GP ÷ Σ TD-MPC: the ratio of the means over the paired seeds.
-        let ratio_of_sums = |e: &[(f64, f64)]| e.iter().map(|p| p.0).sum::<f64>() / e.iter().map(|p| p.1).sum::<f64>();
-        let (ratio, lower) = match &errors {
+        let Some(paired) = AgainstBaseline::of(groups, env, method, protocol, runs) else { continue };
+        let (ratio, lower) = match &paired.errors {
             Some(e) => (format!("{:.2}", ratio_of_sums(e)), format!("{} of {}", e.iter().filter(|(x, y)| x < y).count(), e.len())),
             None => ("—".into(), "—".into()),
         };
-        let recent: Option<Vec<(f64, f64)>> = pairs.iter().map(|(r, b)| Some((r.error_recent?, b.error_recent?))).collect();
-        let recent = recent.map_or("—".into(), |e| format!("{:.2}", ratio_of_sums(&e)));
-        let last10: Vec<f64> = pairs.iter().map(|(r, b)| r.last10 - b.last10).collect();
-        let mean_gain = best.iter().sum::<f64>() > 0.0;
-        let both = errors.map_or("—", |e| if mean_gain && ratio_of_sums(&e) < 1.0 { "yes" } else { "no" });
-        let ((best, higher), (last10, ahead)) = (paired_cells(&best), paired_cells(&last10));
-        let (their_gain, their_higher) = reference_gain(theirs, env, method, &seeds);
+        let recent = paired.recent.as_deref().map_or("—".into(), |e| format!("{:.2}", ratio_of_sums(e)));
+        let both = paired.better_in_both().map_or("—", |b| if b { "yes" } else { "no" });
+        let ((best, higher), (last10, ahead)) = (paired_cells(&paired.best), paired_cells(&paired.last10));
+        let (their_gain, their_higher) = reference_gain(theirs, env, method, &paired.seeds);
         out.push_str(&format!(
             "| {env} | {method} | {protocol} | {} | {best} | {higher} | {ratio} | {lower} | {both} | {recent} | {last10} | {ahead} | {their_gain} | {their_higher} |\n",
-            seeds.iter().map(u64::to_string).collect::<Vec<_>>().join(", ")
+            paired.seeds.iter().map(u64::to_string).collect::<Vec<_>>().join(", ")
         ));
     }
+    out
+}
+
+/// One method's runs against our TD-MPC's (`NA`) of the same task and protocol, on the seeds
+/// both ran: per seed the method's figure minus TD-MPC's.
+struct AgainstBaseline {
+    seeds: Vec<u64>,
+    best: Vec<f64>,
+    last10: Vec<f64>,
+    /// Per seed (the method's held-out H-step state error, corrected where it is; TD-MPC's), if
+    /// every paired seed has both.
+    errors: Option<Vec<(f64, f64)>>,
+    /// The same over the last [`RECENT`] episodes.
+    recent: Option<Vec<(f64, f64)>>,
+}
+
+impl AgainstBaseline {
+    /// `None` for TD-MPC itself, and where no seed has both runs.
+    fn of(groups: &Groups, env: &str, method: &str, protocol: &str, runs: &[(u64, RunStats)]) -> Option<Self> {
+        if method == "NA" {
+            return None;
+        }
+        let baseline = groups.get(&(env.to_string(), "NA".to_string(), protocol.to_string()))?;
+        let (seeds, pairs): (Vec<u64>, Vec<(&RunStats, &RunStats)>) =
+            runs.iter().filter_map(|(seed, r)| Some((*seed, (r, run_of_seed(baseline, *seed)?)))).unzip();
+        if pairs.is_empty() {
+            return None;
+        }
+        Some(Self {
+            seeds,
+            best: pairs.iter().map(|(r, b)| r.best - b.best).collect(),
+            last10: pairs.iter().map(|(r, b)| r.last10 - b.last10).collect(),
+            errors: pairs.iter().map(|(r, b)| Some((r.error_corrected.or(r.error_mlp)?, b.error_mlp?))).collect(),
+            recent: pairs.iter().map(|(r, b)| Some((r.error_recent?, b.error_recent?))).collect(),
+        })
+    }
+
+    /// The test the correction has to pass: a higher mean best-so-far and a lower mean held-out
+    /// error than TD-MPC's; `None` where the errors are missing.
+    fn better_in_both(&self) -> Option<bool> {
+        let errors = self.errors.as_deref()?;
+        Some(self.best.iter().sum::<f64>() > 0.0 && ratio_of_sums(errors) < 1.0)
+    }
+}
+
+/// Σ first ÷ Σ second: the ratio of the means over the paired seeds.
+fn ratio_of_sums(pairs: &[(f64, f64)]) -> f64 {
+    pairs.iter().map(|p| p.0).sum::<f64>() / pairs.iter().map(|p| p.1).sum::<f64>()
+}
+
+/// The fewest seeds a cell of [`goals`] stands on: the fewest the wide tasks' runs need.
+const GOAL_SEEDS: usize = 3;
+
+/// Per task, the two goals the GP correction is held to under the reference's protocols: our
+/// best GP cell (the highest mean best-so-far at the last episode over our GP methods with at
+/// least [`GOAL_SEEDS`] seeds) at or above the reference's best cell (the highest over every
+/// method in `reference/curves/`, its TD-MPC included), and a GP method better than our TD-MPC
+/// in both best-so-far and held-out error over at least [`GOAL_SEEDS`] paired seeds.
+fn goals(groups: &Groups, reference: &Path) -> String {
+    let mut out = format!(
+        "Goals under the reference's protocols, per task: our best GP cell at or above the reference's best cell (mean best-so-far at the last episode; cells of at least {GOAL_SEEDS} seeds), and GP methods better than our TD-MPC in both (at least {GOAL_SEEDS} seeds paired):\n\n| task | the reference's best cell | our TD-MPC | our best GP cell | ours − the reference's | at or above | better than our TD-MPC in both |\n|---|---|---|---|---|---|---|\n",
+    );
+    let mean_best = |runs: &[(u64, RunStats)]| runs.iter().map(|(_, r)| r.best).sum::<f64>() / runs.len() as f64;
+    let envs: std::collections::BTreeSet<&String> = groups.keys().filter(|(_, _, p)| p.starts_with("reference")).map(|(e, _, _)| e).collect();
+    let (mut met, mut both_tasks) = (0, 0);
+    for env in &envs {
+        let reference_best = crate::report::reference_methods(&reference.join(env))
+            .unwrap_or_default()
+            .into_iter()
+            .map(|m| {
+                let runs = reference_stats(reference, env, &m);
+                (m, runs)
+            })
+            .filter(|(_, runs)| !runs.is_empty())
+            .map(|(m, runs)| (mean_best(&runs), m, runs.len()))
+            .max_by(|a, b| a.0.total_cmp(&b.0));
+        let ours =
+            groups.iter().filter(|((e, m, p), runs)| e == *env && p.starts_with("reference") && runs.len() >= GOAL_SEEDS && m.split('-').next() != Some("NA"));
+        let best_gp = ours.clone().map(|((_, m, p), runs)| (mean_best(runs), m, p, runs.len())).max_by(|a, b| a.0.total_cmp(&b.0));
+        let both: Vec<String> = ours
+            .filter(|((e, m, p), runs)| {
+                AgainstBaseline::of(groups, e, m, p, runs).is_some_and(|a| a.seeds.len() >= GOAL_SEEDS && a.better_in_both() == Some(true))
+            })
+            .map(|((_, m, p), _)| format!("{m} ({p})"))
+            .collect();
+        let baseline = match best_gp.as_ref().and_then(|(_, _, p, _)| groups.get(&((*env).clone(), "NA".to_string(), (*p).clone()))) {
+            Some(runs) => format!("{:.2} ({} seeds)", mean_best(runs), runs.len()),
+            None => "—".into(),
+        };
+        let theirs_cell = reference_best.as_ref().map_or("—".into(), |(b, m, n)| format!("{b:.2} ({m}, {n} seeds)"));
+        let ours_cell = best_gp.as_ref().map_or("—".into(), |(b, m, p, n)| format!("{b:.2} ({m}, {p}, {n} seeds)"));
+        let (gap, at_or_above) = match (&best_gp, &reference_best) {
+            (Some((ours, ..)), Some((theirs, ..))) => {
+                met += usize::from(ours >= theirs);
+                (format!("{:.2}", ours - theirs), if ours >= theirs { "yes" } else { "no" })
+            }
+            _ => ("—".into(), "—"),
+        };
+        both_tasks += usize::from(!both.is_empty());
+        let both = if both.is_empty() { "none".to_string() } else { both.join(", ") };
+        out.push_str(&format!("| {env} | {theirs_cell} | {baseline} | {ours_cell} | {gap} | {at_or_above} | {both} |\n"));
+    }
+    out.push_str(&format!(
+        "\nOur best GP cell is at or above the reference's on {met} of {} tasks; a GP method is better than our TD-MPC in both on {both_tasks} of {}.\n",
+        envs.len(),
+        envs.len()
+    ));
     out
 }
 
@@ -479,7 +575,12 @@ mod tests {
         }
         let t = table(&root, &reference).unwrap();
         std::fs::remove_dir_all(&root).unwrap();
-        let rows: Vec<&str> = t.lines().skip_while(|l| !l.starts_with("Against the reference's")).filter(|l| l.starts_with("| Pusher-v5")).collect();
+        let rows: Vec<&str> = t
+            .lines()
+            .skip_while(|l| !l.starts_with("Against the reference's"))
+            .take_while(|l| !l.starts_with("Goals under"))
+            .filter(|l| l.starts_with("| Pusher-v5"))
+            .collect();
         // Seed 1: best −40 against −45 (+5), all −50 against −57.5 (+7.5); seed 2: −70 against
         // −60 (−10), −75 against −67.5 (−7.5). Seed 3 has no run of ours. The variant of NA
         // stands beside the reference's NA: −35 against −45, −47.5 against −57.5. RBF seed 1:
@@ -501,6 +602,58 @@ mod tests {
         };
         assert_eq!(gain("RBF").as_deref(), Some("3.0 / 1 of 1"), "{t}");
         assert_eq!(gain("NA-softplus").as_deref(), Some("0.0 / 0 of 1"), "the reference's NA against itself: {t}");
+    }
+
+    #[test]
+    fn goals_set_our_best_gp_cell_beside_the_reference_best() {
+        let (root, dir) = results_dir("results-table-goals", "Reacher-v5");
+        let reference = root.join("curves");
+        std::fs::create_dir_all(reference.join("Reacher-v5")).unwrap();
+        let header = "episode,step,env_step,total_time,episode_reward,num_inducing_points,protocol,mlp_state_mse_1,mlp_reward_mse_1,mlp_state_mse_h,mlp_reward_mse_h,corrected_state_mse_1,corrected_reward_mse_1,corrected_state_mse_h,corrected_reward_mse_h";
+        // (file, best reward, held-out state error of the MLPs, with the correction).
+        let ours = [
+            ("NA_reference_1", -8.0, "0.4", ""),
+            ("NA_reference_2", -6.0, "0.4", ""),
+            ("NA_reference_3", -7.0, "0.4", ""),
+            // Ahead on the mean (+0.5) with a lower error: better in both.
+            ("RBF_reference_1", -7.0, "0.4", "0.2"),
+            ("RBF_reference_2", -6.5, "0.4", "0.2"),
+            ("RBF_reference_3", -7.0, "0.4", "0.2"),
+            // The highest mean, but on two seeds: no cell.
+            ("Matern_reference_1", -1.0, "0.4", "0.1"),
+            ("Matern_reference_2", -1.0, "0.4", "0.1"),
+            // Ahead with a higher error: not better in both.
+            ("SM_reference_1", -6.0, "0.4", "0.9"),
+            ("SM_reference_2", -6.0, "0.4", "0.9"),
+            ("SM_reference_3", -6.0, "0.4", "0.9"),
+            // A variant of TD-MPC is no GP cell; our protocol's runs are no goal's.
+            ("NA-softplus_reference_1", 0.0, "0.4", ""),
+            ("NA-softplus_reference_2", 0.0, "0.4", ""),
+            ("NA-softplus_reference_3", 0.0, "0.4", ""),
+            ("RBF_same-seed_1", 0.0, "0.4", "0.1"),
+            ("RBF_same-seed_2", 0.0, "0.4", "0.1"),
+            ("RBF_same-seed_3", 0.0, "0.4", "0.1"),
+        ];
+        for (name, best, mlp, corrected) in ours {
+            let corrected = if corrected.is_empty() { ",,,".to_string() } else { format!("0,0,{corrected},0") };
+            let csv = format!("{header}\n1,50,50,1.0,{best},0,reference,,,,,,,,\n2,100,100,2.0,-50.0,0,reference,0,0,{mlp},0,{corrected}\n");
+            std::fs::write(dir.join(format!("gpmpc_{name}.csv")), csv).unwrap();
+        }
+        // Theirs: NA's mean −6.5, dkl_RBF's −6.25 (two seeds still make the reference's cell).
+        for (method, seed, best) in [("NA", 1, -7.0), ("NA", 2, -6.0), ("dkl_RBF", 1, -6.0), ("dkl_RBF", 2, -6.5)] {
+            let csv = format!("episode,step,env_step,total_time,episode_reward,num_inducing_points\n1,50,50,1.0,{best},0\n");
+            std::fs::write(reference.join("Reacher-v5").join(format!("metrics_gp_td_mpc_{method}_{seed}.csv")), csv).unwrap();
+        }
+        let t = table(&root, &reference).unwrap();
+        std::fs::remove_dir_all(&root).unwrap();
+        let goals = t.split("Goals under").nth(1).unwrap_or_else(|| panic!("{t}"));
+        let rows: Vec<&str> = goals.lines().filter(|l| l.starts_with("| Reacher-v5")).collect();
+        assert_eq!(
+            rows,
+            ["| Reacher-v5 | -6.25 (dkl_RBF, 2 seeds) | -7.00 (3 seeds) | -6.00 (SM, reference, 3 seeds) | 0.25 | yes | RBF (reference) |"],
+            "{t}"
+        );
+        assert!(goals.contains("at or above the reference's on 1 of 1 tasks; a GP method is better than our TD-MPC in both on 1 of 1."), "{t}");
     }
 
     #[test]

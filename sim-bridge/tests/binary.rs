@@ -95,5 +95,15 @@ fn the_results_table_in_the_readme_is_generated_from_the_csvs() {
     let regenerated = std::fs::read_to_string(&copy).unwrap();
     let _ = std::fs::remove_file(&copy);
     assert!(regenerated.contains("| Pendulum-v1 | NA | same-seed | 1, 2, 3, 4, 5 |"), "{regenerated}");
+    // The goals' cells are the reference's best per task, as its shipped curves give them.
+    for goal in [
+        "| Pendulum-v1 | -287.26 (Matern, 5 seeds) |",
+        "| Reacher-v5 | -5.94 (RBF, 5 seeds) |",
+        "| Pusher-v5 | -44.70 (NA, 5 seeds) |",
+        "| Swimmer-v5 | 87.08 (NA, 5 seeds) |",
+        "| HalfCheetah-v5 | 2066.22 (NA, 5 seeds) |",
+    ] {
+        assert!(regenerated.contains(goal), "{goal}: {regenerated}");
+    }
     assert_eq!(regenerated, std::fs::read_to_string(&readme).unwrap(), "results/README.md is stale: run `sim-bridge results-table --readme results/README.md`");
 }
