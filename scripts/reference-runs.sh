@@ -36,11 +36,17 @@ for variant in "${variants[@]:1}"; do
   suffix+="-$variant"
 done
 if [ ${#gp_settings[@]} -gt 0 ]; then
-  # The env's config with the variants' settings added under [agent.gp].
+  # The env's config with the variants' settings under [agent.gp]: a key the config sets
+  # already is replaced (TOML refuses a key twice), any other added.
   config="$(mktemp)"; trap 'rm -f "$config"' EXIT
   cp "configs/$env_id.toml" "$config"
   for setting in "${gp_settings[@]}"; do
-    sed -i "/^\[agent.gp\]/a $setting" "$config"
+    key="${setting%% =*}"
+    if grep -q "^$key *=" "$config"; then
+      sed -i "s/^$key *=.*/$setting/" "$config"
+    else
+      sed -i "/^\[agent.gp\]/a $setting" "$config"
+    fi
   done
   extra+=(--config "$config")
 fi
