@@ -352,12 +352,10 @@ fn goals(groups: &Groups, reference: &Path) -> String {
         let reference_best = crate::report::reference_methods(&reference.join(env))
             .unwrap_or_default()
             .into_iter()
-            .map(|m| {
+            .filter_map(|m| {
                 let runs = reference_stats(reference, env, &m);
-                (m, runs)
+                (!runs.is_empty()).then(|| (mean_best(&runs), m, runs.len()))
             })
-            .filter(|(_, runs)| !runs.is_empty())
-            .map(|(m, runs)| (mean_best(&runs), m, runs.len()))
             .max_by(|a, b| a.0.total_cmp(&b.0));
         let ours =
             groups.iter().filter(|((e, m, p), runs)| e == *env && p.starts_with("reference") && runs.len() >= GOAL_SEEDS && m.split('-').next() != Some("NA"));
