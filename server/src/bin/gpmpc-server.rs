@@ -62,6 +62,10 @@ fn main() -> anyhow::Result<()> {
     }
     let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
     let served = runtime.block_on(async move {
+        // The handlers go in before the server answers anything: a signal that arrives between
+        // the first answer and the first poll of a lazily installed handler would kill the
+        // process with its default action instead of shutting it down.
+        let shutdown = shutdown_signal()?;
         let running = server::start(config).await?;
         if args.print_addr {
             println!("{}", running.addr);
@@ -69,7 +73,7 @@ fn main() -> anyhow::Result<()> {
                 println!("metrics {m}");
             }
         }
-        running.serve_until(shutdown_signal()).await?;
+        running.serve_until(shutdown).await?;
         tracing::info!("gpmpc server stopped");
         Ok(())
     });
@@ -79,11 +83,14 @@ fn main() -> anyhow::Result<()> {
     served
 }
 
-async fn shutdown_signal() {
+/// SIGINT or SIGTERM, whichever comes first; both handlers are installed when this returns.
+fn shutdown_signal() -> std::io::Result<impl std::future::Future<Output = ()>> {
     use tokio::signal::unix::{signal, SignalKind};
-    let mut term = signal(SignalKind::terminate()).expect("installing a SIGTERM handler");
-    tokio::select! {
-        _ = tokio::signal::ctrl_c() => tracing::info!("SIGINT: shutting down"),
-        _ = term.recv() => tracing::info!("SIGTERM: shutting down"),
-    }
+    let (mut int, mut term) = (signal(SignalKind::interrupt())?, signal(SignalKind::terminate())?);
+    Ok(async move {
+        tokio::select! {
+            _ = int.recv() => tracing::info!("SIGINT: shutting down"),
+            _ = term.recv() => tracing::info!("SIGTERM: shutting down"),
+        }
+    })
 }
