@@ -12,7 +12,9 @@
 # gives each output its own inducing points under its own kernel, as the reference's Z_b
 # (RBF-perout))
 # PROTOCOL=reference-unclipped runs `--protocol reference-unclipped` (the exploring action
-# applied and stored unclipped, as the reference does) into gpmpc_<METHOD>_reference-unclipped_*.
+# applied and stored unclipped, as the reference does) into gpmpc_<METHOD>_reference-unclipped_*;
+# PROTOCOL=reference-faithful adds the reference's exploration floor, held through each episode
+# where the episode before it began (gpmpc_<METHOD>_reference-faithful_*).
 # A seed whose log already ends with the run's summary is skipped, so a stopped matrix resumes
 # where it stopped. SIM_BRIDGE overrides the binary (default target/release/sim-bridge).
 set -euo pipefail

@@ -54,6 +54,10 @@ enum Protocol {
     /// elite's first action plus noise, unclipped, applied to the env (which clips what it
     /// applies, its control cost on the action as given) and stored so.
     ReferenceUnclipped,
+    /// `reference-unclipped` with the reference's exploration floor as well: held through
+    /// each episode where the episode before it began (`planner.hold_std_floor`), so the
+    /// first planned episode explores at the schedule's start.
+    ReferenceFaithful,
 }
 
 impl Protocol {
@@ -62,6 +66,7 @@ impl Protocol {
             Protocol::Gpmpc => "gpmpc",
             Protocol::Reference => "reference",
             Protocol::ReferenceUnclipped => "reference-unclipped",
+            Protocol::ReferenceFaithful => "reference-faithful",
         }
     }
 }
@@ -330,6 +335,7 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
     }
     if args.protocol != Protocol::Gpmpc {
         file.agent.planner.clip_action &= args.protocol == Protocol::Reference;
+        file.agent.planner.hold_std_floor |= args.protocol == Protocol::ReferenceFaithful;
         if args.reset != ResetProtocol::SameSeed {
             bail!("--protocol {} resets every episode with the run's seed; it cannot be combined with --reset fresh", args.protocol.as_str());
         }
@@ -381,10 +387,10 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
     let name = args.name.clone().unwrap_or_else(|| format!("{}-seed{}-{label}", args.env, args.seed));
     let (action_low, action_high) = match args.protocol {
         Protocol::Gpmpc => (env.action_low(), env.action_high()),
-        Protocol::Reference | Protocol::ReferenceUnclipped => (vec![-1.0; env.action_dim()], vec![1.0; env.action_dim()]),
+        Protocol::Reference | Protocol::ReferenceUnclipped | Protocol::ReferenceFaithful => (vec![-1.0; env.action_dim()], vec![1.0; env.action_dim()]),
     };
     errln!(
-        "{} seed {}: protocol {protocol} (action bounds low {:?} high {:?}, updates {}, {reset} resets), kernel {}{}{}{}{}{}",
+        "{} seed {}: protocol {protocol} (action bounds low {:?} high {:?}, updates {}, {reset} resets), kernel {}{}{}{}{}{}{}",
         args.env,
         args.seed,
         action_low,
@@ -398,7 +404,8 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
         if file.agent.planner.correct_policy_prior { ", policy prior rolled through the corrected model" } else { "" },
         if file.agent.gp.lengthscales_from_data { ", lengthscales from the data" } else { "" },
         if file.agent.gp.softplus_hyperparameters { ", hyperparameters stepped in softplus coordinates" } else { "" },
-        if file.agent.planner.clip_action { "" } else { ", exploring actions unclipped" }
+        if file.agent.planner.clip_action { "" } else { ", exploring actions unclipped" },
+        if file.agent.planner.hold_std_floor { ", exploration floor held per episode" } else { "" }
     );
     if embedded.is_some() {
         // The wall times of this run's CSV are this machine's: results-table compares a run's

@@ -59,7 +59,7 @@ pub struct EpisodeRow {
     pub episode_reward: f64,
     /// After the episode's GP refit; 0 without a GP.
     pub num_inducing_points: u64,
-    /// "gpmpc", "reference" or "reference-unclipped" in our CSVs; `None` in the reference's.
+    /// "gpmpc" or a "reference…" protocol in our CSVs; `None` in the reference's.
     pub protocol: Option<String>,
     pub held_out: Option<HeldOut>,
 }

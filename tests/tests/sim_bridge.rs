@@ -71,7 +71,7 @@ fn read_csv(path: &Path) -> Vec<Row> {
         .map(|l| {
             let f: Vec<&str> = l.split(',').collect();
             assert_eq!(f.len(), 15, "{l:?}");
-            assert!(["gpmpc", "reference", "reference-unclipped"].contains(&f[6]), "{l:?}");
+            assert!(["gpmpc", "reference", "reference-unclipped", "reference-faithful"].contains(&f[6]), "{l:?}");
             assert!(f[7..].iter().all(|v| v.is_empty() || v.parse::<f64>().is_ok_and(f64::is_finite)), "{l:?}");
             let p = |i: usize| f[i].parse::<u64>().unwrap_or_else(|e| panic!("{l:?} field {i}: {e}"));
             let x = |i: usize| f[i].parse::<f64>().unwrap_or_else(|e| panic!("{l:?} field {i}: {e}"));
@@ -196,6 +196,26 @@ fn the_unclipped_reference_protocol_applies_the_noisy_action_as_given() {
     let rb: Vec<f64> = rows_b.iter().map(|r| r.episode_reward).collect();
     assert_eq!(ra[0], rb[0], "the seeding episodes differ");
     assert_ne!(ra[1], rb[1], "the planned episode applied the same actions clipped and unclipped");
+}
+
+#[test]
+fn the_faithful_reference_protocol_explores_its_first_planned_episode_at_the_schedules_start() {
+    // Seeding ends after one 200-step episode: the second, planned, episode clamps its std at
+    // 0.455 → 0.41 as stored transitions advance the schedule, and at the start's 0.5 held
+    // through the episode under the faithful protocol; the seeding episode is the same.
+    let (a, b) = (TempDir::new("sim-ref-unheld"), TempDir::new("sim-ref-held"));
+    let oa = sim_bridge(a.path(), &small_run(), &["--protocol", "reference-unclipped"]);
+    assert!(oa.status.success(), "{}", text(&oa));
+    let ob = sim_bridge(b.path(), &small_run(), &["--protocol", "reference-faithful"]);
+    assert!(ob.status.success(), "{}", text(&ob));
+    let log = String::from_utf8_lossy(&ob.stderr);
+    assert!(log.contains("protocol reference-faithful") && log.contains("exploring actions unclipped, exploration floor held per episode"), "{}", text(&ob));
+    let (rows_a, rows_b) = (check_run_csv(&a.join("run.csv")), check_run_csv(&b.join("run.csv")));
+    assert!(rows_b.iter().all(|r| r.protocol == "reference-faithful"), "{rows_b:?}");
+    let ra: Vec<f64> = rows_a.iter().map(|r| r.episode_reward).collect();
+    let rb: Vec<f64> = rows_b.iter().map(|r| r.episode_reward).collect();
+    assert_eq!(ra[0], rb[0], "the seeding episodes differ");
+    assert_ne!(ra[1], rb[1], "the planned episode explored the same under a held and an unheld floor");
 }
 
 #[test]

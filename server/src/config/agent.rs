@@ -89,6 +89,11 @@ pub struct PlannerConfig {
     /// clip what it applies (its control costs are then on the unclipped action), and trains
     /// on the unclipped value.
     pub clip_action: bool,
+    /// Whether the exploration floor holds through each episode at the schedule's value where
+    /// the newest episode that brought updates began (the schedule's start before any), as the
+    /// reference refreshes its std only inside its updates, with the step its episode began
+    /// at. `false`: the schedule at the transitions stored, step by step.
+    pub hold_std_floor: bool,
 }
 
 impl Default for PlannerConfig {
@@ -109,6 +114,7 @@ impl Default for PlannerConfig {
             discount: 0.99,
             correct_policy_prior: false,
             clip_action: true,
+            hold_std_floor: false,
         }
     }
 }

@@ -24,7 +24,8 @@ fn apply_planner(d: &mut crate::config::PlannerConfig, p: &pb::PlannerConfig) {
         std_schedule_steps,
         discount,
         correct_policy_prior,
-        clip_action
+        clip_action,
+        hold_std_floor
     );
 }
 
@@ -157,6 +158,7 @@ impl AgentConfig {
                 discount: Some(p.discount),
                 correct_policy_prior: Some(p.correct_policy_prior),
                 clip_action: Some(p.clip_action),
+                hold_std_floor: Some(p.hold_std_floor),
             }),
             model: Some(pb::ModelConfig { hidden_dim: Some(self.model.hidden_dim) }),
             training: Some(pb::TrainingConfig {
@@ -223,6 +225,7 @@ impl AgentConfig {
             discount: p.discount,
             correct_policy_prior: p.correct_policy_prior,
             clip_action: p.clip_action,
+            hold_std_floor: p.hold_std_floor,
             hidden_dim: self.model.hidden_dim,
             batch_size: t.batch_size,
             learning_rate: t.learning_rate,

@@ -196,6 +196,7 @@ mod props {
             discount: f[6],
             correct_policy_prior: None,
             clip_action: None,
+            hold_std_floor: None,
         });
         let training = (proptest::collection::vec(opt_u32(), 4), proptest::collection::vec(opt_f32(), 10)).prop_map(|(u, f)| pb::TrainingConfig {
             batch_size: u[0],

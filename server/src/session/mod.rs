@@ -21,7 +21,7 @@ use crate::plan::{self, PlanError, PlanRequest};
 use crate::store::LogError;
 use crate::train::gp::GpStatus;
 use crate::train::replay::ReplayBuffer;
-use crate::train::schedule::Episodes;
+use crate::train::schedule::{self, Episodes};
 use crate::train::{Fault, Progress, TrainingShared};
 use crate::transition::{ActionBounds, StoredTransition};
 use crate::world::model_error::HeldOutError;
@@ -315,10 +315,8 @@ impl Session {
     pub fn plan(&self, observation: &[f32], episode_start: bool, explore: bool, limits: PlanLimits<'_>) -> Result<PlanResult, PlanError> {
         let started = Instant::now();
         let snapshot = self.training.snapshot();
-        // Where the exploration schedule stands: the transitions stored, counted on from the
-        // exporter's for an imported model.
-        let stored = self.training.progress().stored + self.imported_steps.unwrap_or(0);
         let cfg = self.config();
+        let (stored, std_floor) = self.exploration(&cfg);
         // Take what this plan needs and release the lock: plans of one session may overlap.
         let (warm, mut rng) = {
             let mut st = self.planner.lock();
@@ -333,7 +331,7 @@ impl Session {
             let req = PlanRequest {
                 observation,
                 warm_start: warm.as_deref(),
-                std_floor: cfg.planner.std_floor(stored),
+                std_floor,
                 explore,
                 deadline: limits.deadline,
                 abandoned: limits.abandoned,
@@ -361,8 +359,8 @@ impl Session {
     pub fn plan_batch(&self, observations: &[Vec<f32>], explore: bool, limits: PlanLimits<'_>) -> Result<Vec<PlanResult>, PlanError> {
         let started = Instant::now();
         let snapshot = self.training.snapshot();
-        let stored = self.training.progress().stored + self.imported_steps.unwrap_or(0);
         let cfg = self.config();
+        let (stored, std_floor) = self.exploration(&cfg);
         let mut rngs: Vec<Pcg64> = {
             let mut st = self.planner.lock();
             observations.iter().map(|_| Pcg64::seed_from_u64(st.rng.next_u64())).collect()
@@ -375,7 +373,7 @@ impl Session {
                 .map(|o| PlanRequest {
                     observation: o,
                     warm_start: None,
-                    std_floor: cfg.planner.std_floor(stored),
+                    std_floor,
                     explore,
                     deadline: limits.deadline,
                     abandoned: limits.abandoned,
@@ -390,6 +388,15 @@ impl Session {
         self.latencies.lock().record(elapsed.as_micros() as u64);
         self.plans_served.fetch_add(results.len() as u64, Ordering::Relaxed);
         Ok(results.into_iter().map(|r| PlanResult { planning_time: elapsed, ..r }).collect())
+    }
+
+    /// The transitions stored and the exploration floor a plan clamps its std at, both counted
+    /// on from the exporter's steps for an imported model.
+    fn exploration(&self, cfg: &AgentConfig) -> (u64, f32) {
+        let progress = self.training.progress();
+        let imported = self.imported_steps.unwrap_or(0);
+        let clock = schedule::std_schedule_clock(&cfg.planner, progress.stored, &progress.episodes);
+        (progress.stored + imported, cfg.planner.std_floor(clock + imported))
     }
 
     /// A uniform action inside the bounds: what a plan answers while seeding.

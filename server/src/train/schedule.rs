@@ -3,7 +3,7 @@
 //! and episode ends stored so far. The same counting runs as transitions arrive and when a
 //! restore replays the log, so a restored session owes exactly what it owed before.
 
-use crate::config::{AgentConfig, TrainingConfig, UpdateSchedule};
+use crate::config::{AgentConfig, PlannerConfig, TrainingConfig, UpdateSchedule};
 
 /// The episode ends the stream has brought, as the schedules count them.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
@@ -50,6 +50,19 @@ pub fn updates_due(training: &TrainingConfig, stored: u64, episodes: &Episodes) 
     match training.update_schedule {
         UpdateSchedule::PerStep => training.updates_due_per_step(stored),
         UpdateSchedule::BetweenEpisodes => episodes.block_updates,
+    }
+}
+
+/// Where the exploration schedule stands for a plan once `stored` transitions, with these
+/// episode ends, have arrived: at `stored`, or with `planner.hold_std_floor` where the newest
+/// counted episode began (0 before any). Between episodes that is the reference's: its update
+/// block after an episode refreshes the std with the step that episode began at, so the first
+/// planned episode explores at the schedule's start and each later one a block behind.
+pub fn std_schedule_clock(planner: &PlannerConfig, stored: u64, episodes: &Episodes) -> u64 {
+    if planner.hold_std_floor {
+        episodes.last.map_or(0, |(start, _)| start)
+    } else {
+        stored
     }
 }
 
@@ -133,5 +146,38 @@ mod tests {
             e.record(stored % 200 == 0, stored, &b);
         }
         assert_eq!((e.ended, e.block_updates, e.last), (1, 800, Some((800, 1000))));
+    }
+
+    /// The reference's exploration floor on Reacher (reference-impl.md: std_schedule
+    /// linear(0.5, 0.05, 600), seed_steps 100, 50-step episodes; its `self.std` is refreshed
+    /// only in `update(buffer, step)`, with `step` the start of the episode just ended): the
+    /// first planned episode explores at 0.5, episode k after it at the schedule where episode
+    /// k − 1 began, constant through the episode. Unheld, the floor follows every stored step.
+    #[test]
+    fn a_held_floor_is_the_references_std_through_each_episode() {
+        let mut cfg: AgentConfig =
+            toml::from_str::<toml::Table>(include_str!("../../../configs/Reacher-v5.toml")).unwrap()["agent"].clone().try_into().unwrap();
+        cfg.training.update_schedule = UpdateSchedule::BetweenEpisodes;
+        let (len, seed_episodes) = (50u64, 2u64);
+        assert_eq!(cfg.training.seed_steps as u64, seed_episodes * len);
+        let reference_std = |step: u64| 0.5 + (0.05 - 0.5) * (step as f32 / 600.0).min(1.0);
+        let held = PlannerConfig { hold_std_floor: true, ..cfg.planner.clone() };
+        let mut e = Episodes::default();
+        let mut stored = 0;
+        for episode in 0..21 {
+            for t in 0..len {
+                // A plan comes before its step's transition is stored.
+                if episode >= seed_episodes {
+                    let expected = if episode == seed_episodes { reference_std(0) } else { reference_std((episode - 1) * len) };
+                    let floor = held.std_floor(std_schedule_clock(&held, stored, &e));
+                    assert!((floor - expected).abs() < 1e-6, "episode {episode} step {t}: {floor} against {expected}");
+                    assert_eq!(cfg.planner.std_floor(std_schedule_clock(&cfg.planner, stored, &e)), cfg.planner.std_floor(stored));
+                }
+                stored += 1;
+                e.record(t + 1 == len, stored, &cfg.training);
+            }
+        }
+        // The first planned episode: 0.5 held, where the unheld floor starts at 0.425.
+        assert!((cfg.planner.std_floor(seed_episodes * len) - 0.425).abs() < 1e-6);
     }
 }
