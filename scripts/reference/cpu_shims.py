@@ -1,0 +1,25 @@
+"""Runs the reference (github hanyang-hu/gp-mbrl) on a machine without CUDA, changing nothing
+else: its PolicyNet moves its bounds with `.to(0)` and its ReplayBuffer calls `.cuda()`. The
+same two shims as ../shared/tools/ref_bench.py. Import it before the reference's agent."""
+import torch
+import utils  # the reference's utils.py, from the current directory
+
+if not torch.cuda.is_available():
+    torch.Tensor.cuda = lambda self, *a, **k: self
+    _policy_init = utils.PolicyNet.__init__
+
+    def _policy_init_cpu(self, *a, **k):
+        to = torch.Tensor.to
+
+        def to_cpu(t, *args, **kw):
+            if args and isinstance(args[0], int) and not isinstance(args[0], bool):
+                args = ("cpu",) + args[1:]
+            return to(t, *args, **kw)
+
+        torch.Tensor.to = to_cpu
+        try:
+            _policy_init(self, *a, **k)
+        finally:
+            torch.Tensor.to = to
+
+    utils.PolicyNet.__init__ = _policy_init_cpu
