@@ -4,9 +4,9 @@ runs plan differently. Prints, per noise draw, the episode reward, its info rewa
 the Reacher distance at step 18.
 
   NETWORKS: an exported gpmpc model (`sim-bridge run ... --export FILE`, safetensors,
-            PyTorch's layout); REFERENCE: train.py --save's file; TAKE: comma-separated
+            PyTorch's layout); REFERENCE: train_on_cpu.py --save's file; TAKE: comma-separated
             dyn, rew, q, pi to take from REFERENCE (or none).
-Run from the reference's tree with the reference's venv (see train.py beside this file):
+Run from the reference's tree with the reference's venv (see train_on_cpu.py beside this file):
   cd .ref/gp-mbrl && ../../.ref-venv/bin/python ../../scripts/reference/plan_with.py \\
       configs/reacher.yaml 4 /tmp/m4.model /tmp/ref4.pt q --draws 3"""
 import argparse
@@ -16,7 +16,7 @@ import struct
 import sys
 
 sys.path.insert(0, os.getcwd())
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+sys.path.append(os.path.dirname(os.path.abspath(__file__)))
 import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402

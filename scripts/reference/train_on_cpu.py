@@ -4,7 +4,7 @@ reward_ctrl) and, with --save, its networks at the end for plan_with.py.
 
 Run from the reference's tree with the reference's venv (../shared/tools/ref-bench-setup.sh
 makes both: .ref/gp-mbrl and .ref-venv):
-  cd .ref/gp-mbrl && ../../.ref-venv/bin/python ../../scripts/reference/train.py \\
+  cd .ref/gp-mbrl && ../../.ref-venv/bin/python ../../scripts/reference/train_on_cpu.py \\
       configs/reacher.yaml 4 NA --save /tmp/ref4.pt
 Its CSV goes where train.py writes it: ./results/<task>/metrics_gp_td_mpc_<KERNEL>_<SEED>.csv."""
 import argparse
@@ -12,7 +12,7 @@ import os
 import sys
 
 sys.path.insert(0, os.getcwd())
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+sys.path.append(os.path.dirname(os.path.abspath(__file__)))
 import gymnasium as gym  # noqa: E402
 import torch  # noqa: E402
 
