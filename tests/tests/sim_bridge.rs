@@ -178,22 +178,25 @@ fn lockstep_runs_are_reproducible_for_a_seed() {
     assert_ne!(ra, rc, "seeds 3 and 4 gave the same rewards");
 }
 
+/// The small run under `--protocol protocol` in `dir`: its log, checked to have succeeded, and
+/// its episode rewards, every row labelled with the protocol.
+fn protocol_run(dir: &Path, protocol: &str) -> (String, Vec<f64>) {
+    let out = sim_bridge(dir, &small_run(), &["--protocol", protocol]);
+    assert!(out.status.success(), "{}", text(&out));
+    let rows = check_run_csv(&dir.join("run.csv"));
+    assert!(rows.iter().all(|r| r.protocol == protocol), "{rows:?}");
+    (String::from_utf8_lossy(&out.stderr).into_owned(), rows.iter().map(|r| r.episode_reward).collect())
+}
+
 #[test]
 fn the_unclipped_reference_protocol_applies_the_noisy_action_as_given() {
     // Pendulum clips its torque at ±2 and the reference protocol's bounds are ±1: the same
     // seed's seeding episode (uniform actions in ±1) is the same under both, and its planned
     // episode differs once an exploring action past ±1 reaches the env unclipped.
     let (a, b) = (TempDir::new("sim-ref-clipped"), TempDir::new("sim-ref-unclipped"));
-    let oa = sim_bridge(a.path(), &small_run(), &["--protocol", "reference"]);
-    assert!(oa.status.success(), "{}", text(&oa));
-    let ob = sim_bridge(b.path(), &small_run(), &["--protocol", "reference-unclipped"]);
-    assert!(ob.status.success(), "{}", text(&ob));
-    assert!(String::from_utf8_lossy(&ob.stderr).contains("protocol reference-unclipped"), "{}", text(&ob));
-    let (rows_a, rows_b) = (check_run_csv(&a.join("run.csv")), check_run_csv(&b.join("run.csv")));
-    assert!(rows_a.iter().all(|r| r.protocol == "reference"), "{rows_a:?}");
-    assert!(rows_b.iter().all(|r| r.protocol == "reference-unclipped"), "{rows_b:?}");
-    let ra: Vec<f64> = rows_a.iter().map(|r| r.episode_reward).collect();
-    let rb: Vec<f64> = rows_b.iter().map(|r| r.episode_reward).collect();
+    let (_, ra) = protocol_run(a.path(), "reference");
+    let (log, rb) = protocol_run(b.path(), "reference-unclipped");
+    assert!(log.contains("protocol reference-unclipped"), "{log}");
     assert_eq!(ra[0], rb[0], "the seeding episodes differ");
     assert_ne!(ra[1], rb[1], "the planned episode applied the same actions clipped and unclipped");
 }
@@ -204,16 +207,9 @@ fn the_faithful_reference_protocol_explores_its_first_planned_episode_at_the_sch
     // 0.455 → 0.41 as stored transitions advance the schedule, and at the start's 0.5 held
     // through the episode under the faithful protocol; the seeding episode is the same.
     let (a, b) = (TempDir::new("sim-ref-unheld"), TempDir::new("sim-ref-held"));
-    let oa = sim_bridge(a.path(), &small_run(), &["--protocol", "reference-unclipped"]);
-    assert!(oa.status.success(), "{}", text(&oa));
-    let ob = sim_bridge(b.path(), &small_run(), &["--protocol", "reference-faithful"]);
-    assert!(ob.status.success(), "{}", text(&ob));
-    let log = String::from_utf8_lossy(&ob.stderr);
-    assert!(log.contains("protocol reference-faithful") && log.contains("exploring actions unclipped, exploration floor held per episode"), "{}", text(&ob));
-    let (rows_a, rows_b) = (check_run_csv(&a.join("run.csv")), check_run_csv(&b.join("run.csv")));
-    assert!(rows_b.iter().all(|r| r.protocol == "reference-faithful"), "{rows_b:?}");
-    let ra: Vec<f64> = rows_a.iter().map(|r| r.episode_reward).collect();
-    let rb: Vec<f64> = rows_b.iter().map(|r| r.episode_reward).collect();
+    let (_, ra) = protocol_run(a.path(), "reference-unclipped");
+    let (log, rb) = protocol_run(b.path(), "reference-faithful");
+    assert!(log.contains("protocol reference-faithful") && log.contains("exploring actions unclipped, exploration floor held per episode"), "{log}");
     assert_eq!(ra[0], rb[0], "the seeding episodes differ");
     assert_ne!(ra[1], rb[1], "the planned episode explored the same under a held and an unheld floor");
 }
