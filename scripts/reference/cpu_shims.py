@@ -1,8 +1,14 @@
 """Runs the reference (github hanyang-hu/gp-mbrl) on a machine without CUDA, changing nothing
 else: its PolicyNet moves its bounds with `.to(0)` and its ReplayBuffer calls `.cuda()`. The
-same two shims as ../shared/tools/ref_bench.py. Import it before the reference's agent."""
-import torch
-import utils  # the reference's utils.py, from the current directory
+same two shims as ../shared/tools/ref_bench.py. Import it before anything of the reference's:
+it also puts the current directory (the reference's tree) first on the import path."""
+import os
+import sys
+
+sys.path.insert(0, os.getcwd())
+import torch  # noqa: E402
+
+import utils  # noqa: E402  (the reference's utils.py)
 
 if not torch.cuda.is_available():
     torch.Tensor.cuda = lambda self, *a, **k: self

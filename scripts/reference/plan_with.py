@@ -11,20 +11,16 @@ Run from the reference's tree with the reference's venv (see train_on_cpu.py bes
       configs/reacher.yaml 4 /tmp/m4.model /tmp/ref4.pt q --draws 3"""
 import argparse
 import json
-import os
 import struct
-import sys
 
-sys.path.insert(0, os.getcwd())
-sys.path.append(os.path.dirname(os.path.abspath(__file__)))
-import gymnasium as gym  # noqa: E402
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-from omegaconf import OmegaConf  # noqa: E402
+import cpu_shims  # noqa: F401  (first: the reference's tree on the path, its CPU shims)
+import gymnasium as gym
+import numpy as np
+import torch
+from omegaconf import OmegaConf
 
-import cpu_shims  # noqa: E402,F401
-import utils  # noqa: E402
-from agent import TDMPC  # noqa: E402
+import utils
+from agent import TDMPC
 
 p = argparse.ArgumentParser()
 p.add_argument("config")

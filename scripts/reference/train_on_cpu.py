@@ -8,15 +8,10 @@ makes both: .ref/gp-mbrl and .ref-venv):
       configs/reacher.yaml 4 NA --save /tmp/ref4.pt
 Its CSV goes where train.py writes it: ./results/<task>/metrics_gp_td_mpc_<KERNEL>_<SEED>.csv."""
 import argparse
-import os
-import sys
 
-sys.path.insert(0, os.getcwd())
-sys.path.append(os.path.dirname(os.path.abspath(__file__)))
-import gymnasium as gym  # noqa: E402
-import torch  # noqa: E402
-
-import cpu_shims  # noqa: E402,F401
+import cpu_shims  # noqa: F401  (first: the reference's tree on the path, its CPU shims)
+import gymnasium as gym
+import torch
 
 p = argparse.ArgumentParser()
 p.add_argument("config")
@@ -53,7 +48,7 @@ made = []
 _make = gym.make
 gym.make = lambda *a, **k: made.append(RewardTerms(_make(*a, **k))) or made[-1]
 
-import agent  # noqa: E402
+import agent  # noqa: E402  (after the gym.make wrapper)
 
 agents = []
 for cls in (agent.TDMPC, agent.GPTDMPC):
@@ -62,7 +57,7 @@ for cls in (agent.TDMPC, agent.GPTDMPC):
         agents.append(self)
     cls.__init__ = init
 
-import train  # noqa: E402
+import train  # noqa: E402  (after the agents are recorded)
 
 torch.set_num_threads(args.threads)
 train.train(args.config, args.seed, args.kernel)
