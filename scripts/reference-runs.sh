@@ -10,7 +10,8 @@
 # the hyperparameters in GPyTorch's raw softplus coordinates (RBF-softplus), +hyperN takes N
 # hyperparameter steps per world-model update instead of 1 (RBF-softplus-hyper4), +perout
 # gives each output its own inducing points under its own kernel, as the reference's Z_b
-# (RBF-perout))
+# (RBF-perout), +summed trains on the loss as the reference's code computes it, every term
+# weighted by the coefficients' sum (`training.summed_losses`; NA-summed))
 # PROTOCOL=reference-unclipped runs `--protocol reference-unclipped` (the exploring action
 # applied and stored unclipped, as the reference does) into gpmpc_<METHOD>_reference-unclipped_*;
 # PROTOCOL=reference-faithful adds the reference's exploration floor, held through each episode
@@ -23,7 +24,7 @@ env_id="$1"; kernel="$2"; shift 2
 # dkl-<KERNEL>: deep kernel learning on 3 features per output (the reference's DKL runs).
 dkl=()
 extra=(); suffix=
-gp_settings=()  # lines for the env's [agent.gp] table
+settings=()  # "TABLE KEY = VALUE": lines for the env's config, under [agent.TABLE]
 IFS=+ read -ra variants <<< "$kernel"
 kernel="${variants[0]}"
 for variant in "${variants[@]:1}"; do
@@ -31,23 +32,24 @@ for variant in "${variants[@]:1}"; do
     prior) extra+=(--correct-policy-prior) ;;
     lsdata) extra+=(--lengthscales-from-data) ;;
     softplus) extra+=(--softplus-hyperparameters) ;;
-    hyper[1-9]*) gp_settings+=("hyper_steps_per_update = ${variant#hyper}") ;;
-    perout) gp_settings+=("per_output_inducing = true") ;;
-    *) echo "unknown variant +$variant (prior, lsdata, softplus, hyperN, perout)" >&2; exit 2 ;;
+    hyper[1-9]*) settings+=("gp hyper_steps_per_update = ${variant#hyper}") ;;
+    perout) settings+=("gp per_output_inducing = true") ;;
+    summed) settings+=("training summed_losses = true") ;;
+    *) echo "unknown variant +$variant (prior, lsdata, softplus, hyperN, perout, summed)" >&2; exit 2 ;;
   esac
   suffix+="-$variant"
 done
-if [ ${#gp_settings[@]} -gt 0 ]; then
-  # The env's config with the variants' settings under [agent.gp]: a key the config sets
+if [ ${#settings[@]} -gt 0 ]; then
+  # The env's config with the variants' settings under their tables: a key the config sets
   # already is replaced (TOML refuses a key twice), any other added.
   config="$(mktemp)"; trap 'rm -f "$config"' EXIT
   cp "configs/$env_id.toml" "$config"
-  for setting in "${gp_settings[@]}"; do
-    key="${setting%% =*}"
+  for entry in "${settings[@]}"; do
+    table="${entry%% *}"; setting="${entry#* }"; key="${setting%% =*}"
     if grep -q "^$key *=" "$config"; then
       sed -i "s/^$key *=.*/$setting/" "$config"
     else
-      sed -i "/^\[agent.gp\]/a $setting" "$config"
+      sed -i "/^\[agent.$table\]/a $setting" "$config"
     fi
   done
   extra+=(--config "$config")

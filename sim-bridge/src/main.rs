@@ -390,7 +390,7 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
         Protocol::Reference | Protocol::ReferenceUnclipped | Protocol::ReferenceFaithful => (vec![-1.0; env.action_dim()], vec![1.0; env.action_dim()]),
     };
     errln!(
-        "{} seed {}: protocol {protocol} (action bounds low {:?} high {:?}, updates {}, {reset} resets), kernel {}{}{}{}{}{}{}",
+        "{} seed {}: protocol {protocol} (action bounds low {:?} high {:?}, updates {}, {reset} resets), kernel {}{}{}{}{}{}{}{}",
         args.env,
         args.seed,
         action_low,
@@ -405,7 +405,8 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
         if file.agent.gp.lengthscales_from_data { ", lengthscales from the data" } else { "" },
         if file.agent.gp.softplus_hyperparameters { ", hyperparameters stepped in softplus coordinates" } else { "" },
         if file.agent.planner.clip_action { "" } else { ", exploring actions unclipped" },
-        if file.agent.planner.hold_std_floor { ", exploration floor held per episode" } else { "" }
+        if file.agent.planner.hold_std_floor { ", exploration floor held per episode" } else { "" },
+        if file.agent.training.summed_losses { ", the reference's summed losses" } else { "" }
     );
     if embedded.is_some() {
         // The wall times of this run's CSV are this machine's: results-table compares a run's

@@ -158,6 +158,11 @@ pub struct TrainingConfig {
     pub updates_per_step: f32,
     pub replay_capacity: u32,
     pub update_schedule: UpdateSchedule,
+    /// The loss as the reference's code computes it rather than as its report writes it: its
+    /// four per-sample accumulators are one tensor (`(torch.zeros(n),) * 4`), so the loss is
+    /// (consistency_coef + reward_coef + value_coef) · clamp(consistency + reward + value +
+    /// the L1 priority term), and that whole sum is each sequence's new priority.
+    pub summed_losses: bool,
 }
 
 impl Default for TrainingConfig {
@@ -178,6 +183,7 @@ impl Default for TrainingConfig {
             updates_per_step: 1.0,
             replay_capacity: 1_000_000,
             update_schedule: UpdateSchedule::PerStep,
+            summed_losses: false,
         }
     }
 }

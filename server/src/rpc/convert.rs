@@ -43,7 +43,7 @@ impl AgentConfig {
     /// Any set field of `model`, `training` or `gp` is refused by name.
     pub fn with_runtime_changes(&self, c: &pb::AgentConfig) -> Result<Self, ConfigError> {
         let fixed = c.model.as_ref().and_then(|m| first_set!(m, "model": hidden_dim))
-            .or_else(|| c.training.as_ref().and_then(|t| first_set!(t, "training": batch_size, learning_rate, grad_clip_norm, tau, rho, reward_coef, value_coef, consistency_coef, per_alpha, per_beta, seed_steps, initial_updates, updates_per_step, replay_capacity, update_schedule)))
+            .or_else(|| c.training.as_ref().and_then(|t| first_set!(t, "training": batch_size, learning_rate, grad_clip_norm, tau, rho, reward_coef, value_coef, consistency_coef, per_alpha, per_beta, seed_steps, initial_updates, updates_per_step, replay_capacity, update_schedule, summed_losses)))
             .or_else(|| c.gp.as_ref().and_then(|g| first_set!(g, "gp": kernel, num_inducing_points, error_tolerance, mll_subsample, fps_candidates, refit_every, learning_rate, hyper_steps_per_update, per_output_inducing, lengthscales_from_data, softplus_hyperparameters, dkl_latent_dim, dkl_hidden_dim, dkl_weight_decay)));
         if let Some(field) = fixed {
             return Err(ConfigError::new(field, "cannot change while the session serves (it shapes or trains the model); create a new session for it"));
@@ -94,7 +94,8 @@ impl AgentConfig {
                     per_beta,
                     seed_steps,
                     updates_per_step,
-                    replay_capacity
+                    replay_capacity,
+                    summed_losses
                 );
                 if t.initial_updates.is_some() {
                     d.initial_updates = t.initial_updates;
@@ -177,6 +178,7 @@ impl AgentConfig {
                 updates_per_step: Some(t.updates_per_step),
                 replay_capacity: Some(t.replay_capacity),
                 update_schedule: Some(t.update_schedule.as_str().to_string()),
+                summed_losses: Some(t.summed_losses),
             }),
             mode: self.mode_proto() as i32,
             gp: Some(pb::GpConfig {
@@ -242,6 +244,7 @@ impl AgentConfig {
             updates_per_step: t.updates_per_step,
             replay_capacity: t.replay_capacity,
             update_schedule: t.update_schedule.as_str().to_string(),
+            summed_losses: t.summed_losses,
             mode: self.mode_proto() as i32,
             gp_kernel: self.gp.kernel.clone(),
             gp_num_inducing_points: self.gp.num_inducing_points,

@@ -214,6 +214,7 @@ mod props {
             per_beta: f[8],
             updates_per_step: f[9],
             update_schedule: None,
+            summed_losses: None,
         });
         let model = opt_u32().prop_map(|hidden_dim| pb::ModelConfig { hidden_dim });
         proptest::option::of(

@@ -400,23 +400,45 @@ impl WorldModel {
                 priorities[i] += rho_t[t] * (e1.abs() + e2.abs());
             }
         }
-        // total = (1/H)·mean_b w_b·(c3·clamp(cons) + c1·clamp(rew) + c2·clamp(val)).
+        // total = (1/H)·mean_b w_b·(c3·clamp(cons) + c1·clamp(rew) + c2·clamp(val)), or with
+        // summed losses (1/H)·mean_b w_b·(c1 + c2 + c3)·clamp(cons + rew + val + l1).
         let scale = 1.0 / (h as f32 * n as f32);
         let gate = |v: f32, coef: f32, w: f32| if v < LOSS_CLAMP { coef * w * scale } else { 0.0 };
-        let g_cons: Vec<f32> = (0..n).map(|i| gate(consistency[i], c.consistency_coef, b.weights[i])).collect();
-        let g_rew: Vec<f32> = (0..n).map(|i| gate(reward_loss[i], c.reward_coef, b.weights[i])).collect();
-        let g_val: Vec<f32> = (0..n).map(|i| gate(value_loss[i], c.value_coef, b.weights[i])).collect();
+        let (g_cons, g_rew, g_val, l1_weight): (Vec<f32>, Vec<f32>, Vec<f32>, f32) = if c.summed_losses {
+            let coef = c.consistency_coef + c.reward_coef + c.value_coef;
+            for i in 0..n {
+                priorities[i] += consistency[i] + reward_loss[i] + value_loss[i];
+            }
+            let g: Vec<f32> = (0..n).map(|i| gate(priorities[i], coef, b.weights[i])).collect();
+            (g.clone(), g.clone(), g, 1.0)
+        } else {
+            (
+                (0..n).map(|i| gate(consistency[i], c.consistency_coef, b.weights[i])).collect(),
+                (0..n).map(|i| gate(reward_loss[i], c.reward_coef, b.weights[i])).collect(),
+                (0..n).map(|i| gate(value_loss[i], c.value_coef, b.weights[i])).collect(),
+                0.0,
+            )
+        };
 
-        let heads_grad = |tape: &mut Tape, gate: &[f32], goal: &[f32]| {
+        // d/dy of rho^t·(e² + l1·|e|), e = y − goal; |e|'s gradient at 0 is 0, as torch's.
+        let heads_grad = |tape: &mut Tape, gate: &[f32], goal: &[f32], l1: f32| {
             let (y, d) = tape.output_and_grad();
             for r in 0..h * n {
-                d[(r, 0)] = gate[r % n] * rho_t[r / n] * 2.0 * (y[(r, 0)] - goal[r]);
+                let e = y[(r, 0)] - goal[r];
+                let sign = if e > 0.0 {
+                    1.0
+                } else if e < 0.0 {
+                    -1.0
+                } else {
+                    0.0
+                };
+                d[(r, 0)] = gate[r % n] * rho_t[r / n] * (2.0 * e + l1 * sign);
             }
         };
         let [r_tape, q1_tape, q2_tape] = &mut w.heads;
-        heads_grad(r_tape, &g_rew, &b.rewards);
-        heads_grad(q1_tape, &g_val, &target);
-        heads_grad(q2_tape, &g_val, &target);
+        heads_grad(r_tape, &g_rew, &b.rewards, 0.0);
+        heads_grad(q1_tape, &g_val, &target, l1_weight);
+        heads_grad(q2_tape, &g_val, &target, l1_weight);
         let [dx_r, dx_q1, dx_q2] = &mut w.dx_heads;
         let (reward, q1, q2) = (&mut self.reward, &mut self.q1, &mut self.q2);
         rayon::join(
@@ -539,6 +561,54 @@ mod tests {
         assert!(last.dynamics < 0.2 * first.dynamics, "dynamics {first:?} -> {last:?}");
         assert!(last.reward < 0.2 * first.reward, "reward {first:?} -> {last:?}");
         assert!(wm.snapshot(1, 301).unwrap().is_finite());
+    }
+
+    #[test]
+    fn summed_losses_weight_every_term_by_the_coefficients_sum_as_the_references_code() {
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(3);
+        let mut cfg = AgentConfig::default();
+        cfg.model.hidden_dim = 16;
+        cfg.training.grad_clip_norm = 1e9; // unclipped: Adam's first moment is 0.1 · the gradient
+        let (ds, da, h, n) = (3, 2, 3, 8);
+        let mut separate = WorldModel::new(ds, da, &cfg, &mut rng).unwrap();
+        let mut summed_cfg = cfg.clone();
+        summed_cfg.training.summed_losses = true;
+        let mut summed = WorldModel::new(ds, da, &summed_cfg, &mut rng).unwrap();
+        summed.import_state(&separate.export_state()).unwrap();
+        let b = batch(h, n, ds, da, &mut rng);
+        let a = separate.update(&b, &mut rand_pcg::Pcg64::seed_from_u64(5)).unwrap();
+        let s = summed.update(&b, &mut rand_pcg::Pcg64::seed_from_u64(5)).unwrap();
+        let t = &cfg.training;
+        let coef_sum = t.consistency_coef + t.reward_coef + t.value_coef;
+        let moment = |m: &WorldModel, name: &str| m.export_state().tensors.into_iter().find(|x| x.name == name).unwrap().data;
+
+        // Each priority is the whole sum: the L1 term plus consistency, reward and value.
+        let mean = |v: &[f32]| v.iter().sum::<f32>() / v.len() as f32;
+        let want = mean(&a.priorities) + a.losses.dynamics + a.losses.reward + a.losses.value;
+        assert!((mean(&s.priorities) - want).abs() < 1e-5 * want, "{} vs {want}", mean(&s.priorities));
+        // The reward net sees the reward term alone, weighted by the sum instead of reward_coef.
+        for name in ["optim.reward.exp_avg.0.weight", "optim.reward.exp_avg.2.bias"] {
+            let (ga, gs) = (moment(&separate, name), moment(&summed, name));
+            let top = gs.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+            assert!(top > 0.0);
+            for (x, y) in ga.iter().zip(&gs) {
+                assert!((y - coef_sum / t.reward_coef * x).abs() <= 1e-5 * top, "{name}: {y} vs {x}");
+            }
+        }
+        // The Qs' output layer starts at zero, so Q = 0 and the TD target is the reward r < 0;
+        // the output bias's gradient is (1/(H·n)) Σ ρ^t (2(Q − r) + sign(Q − r)) · coefficient.
+        let by_hand = |coef: f32, l1: f32| {
+            let mut g = 0.0f32;
+            for (k, r) in b.rewards.iter().enumerate() {
+                assert!(*r < 0.0);
+                g += t.rho.powi((k / n) as i32) * (-2.0 * r + l1);
+            }
+            0.1 * coef * g / (h * n) as f32
+        };
+        for (m, want) in [(&separate, by_hand(t.value_coef, 0.0)), (&summed, by_hand(coef_sum, 1.0))] {
+            let got = moment(m, "optim.q1.exp_avg.2.bias")[0];
+            assert!((got - want).abs() < 1e-5 * want.abs(), "{got} vs {want}");
+        }
     }
 
     #[test]
