@@ -274,9 +274,11 @@ mod tests {
         let mut c = AgentConfig::default();
         c.mode = Mode::Lockstep;
         c.planner.horizon = 7;
+        c.training.summed_losses = true;
         let back = AgentConfig::from_proto(Some(&c.to_proto())).unwrap();
         assert_eq!(back.planner.horizon, 7);
         assert_eq!(back.mode, Mode::Lockstep);
+        assert_eq!(back.training, c.training);
         let mut bad = c.to_proto();
         bad.planner.as_mut().unwrap().temperature = Some(f32::NAN);
         let err = AgentConfig::from_proto(Some(&bad)).unwrap_err();
