@@ -16,6 +16,8 @@
 # applied and stored unclipped, as the reference does) into gpmpc_<METHOD>_reference-unclipped_*;
 # PROTOCOL=reference-faithful adds the reference's exploration floor, held through each episode
 # where the episode before it began (gpmpc_<METHOD>_reference-faithful_*).
+# AGENT_SEEDS="A B ..." runs each seed once per agent seed (`--agent-seed`: the same initial
+# states, other draws of the learner) into results/<Env>/draws/gpmpc_<METHOD>_<PROTOCOL>_<SEED>_agent<A>.*
 # A seed whose log already ends with the run's summary is skipped, so a stopped matrix resumes
 # where it stopped. SIM_BRIDGE overrides the binary (default target/release/sim-bridge).
 set -euo pipefail
@@ -67,15 +69,27 @@ protocol="${PROTOCOL:-reference}"
 bin="${SIM_BRIDGE:-target/release/sim-bridge}"
 [ -x "$bin" ] || cargo build --release -p sim-bridge
 mkdir -p "results/$env_id"
-for seed in "$@"; do
-  base="results/$env_id/gpmpc_${method}_${protocol}_${seed}"
+run() {  # BASE SEED [--agent-seed A]
+  local base="$1" seed="$2"; shift 2
   if [ -f "$base.log" ] && grep -q '^CSV: ' "$base.log"; then
     echo "$base: done, skipped"
-    continue
+    return
   fi
-  "$bin" run --env "$env_id" --seed "$seed" --protocol "$protocol" --kernel "$kernel" "${dkl[@]}" "${extra[@]}" --quiet \
+  "$bin" run --env "$env_id" --seed "$seed" "$@" --protocol "$protocol" --kernel "$kernel" "${dkl[@]}" "${extra[@]}" --quiet \
     --csv "$base.csv" > "$base.log" 2>&1 || { echo "$base: failed, see $base.log"; exit 1; }
   tail -n 3 "$base.log"
+}
+if [ -n "${AGENT_SEEDS:-}" ]; then
+  mkdir -p "results/$env_id/draws"
+  for seed in "$@"; do
+    for agent in $AGENT_SEEDS; do
+      run "results/$env_id/draws/gpmpc_${method}_${protocol}_${seed}_agent${agent}" "$seed" --agent-seed "$agent"
+    done
+  done
+  exit 0
+fi
+for seed in "$@"; do
+  run "results/$env_id/gpmpc_${method}_${protocol}_${seed}" "$seed"
 done
 "$bin" plot --env "$env_id" --methods "$reference_method" --out "results/$env_id/gpmpc_${method}_${protocol}.png" \
   --runs results/"$env_id"/gpmpc_"${method}"_"${protocol}"_*.csv

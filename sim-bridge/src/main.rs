@@ -157,8 +157,14 @@ struct RunArgs {
     /// Episodes to run (default: the env config's).
     #[arg(long)]
     episodes: Option<u64>,
+    /// The env's seed (every reset under the reference protocols) and, unless --agent-seed
+    /// is given, the session's.
     #[arg(long, default_value_t = 1)]
     seed: u64,
+    /// The session's seed (its planner, replay and initial networks) apart from the env's:
+    /// several draws of the learner from the same initial states.
+    #[arg(long)]
+    agent_seed: Option<u64>,
     /// Server URL; without it an embedded server is started in this process.
     #[arg(long)]
     server: Option<String>,
@@ -390,9 +396,10 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
         Protocol::Reference | Protocol::ReferenceUnclipped | Protocol::ReferenceFaithful => (vec![-1.0; env.action_dim()], vec![1.0; env.action_dim()]),
     };
     errln!(
-        "{} seed {}: protocol {protocol} (action bounds low {:?} high {:?}, updates {}, {reset} resets), kernel {}{}{}{}{}{}{}{}",
+        "{} seed {}{}: protocol {protocol} (action bounds low {:?} high {:?}, updates {}, {reset} resets), kernel {}{}{}{}{}{}{}{}",
         args.env,
         args.seed,
+        args.agent_seed.map(|s| format!(" (agent seed {s})")).unwrap_or_default(),
         action_low,
         action_high,
         file.agent.training.update_schedule.as_str(),
@@ -420,7 +427,7 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
             action_dim: env.action_dim() as u32,
             action_low,
             action_high,
-            seed: args.seed,
+            seed: args.agent_seed.unwrap_or(args.seed),
             config: Some(file.agent.to_proto()),
         })
         .await
