@@ -180,8 +180,8 @@ fn lockstep_runs_are_reproducible_for_a_seed() {
 
 /// The small run under `--protocol protocol` in `dir`: its log, checked to have succeeded, and
 /// its episode rewards, every row labelled with the protocol.
-fn protocol_run(dir: &Path, protocol: &str) -> (String, Vec<f64>) {
-    let out = sim_bridge(dir, &small_run(), &["--protocol", protocol]);
+fn protocol_run(dir: &Path, protocol: &str, extra: &[&str]) -> (String, Vec<f64>) {
+    let out = sim_bridge(dir, &small_run(), &[&["--protocol", protocol], extra].concat());
     assert!(out.status.success(), "{}", text(&out));
     let rows = check_run_csv(&dir.join("run.csv"));
     assert!(rows.iter().all(|r| r.protocol == protocol), "{rows:?}");
@@ -194,8 +194,8 @@ fn the_unclipped_reference_protocol_applies_the_noisy_action_as_given() {
     // seed's seeding episode (uniform actions in ±1) is the same under both, and its planned
     // episode differs once an exploring action past ±1 reaches the env unclipped.
     let (a, b) = (TempDir::new("sim-ref-clipped"), TempDir::new("sim-ref-unclipped"));
-    let (_, ra) = protocol_run(a.path(), "reference");
-    let (log, rb) = protocol_run(b.path(), "reference-unclipped");
+    let (_, ra) = protocol_run(a.path(), "reference", &[]);
+    let (log, rb) = protocol_run(b.path(), "reference-unclipped", &[]);
     assert!(log.contains("protocol reference-unclipped"), "{log}");
     assert_eq!(ra[0], rb[0], "the seeding episodes differ");
     assert_ne!(ra[1], rb[1], "the planned episode applied the same actions clipped and unclipped");
@@ -207,11 +207,25 @@ fn the_faithful_reference_protocol_explores_its_first_planned_episode_at_the_sch
     // 0.455 → 0.41 as stored transitions advance the schedule, and at the start's 0.5 held
     // through the episode under the faithful protocol; the seeding episode is the same.
     let (a, b) = (TempDir::new("sim-ref-unheld"), TempDir::new("sim-ref-held"));
-    let (_, ra) = protocol_run(a.path(), "reference-unclipped");
-    let (log, rb) = protocol_run(b.path(), "reference-faithful");
+    let (_, ra) = protocol_run(a.path(), "reference-unclipped", &[]);
+    let (log, rb) = protocol_run(b.path(), "reference-faithful", &[]);
     assert!(log.contains("protocol reference-faithful") && log.contains("exploring actions unclipped, exploration floor held per episode"), "{log}");
     assert_eq!(ra[0], rb[0], "the seeding episodes differ");
     assert_ne!(ra[1], rb[1], "the planned episode explored the same under a held and an unheld floor");
+}
+
+#[test]
+fn an_agent_seed_draws_another_learner_and_defaults_to_the_env_seed() {
+    // The run's seed (3) seeds the env and, by default, the session: naming it as the agent
+    // seed changes nothing; another agent seed draws other seeding actions from the same
+    // resets, so the seeding episode scores differently.
+    let (a, b, c) = (TempDir::new("sim-agent-default"), TempDir::new("sim-agent-same"), TempDir::new("sim-agent-other"));
+    let (_, ra) = protocol_run(a.path(), "reference", &[]);
+    let (_, rb) = protocol_run(b.path(), "reference", &["--agent-seed", "3"]);
+    let (log, rc) = protocol_run(c.path(), "reference", &["--agent-seed", "4"]);
+    assert_eq!(ra, rb, "the agent seed defaults to the run's");
+    assert!(log.contains("seed 3 (agent seed 4)"), "{log}");
+    assert_ne!(ra[0], rc[0], "another agent seed drew the same seeding actions");
 }
 
 #[test]
