@@ -11,7 +11,9 @@
 # hyperparameter steps per world-model update instead of 1 (RBF-softplus-hyper4), +perout
 # gives each output its own inducing points under its own kernel, as the reference's Z_b
 # (RBF-perout), +summed trains on the loss as the reference's code computes it, every term
-# weighted by the coefficients' sum (`training.summed_losses`; NA-summed))
+# weighted by the coefficients' sum (`training.summed_losses`; NA-summed), +maxheld enters new
+# sequences into the replay at the largest priority held now, as the reference
+# (`training.new_sequence_priority = "max_held"`; NA-maxheld))
 # PROTOCOL=reference-unclipped runs `--protocol reference-unclipped` (the exploring action
 # applied and stored unclipped, as the reference does) into gpmpc_<METHOD>_reference-unclipped_*;
 # PROTOCOL=reference-faithful adds the reference's exploration floor, held through each episode
@@ -37,7 +39,8 @@ for variant in "${variants[@]:1}"; do
     hyper[1-9]*) settings+=("gp hyper_steps_per_update = ${variant#hyper}") ;;
     perout) settings+=("gp per_output_inducing = true") ;;
     summed) settings+=("training summed_losses = true") ;;
-    *) echo "unknown variant +$variant (prior, lsdata, softplus, hyperN, perout, summed)" >&2; exit 2 ;;
+    maxheld) settings+=('training new_sequence_priority = "max_held"') ;;
+    *) echo "unknown variant +$variant (prior, lsdata, softplus, hyperN, perout, summed, maxheld)" >&2; exit 2 ;;
   esac
   suffix+="-$variant"
 done

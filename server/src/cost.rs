@@ -11,7 +11,7 @@
 //! machine later, when its replay has filled: a refusal at creation is cheap, an allocation
 //! failure in a trainer aborts the process.
 
-use crate::config::AgentConfig;
+use crate::config::{AgentConfig, NewSequencePriority};
 use crate::gp::KernelKind;
 
 const F32: f64 = 4.0;
@@ -51,10 +51,12 @@ impl SessionCost {
         let horizon = p.horizon as f64;
 
         // Replay (train/replay.rs): per slot episode and step (u64), obs, action, next_obs
-        // (f32), reward (f32), two flags; the PER sum tree is 2·next_pow2(capacity) f64.
+        // (f32), reward (f32), two flags; the PER tree's sums 2·next_pow2(capacity) f64, and
+        // as many again for its maxima under `new_sequence_priority = max_held`.
         let capacity = t.replay_capacity as f64;
         let slot = 16.0 + (2.0 * ds + da + 1.0) * F32 + 2.0;
-        let replay_bytes = capacity * slot + 2.0 * (t.replay_capacity as u64).next_power_of_two() as f64 * F64;
+        let trees = if t.new_sequence_priority == NewSequencePriority::MaxHeld { 4.0 } else { 2.0 };
+        let replay_bytes = capacity * slot + trees * (t.replay_capacity as u64).next_power_of_two() as f64 * F64;
 
         // Networks: dynamics, reward, twin Q, policy.
         let per_net = [mlp_params(sa, h, ds), mlp_params(sa, h, 1.0), mlp_params(sa, h, 1.0), mlp_params(sa, h, 1.0), mlp_params(ds, h, da)];

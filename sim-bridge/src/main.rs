@@ -15,7 +15,7 @@ use std::time::Instant;
 use anyhow::{bail, Context};
 use clap::{Parser, Subcommand, ValueEnum};
 use gpmpc_client::{proto, GpmpcClient, SessionSpec};
-use gpmpc_server::config::{AgentConfig, GpConfig, Mode, UpdateSchedule};
+use gpmpc_server::config::{AgentConfig, GpConfig, Mode, NewSequencePriority, UpdateSchedule};
 use gpmpc_server::server::{self, ServerConfig};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::Deserialize;
@@ -396,7 +396,7 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
         Protocol::Reference | Protocol::ReferenceUnclipped | Protocol::ReferenceFaithful => (vec![-1.0; env.action_dim()], vec![1.0; env.action_dim()]),
     };
     errln!(
-        "{} seed {}{}: protocol {protocol} (action bounds low {:?} high {:?}, updates {}, {reset} resets), kernel {}{}{}{}{}{}{}{}",
+        "{} seed {}{}: protocol {protocol} (action bounds low {:?} high {:?}, updates {}, {reset} resets), kernel {}{}{}{}{}{}{}{}{}",
         args.env,
         args.seed,
         args.agent_seed.map(|s| format!(" (agent seed {s})")).unwrap_or_default(),
@@ -413,7 +413,8 @@ async fn run(args: RunArgs) -> anyhow::Result<()> {
         if file.agent.gp.softplus_hyperparameters { ", hyperparameters stepped in softplus coordinates" } else { "" },
         if file.agent.planner.clip_action { "" } else { ", exploring actions unclipped" },
         if file.agent.planner.hold_std_floor { ", exploration floor held per episode" } else { "" },
-        if file.agent.training.summed_losses { ", the reference's summed losses" } else { "" }
+        if file.agent.training.summed_losses { ", the reference's summed losses" } else { "" },
+        if file.agent.training.new_sequence_priority == NewSequencePriority::MaxHeld { ", new sequences at the largest priority held" } else { "" }
     );
     if embedded.is_some() {
         // The wall times of this run's CSV are this machine's: results-table compares a run's

@@ -63,6 +63,36 @@ impl UpdateSchedule {
     }
 }
 
+/// The priority a sequence enters the prioritized replay with.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum NewSequencePriority {
+    /// The largest priority any sequence has had (TD-MPC's): a new sequence stays as likely
+    /// as the worst TD error ever seen until its first update.
+    #[default]
+    MaxSeen,
+    /// The largest priority held now (the reference's `_priorities[:idx].max()`), which falls
+    /// as the held TD errors do.
+    MaxHeld,
+}
+
+impl NewSequencePriority {
+    pub fn parse(s: &str) -> Option<Self> {
+        match s {
+            "max_seen" => Some(Self::MaxSeen),
+            "max_held" => Some(Self::MaxHeld),
+            _ => None,
+        }
+    }
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::MaxSeen => "max_seen",
+            Self::MaxHeld => "max_held",
+        }
+    }
+}
+
 /// MPPI settings. Std values are in half-ranges of the action bounds: the planner works in
 /// actions normalised to [-1, 1] and maps to the true bounds only at its edge.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -163,6 +193,7 @@ pub struct TrainingConfig {
     /// (consistency_coef + reward_coef + value_coef) · clamp(consistency + reward + value +
     /// the L1 priority term), and that whole sum is each sequence's new priority.
     pub summed_losses: bool,
+    pub new_sequence_priority: NewSequencePriority,
 }
 
 impl Default for TrainingConfig {
@@ -184,6 +215,7 @@ impl Default for TrainingConfig {
             replay_capacity: 1_000_000,
             update_schedule: UpdateSchedule::PerStep,
             summed_losses: false,
+            new_sequence_priority: NewSequencePriority::MaxSeen,
         }
     }
 }

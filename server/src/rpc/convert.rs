@@ -4,7 +4,7 @@
 
 use gpmpc_proto::v1 as pb;
 
-use crate::config::{AgentConfig, ConfigError, Mode, UpdateSchedule};
+use crate::config::{AgentConfig, ConfigError, Mode, NewSequencePriority, UpdateSchedule};
 
 /// Applies the planner fields set in a request.
 fn apply_planner(d: &mut crate::config::PlannerConfig, p: &pb::PlannerConfig) {
@@ -43,7 +43,7 @@ impl AgentConfig {
     /// Any set field of `model`, `training` or `gp` is refused by name.
     pub fn with_runtime_changes(&self, c: &pb::AgentConfig) -> Result<Self, ConfigError> {
         let fixed = c.model.as_ref().and_then(|m| first_set!(m, "model": hidden_dim))
-            .or_else(|| c.training.as_ref().and_then(|t| first_set!(t, "training": batch_size, learning_rate, grad_clip_norm, tau, rho, reward_coef, value_coef, consistency_coef, per_alpha, per_beta, seed_steps, initial_updates, updates_per_step, replay_capacity, update_schedule, summed_losses)))
+            .or_else(|| c.training.as_ref().and_then(|t| first_set!(t, "training": batch_size, learning_rate, grad_clip_norm, tau, rho, reward_coef, value_coef, consistency_coef, per_alpha, per_beta, seed_steps, initial_updates, updates_per_step, replay_capacity, update_schedule, summed_losses, new_sequence_priority)))
             .or_else(|| c.gp.as_ref().and_then(|g| first_set!(g, "gp": kernel, num_inducing_points, error_tolerance, mll_subsample, fps_candidates, refit_every, learning_rate, hyper_steps_per_update, per_output_inducing, lengthscales_from_data, softplus_hyperparameters, dkl_latent_dim, dkl_hidden_dim, dkl_weight_decay)));
         if let Some(field) = fixed {
             return Err(ConfigError::new(field, "cannot change while the session serves (it shapes or trains the model); create a new session for it"));
@@ -103,6 +103,10 @@ impl AgentConfig {
                 if let Some(s) = &t.update_schedule {
                     d.update_schedule = UpdateSchedule::parse(s)
                         .ok_or_else(|| ConfigError::new("training.update_schedule", format!("must be per_step or between_episodes, got {s:?}")))?;
+                }
+                if let Some(s) = &t.new_sequence_priority {
+                    d.new_sequence_priority = NewSequencePriority::parse(s)
+                        .ok_or_else(|| ConfigError::new("training.new_sequence_priority", format!("must be max_seen or max_held, got {s:?}")))?;
                 }
             }
             if let Some(g) = &c.gp {
@@ -179,6 +183,7 @@ impl AgentConfig {
                 replay_capacity: Some(t.replay_capacity),
                 update_schedule: Some(t.update_schedule.as_str().to_string()),
                 summed_losses: Some(t.summed_losses),
+                new_sequence_priority: Some(t.new_sequence_priority.as_str().to_string()),
             }),
             mode: self.mode_proto() as i32,
             gp: Some(pb::GpConfig {
@@ -245,6 +250,7 @@ impl AgentConfig {
             replay_capacity: t.replay_capacity,
             update_schedule: t.update_schedule.as_str().to_string(),
             summed_losses: t.summed_losses,
+            new_sequence_priority: t.new_sequence_priority.as_str().to_string(),
             mode: self.mode_proto() as i32,
             gp_kernel: self.gp.kernel.clone(),
             gp_num_inducing_points: self.gp.num_inducing_points,
@@ -275,10 +281,15 @@ mod tests {
         c.mode = Mode::Lockstep;
         c.planner.horizon = 7;
         c.training.summed_losses = true;
+        c.training.new_sequence_priority = NewSequencePriority::MaxHeld;
         let back = AgentConfig::from_proto(Some(&c.to_proto())).unwrap();
         assert_eq!(back.planner.horizon, 7);
         assert_eq!(back.mode, Mode::Lockstep);
         assert!(back.training.summed_losses);
+        assert_eq!(back.training.new_sequence_priority, NewSequencePriority::MaxHeld);
+        let mut bad = c.to_proto();
+        bad.training.as_mut().unwrap().new_sequence_priority = Some("max".into());
+        assert_eq!(AgentConfig::from_proto(Some(&bad)).unwrap_err().field, "training.new_sequence_priority");
         let mut bad = c.to_proto();
         bad.planner.as_mut().unwrap().temperature = Some(f32::NAN);
         let err = AgentConfig::from_proto(Some(&bad)).unwrap_err();

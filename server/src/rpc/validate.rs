@@ -215,6 +215,7 @@ mod props {
             updates_per_step: f[9],
             update_schedule: None,
             summed_losses: None,
+            new_sequence_priority: None,
         });
         let model = opt_u32().prop_map(|hidden_dim| pb::ModelConfig { hidden_dim });
         proptest::option::of(
@@ -323,7 +324,7 @@ mod props {
                     prop_assert!(s.reward.is_finite());
                     prop_assert_eq!((s.episode, s.step, s.terminated), (t.episode, t.step, t.terminated));
                     // What the replay stores is what the trainer can use.
-                    let mut replay = crate::train::replay::ReplayBuffer::new(16, 1, spec.obs_dim, spec.act_dim, 0.6, 0.4);
+                    let mut replay = crate::train::replay::ReplayBuffer::new(16, 1, spec.obs_dim, spec.act_dim, 0.6, 0.4, Default::default());
                     replay.push(s);
                     prop_assert_eq!(replay.stored(), 1);
                 }

@@ -171,7 +171,15 @@ impl Session {
 
     fn new_replay(spec: &SessionSpec) -> ReplayBuffer {
         let t = &spec.config.training;
-        ReplayBuffer::new(t.replay_capacity as usize, spec.config.planner.horizon as usize, spec.obs_dim, spec.act_dim, t.per_alpha, t.per_beta)
+        ReplayBuffer::new(
+            t.replay_capacity as usize,
+            spec.config.planner.horizon as usize,
+            spec.obs_dim,
+            spec.act_dim,
+            t.per_alpha,
+            t.per_beta,
+            t.new_sequence_priority,
+        )
     }
 
     /// Starts the session from what `launch` gives (a restored replay, model and position, a

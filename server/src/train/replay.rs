@@ -1,5 +1,6 @@
 //! The session's replay: a ring of transitions with prioritized sampling of whole
-//! `horizon`-step sequences (TD-MPC's PER: α = 0.6, β = 0.4, new sequences at max priority).
+//! `horizon`-step sequences (TD-MPC's PER: α = 0.6, β = 0.4, new sequences at the largest
+//! priority seen, or held now as the reference's).
 //!
 //! A slot can start a sequence only once the `horizon` transitions after it have arrived and
 //! continue the same episode; until then its priority is zero, which is how the reference
@@ -8,19 +9,23 @@
 use faer::Mat;
 use rand::Rng;
 
+use crate::config::NewSequencePriority;
 use crate::transition::StoredTransition;
 use crate::world::Batch;
 
-/// Binary sum tree over slot priorities (already raised to α).
+/// Binary sum tree over slot priorities (already raised to α), with each subtree's largest
+/// leaf beside its sum where `with_max` asks for it.
 struct SumTree {
     leaves: usize,
     nodes: Vec<f64>,
+    /// Empty without `with_max`.
+    maxes: Vec<f64>,
 }
 
 impl SumTree {
-    fn new(capacity: usize) -> Self {
+    fn new(capacity: usize, with_max: bool) -> Self {
         let leaves = capacity.next_power_of_two();
-        Self { leaves, nodes: vec![0.0; 2 * leaves] }
+        Self { leaves, nodes: vec![0.0; 2 * leaves], maxes: if with_max { vec![0.0; 2 * leaves] } else { Vec::new() } }
     }
 
     fn set(&mut self, slot: usize, value: f64) {
@@ -30,6 +35,19 @@ impl SumTree {
             i /= 2;
             self.nodes[i] = self.nodes[2 * i] + self.nodes[2 * i + 1];
         }
+        if !self.maxes.is_empty() {
+            let mut i = slot + self.leaves;
+            self.maxes[i] = value;
+            while i > 1 {
+                i /= 2;
+                self.maxes[i] = self.maxes[2 * i].max(self.maxes[2 * i + 1]);
+            }
+        }
+    }
+
+    /// The largest leaf (0 without `with_max`).
+    fn max(&self) -> f64 {
+        self.maxes.get(1).copied().unwrap_or(0.0)
     }
 
     fn get(&self, slot: usize) -> f64 {
@@ -74,10 +92,11 @@ pub struct ReplayBuffer {
     terminated: Vec<bool>,
     tree: SumTree,
     max_priority: f64,
+    new_priority: NewSequencePriority,
 }
 
 impl ReplayBuffer {
-    pub fn new(capacity: usize, horizon: usize, obs_dim: usize, act_dim: usize, alpha: f32, beta: f32) -> Self {
+    pub fn new(capacity: usize, horizon: usize, obs_dim: usize, act_dim: usize, alpha: f32, beta: f32, new_priority: NewSequencePriority) -> Self {
         Self {
             capacity,
             horizon,
@@ -93,8 +112,9 @@ impl ReplayBuffer {
             reward: Vec::new(),
             next_obs: Vec::new(),
             terminated: Vec::new(),
-            tree: SumTree::new(capacity),
+            tree: SumTree::new(capacity, new_priority == NewSequencePriority::MaxHeld),
             max_priority: 1.0,
+            new_priority,
         }
     }
 
@@ -163,7 +183,12 @@ impl ReplayBuffer {
         if self.stored > h && self.len() > self.horizon {
             let start = self.stored - 1 - h;
             if self.chain_is_contiguous(start) {
-                self.tree.set(self.slot(start), self.max_priority.powf(self.alpha));
+                let value = match self.new_priority {
+                    NewSequencePriority::MaxHeld if self.tree.max() > 0.0 => self.tree.max(),
+                    NewSequencePriority::MaxHeld => 1.0,
+                    NewSequencePriority::MaxSeen => self.max_priority.powf(self.alpha),
+                };
+                self.tree.set(self.slot(start), value);
             }
         }
     }
@@ -262,7 +287,7 @@ mod tests {
 
     #[test]
     fn sequences_never_cross_episodes_and_follow_in_order() {
-        let mut r = ReplayBuffer::new(100, 3, 1, 1, 0.6, 0.4);
+        let mut r = ReplayBuffer::new(100, 3, 1, 1, 0.6, 0.4, NewSequencePriority::MaxSeen);
         for s in 0..5 {
             r.push(t(0, s, s as f32));
         }
@@ -283,7 +308,7 @@ mod tests {
 
     #[test]
     fn ring_overwrites_reset_priorities_and_priorities_steer_sampling() {
-        let mut r = ReplayBuffer::new(8, 1, 1, 1, 1.0, 0.4);
+        let mut r = ReplayBuffer::new(8, 1, 1, 1, 1.0, 0.4, NewSequencePriority::MaxSeen);
         for s in 0..12 {
             r.push(t(0, s, s as f32));
         }
@@ -303,10 +328,31 @@ mod tests {
     }
 
     #[test]
+    fn a_new_sequence_enters_at_the_largest_priority_seen_or_held() {
+        // α = 1, so a leaf is the priority itself. Sequences 0..4 of episode 0 are samplable;
+        // one is raised to 50 and then lowered to 2, the others set to 0.5 and 2: the largest
+        // seen is 50 (+1e-6), the largest held 2 (+1e-6). The next transition makes slot 4 a start.
+        for (rule, want) in [(NewSequencePriority::MaxSeen, 50.0 + 1e-6), (NewSequencePriority::MaxHeld, 2.0 + 1e-6)] {
+            let mut r = ReplayBuffer::new(16, 1, 1, 1, 1.0, 0.4, rule);
+            for s in 0..5 {
+                r.push(t(0, s, s as f32));
+            }
+            assert_eq!(r.tree.get(0), 1.0, "the first sequence enters at 1 under either rule");
+            r.update_priorities(&[0], &[50.0]);
+            r.update_priorities(&[0, 1, 2, 3], &[2.0, 0.5, 0.5, 0.5]);
+            r.push(t(0, 5, 5.0));
+            assert!((r.tree.get(4) - want).abs() < 1e-9, "{rule:?}: {}", r.tree.get(4));
+        }
+    }
+
+    #[test]
     fn spare_capacity_leaves_the_draws_unchanged() {
         // sim-bridge caps a run's replay at the transitions it will store; that must not
         // change which sequences a seed draws.
-        let (mut small, mut large) = (ReplayBuffer::new(40, 3, 1, 1, 0.6, 0.4), ReplayBuffer::new(100_000, 3, 1, 1, 0.6, 0.4));
+        let (mut small, mut large) = (
+            ReplayBuffer::new(40, 3, 1, 1, 0.6, 0.4, NewSequencePriority::MaxSeen),
+            ReplayBuffer::new(100_000, 3, 1, 1, 0.6, 0.4, NewSequencePriority::MaxSeen),
+        );
         for s in 0..40 {
             small.push(t(s / 10, s % 10, s as f32));
             large.push(t(s / 10, s % 10, s as f32));
@@ -325,7 +371,7 @@ mod tests {
 
     #[test]
     fn slots_as_of_give_the_rows_held_then_until_they_are_overwritten() {
-        let mut r = ReplayBuffer::new(8, 1, 1, 1, 1.0, 0.4);
+        let mut r = ReplayBuffer::new(8, 1, 1, 1, 1.0, 0.4, NewSequencePriority::MaxSeen);
         for s in 0..6 {
             r.push(t(0, s, s as f32));
         }
