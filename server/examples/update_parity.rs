@@ -1,15 +1,17 @@
 //! Runs gpmpc's world-model update on the weights and batches of a start file written by
 //! `scripts/reference/update_parity.py`, and writes the trained state (weights, Adam moments,
 //! target Qs) and each update's priorities for that script to compare with the reference's.
-//! `cargo run --release -p gpmpc-server --example update_parity -- START OUT`
+//! `cargo run --release -p gpmpc-server --example update_parity -- START OUT` (OUT is a
+//! checkpoint, `store::checkpoint`'s format).
 //!
 //! The start file is safetensors: the networks in [`WorldModel::export_state`]'s names,
 //! `batch<k>.obs` `[H+1, B, obs]`, `.actions` `[H, B, act]`, `.rewards` `[H, B]`, `.weights`
 //! `[B]` for k = 0, 1, ..., and in its metadata the training settings as JSON.
 use gpmpc_server::config::AgentConfig;
-use gpmpc_server::world::{Batch, NamedTensor, WorldModel};
+use gpmpc_server::store::checkpoint::{self, Checkpoint, CheckpointMeta};
+use gpmpc_server::world::{Batch, Losses, NamedTensor, WorldModel};
 use rand::SeedableRng;
-use safetensors::tensor::{Dtype, SafeTensors, TensorView};
+use safetensors::tensor::{Dtype, SafeTensors};
 
 #[derive(serde::Deserialize)]
 struct Settings {
@@ -62,7 +64,7 @@ fn main() -> anyhow::Result<()> {
     }
     model.import_state(&state).map_err(anyhow::Error::msg)?;
 
-    let mut priorities = Vec::new();
+    let (mut priorities, mut updates, mut last) = (Vec::new(), 0, Losses::default());
     for k in 0.. {
         let Ok((shape, obs)) = tensor(&format!("batch{k}.obs")) else { break };
         let (h, n) = (shape[0] - 1, shape[1]);
@@ -77,14 +79,23 @@ fn main() -> anyhow::Result<()> {
         };
         let out = model.update(&batch, &mut rng)?;
         println!("update {k}: {:?}", out.losses);
+        (updates, last) = (k + 1, out.losses);
         priorities.push(NamedTensor { name: format!("priorities{k}"), shape: vec![n], data: out.priorities });
     }
-    let mut tensors = model.export_state().tensors;
+    // The trained state is what a checkpoint holds; the priorities ride along as tensors.
+    let state = model.export_state();
+    let mut tensors = state.tensors;
     tensors.extend(priorities);
-    let raw: Vec<(String, Vec<usize>, Vec<u8>)> =
-        tensors.iter().map(|t| (t.name.clone(), t.shape.clone(), t.data.iter().flat_map(|v| v.to_le_bytes()).collect())).collect();
-    let views =
-        raw.iter().map(|(n, s, d)| Ok((n.clone(), TensorView::new(Dtype::F32, s.clone(), d)?))).collect::<Result<Vec<_>, safetensors::SafeTensorError>>()?;
-    std::fs::write(&args[2], safetensors::serialize(views, None)?)?;
+    let meta = CheckpointMeta {
+        format: checkpoint::FORMAT,
+        model_version: 0,
+        updates_done: updates,
+        transitions_stored: 0,
+        losses: [last.reward, last.value, last.dynamics, last.policy],
+        adam_steps: state.adam_steps.into_iter().collect(),
+        trainer_rng: None,
+        extra: Default::default(),
+    };
+    std::fs::write(&args[2], checkpoint::encode(&Checkpoint { meta, tensors })?)?;
     Ok(())
 }
