@@ -10,8 +10,6 @@ Run from the reference's tree with the reference's venv (see train_on_cpu.py bes
   cd .ref/gp-mbrl && ../../.ref-venv/bin/python ../../scripts/reference/plan_with.py \\
       configs/reacher.yaml 4 /tmp/m4.model /tmp/ref4.pt q --draws 3"""
 import argparse
-import json
-import struct
 
 import cpu_shims  # noqa: F401  (first: the reference's tree on the path, its CPU shims)
 import gymnasium as gym
@@ -21,6 +19,8 @@ from omegaconf import OmegaConf
 
 import utils
 from agent import TDMPC
+
+import safetensors_io
 
 p = argparse.ArgumentParser()
 p.add_argument("config")
@@ -33,18 +33,6 @@ p.add_argument("--step", type=int, default=1000, help="the planning step (past t
 args = p.parse_args()
 
 
-def read_safetensors(path):
-    raw = open(path, "rb").read()
-    n = struct.unpack("<Q", raw[:8])[0]
-    header, data = json.loads(raw[8:8 + n]), raw[8 + n:]
-    out = {}
-    for k, v in header.items():
-        if k != "__metadata__":
-            a, b = v["data_offsets"]
-            out[k] = torch.from_numpy(np.frombuffer(data[a:b], dtype="<f4").reshape(v["shape"]).copy())
-    return out
-
-
 cfg = OmegaConf.load(args.config)
 cfg.kernel = "NA"
 env = gym.make(cfg.task)
@@ -54,7 +42,7 @@ torch.manual_seed(0)
 np.random.seed(0)
 agent = TDMPC(cfg)
 
-ours = read_safetensors(args.networks)
+ours = {k: torch.from_numpy(v) for k, v in safetensors_io.read(args.networks).items()}
 
 
 def load_mlp(m, name):

@@ -18,7 +18,6 @@ WEIGHTS is train_on_cpu.py --save's file (default: the reference's initial netwo
 import argparse
 import json
 import os
-import struct
 import subprocess
 import sys
 import tempfile
@@ -32,6 +31,8 @@ from omegaconf import OmegaConf
 import utils
 from agent import TDMPC
 
+import safetensors_io
+
 ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", ".."))
 p = argparse.ArgumentParser()
 p.add_argument("config")
@@ -42,29 +43,6 @@ p.add_argument("--separate", action="store_true")
 p.add_argument("--tolerance", type=float, default=1e-3)
 p.add_argument("--ours", default=os.path.join(ROOT, "target", "release", "examples", "update_parity"))
 args = p.parse_args()
-
-
-def write_safetensors(tensors, path, metadata=None):
-    header, blobs, offset = {}, [], 0
-    for name, t in tensors.items():
-        b = t.detach().to(torch.float32).contiguous().numpy().astype("<f4").tobytes()
-        header[name] = {"dtype": "F32", "shape": list(t.shape), "data_offsets": [offset, offset + len(b)]}
-        blobs.append(b)
-        offset += len(b)
-    if metadata:
-        header["__metadata__"] = metadata
-    h = json.dumps(header).encode()
-    h += b" " * (-len(h) % 8)
-    with open(path, "wb") as f:
-        f.write(struct.pack("<Q", len(h)) + h + b"".join(blobs))
-
-
-def read_safetensors(path):
-    raw = open(path, "rb").read()
-    n = struct.unpack("<Q", raw[:8])[0]
-    header, data = json.loads(raw[8:8 + n]), raw[8 + n:]
-    return {k: np.frombuffer(data[v["data_offsets"][0]:v["data_offsets"][1]], "<f4").reshape(v["shape"]).astype(np.float64)
-            for k, v in header.items() if k != "__metadata__"}
 
 
 torch.manual_seed(0)
@@ -128,7 +106,7 @@ settings = {k: float(cfg[k]) for k in ["discount", "min_std", "tau", "rho", "rew
 settings.update(learning_rate=float(cfg.lr), summed_losses=not args.separate)
 tmp = tempfile.mkdtemp()
 start_path, ours_path = os.path.join(tmp, "start.safetensors"), os.path.join(tmp, "ours.safetensors")
-write_safetensors(start, start_path, {"settings": json.dumps(settings)})
+safetensors_io.write(start, start_path, {"settings": json.dumps(settings)})
 
 
 class Batches:
@@ -157,7 +135,7 @@ for name, m in [("dynamics", agent.dynamics_model), ("reward", agent.rew_fn), ("
 for k, pr in enumerate(fed.priorities):
     theirs[f"priorities{k}"] = pr.numpy().astype(np.float64)
 subprocess.run([args.ours, start_path, ours_path], check=True)
-ours = read_safetensors(ours_path)
+ours = {k: v.astype(np.float64) for k, v in safetensors_io.read(ours_path).items()}
 before = {k: v.numpy().astype(np.float64) for k, v in start.items()}
 
 worst = {}
