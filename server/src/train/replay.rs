@@ -29,17 +29,16 @@ impl SumTree {
     }
 
     fn set(&mut self, slot: usize, value: f64) {
+        let with_max = !self.maxes.is_empty();
         let mut i = slot + self.leaves;
         self.nodes[i] = value;
+        if with_max {
+            self.maxes[i] = value;
+        }
         while i > 1 {
             i /= 2;
             self.nodes[i] = self.nodes[2 * i] + self.nodes[2 * i + 1];
-        }
-        if !self.maxes.is_empty() {
-            let mut i = slot + self.leaves;
-            self.maxes[i] = value;
-            while i > 1 {
-                i /= 2;
+            if with_max {
                 self.maxes[i] = self.maxes[2 * i].max(self.maxes[2 * i + 1]);
             }
         }
