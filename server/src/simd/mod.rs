@@ -13,8 +13,8 @@ pub mod double;
 pub mod single;
 
 pub use single::{
-    add_bias_and_sum, add_squared_deviations, bias_elu, bias_identity, bias_tanh, elu_grad, kernel_sum, layer_norm_grad, normalise, scale_and_sum_with,
-    tanh_grad, CentredPoints, KernelPoints, Profile,
+    add_bias_and_sum, add_squared_deviations, bias_elu, bias_identity, bias_tanh, elu_grad, kernel_sum, layer_norm_grad, normalise_affine_tanh, tanh_grad,
+    tanh_scale_and_sum_with, CentredPoints, KernelPoints, Profile,
 };
 
 /// Defines `fn name(args)` (no return value) whose body is compiled per instruction set

@@ -110,31 +110,35 @@ multiversion! {
 }
 
 multiversion! {
-    /// LayerNorm forward over one column: `v ← (v − mean)·rstd` per row.
-    pub fn normalise(v: &mut [f32], mean: &[f32], rstd: &[f32]) {
-        for ((x, m), r) in v.iter_mut().zip(mean).zip(rstd) {
-            *x = (*x - m) * r;
-        }
-    }
-}
-
-multiversion! {
-    /// LayerNorm backward over one column, first pass: `v ← v·γ`, then `m1 += v`,
-    /// `m2 += v·xhat` per row.
-    pub fn scale_and_sum_with(v: &mut [f32], xhat: &[f32], gamma: f32, m1: &mut [f32], m2: &mut [f32]) {
-        for ((x, xh), (a, b)) in v.iter_mut().zip(xhat).zip(m1.iter_mut().zip(m2.iter_mut())) {
-            *x *= gamma;
-            *a += *x;
-            *b += *x * xh;
-        }
-    }
-}
-
-multiversion! {
     /// LayerNorm backward over one column, second pass: `v ← rstd·(v − m1·inv − xhat·m2·inv)`.
     pub fn layer_norm_grad(v: &mut [f32], xhat: &[f32], rstd: &[f32], m1: &[f32], m2: &[f32], inv: f32) {
         for ((x, xh), (r, (a, b))) in v.iter_mut().zip(xhat).zip(rstd.iter().zip(m1.iter().zip(m2))) {
             *x = r * (*x - a * inv - xh * b * inv);
+        }
+    }
+}
+
+multiversion! {
+    /// LayerNorm and tanh forward over one column, from the pre-activation with its bias
+    /// added: `xhat ← (v − mean)·rstd`, then `v ← tanh(xhat·γ + β)`.
+    pub fn normalise_affine_tanh(v: &mut [f32], xhat: &mut [f32], mean: &[f32], rstd: &[f32], gamma: f32, beta: f32) {
+        for ((x, xh), (m, r)) in v.iter_mut().zip(xhat.iter_mut()).zip(mean.iter().zip(rstd)) {
+            *xh = (*x - m) * r;
+            *x = tanh_one(*xh * gamma + beta);
+        }
+    }
+}
+
+multiversion! {
+    /// Tanh and LayerNorm backward over one column, first pass, from dL/d(tanh output) in `v`
+    /// and the tanh output `y`: `dv ← v·(1 − y²)` (dL/d(affine output), kept for γ and β),
+    /// then `v ← dv·γ`, `m1 += v`, `m2 += v·xhat` per row.
+    pub fn tanh_scale_and_sum_with(v: &mut [f32], dv: &mut [f32], y: &[f32], xhat: &[f32], gamma: f32, m1: &mut [f32], m2: &mut [f32]) {
+        for ((x, d), ((yv, xh), (a, b))) in v.iter_mut().zip(dv.iter_mut()).zip(y.iter().zip(xhat).zip(m1.iter_mut().zip(m2.iter_mut()))) {
+            *d = *x * (1.0 - yv * yv);
+            *x = *d * gamma;
+            *a += *x;
+            *b += *x * xh;
         }
     }
 }

@@ -484,14 +484,7 @@ impl Net {
                     *r = 1.0 / (s / hidden as f32 + 1e-5).sqrt();
                 }
                 for j in 0..hidden {
-                    simd::normalise(col_mut(&mut h1, j), mean, rstd);
-                }
-                xhat.copy_from(h1.rb());
-                for j in 0..hidden {
-                    let g = self.p.gamma[j];
-                    let c = col_mut(&mut h1, j);
-                    c.iter_mut().for_each(|v| *v *= g);
-                    simd::bias_tanh(c, self.p.beta[j]);
+                    simd::normalise_affine_tanh(col_mut(&mut h1, j), col_mut(&mut xhat, j), mean, rstd, self.p.gamma[j], self.p.beta[j]);
                 }
             }
             _ => {
@@ -544,14 +537,12 @@ impl Net {
         product(dh1.rb_mut(), dh2.rb(), self.p.w[1].as_ref().transpose());
         match self.kind {
             Kind::Q => {
-                tanh_backward(&mut dh1, &h1);
-                dv.copy_from(dh1.rb());
                 // dxhat = dv·γ; du = rstd·(dxhat − mean(dxhat) − xhat·mean(dxhat·xhat)).
                 let hidden = dh1.ncols();
                 m1.fill(0.0);
                 m2.fill(0.0);
                 for j in 0..hidden {
-                    simd::scale_and_sum_with(col_mut(&mut dh1, j), col(&xhat, j), self.p.gamma[j], m1, m2);
+                    simd::tanh_scale_and_sum_with(col_mut(&mut dh1, j), col_mut(&mut dv, j), col(&h1, j), col(&xhat, j), self.p.gamma[j], m1, m2);
                 }
                 let inv = 1.0 / hidden as f32;
                 for j in 0..hidden {
@@ -568,16 +559,30 @@ impl Net {
     /// Adds the weight, bias (and LayerNorm) gradients of the last [`Self::backward_inputs`]
     /// to `g`: sums over the whole batch, so per output block rather than per row block.
     pub fn add_weight_grads(&self, tape: &Tape, g: &mut Params) {
-        accumulate(&mut g.w[2], tape.h2.as_ref().transpose(), tape.dy.as_ref());
-        add_col_sums(&mut g.b[2], &tape.dy);
-        accumulate(&mut g.w[1], tape.h1.as_ref().transpose(), tape.dh2.as_ref());
-        add_col_sums(&mut g.b[1], &tape.dh2);
-        if self.kind == Kind::Q {
-            add_col_dots(&mut g.gamma, &tape.dv, &tape.xhat);
-            add_col_sums(&mut g.beta, &tape.dv);
-        }
-        accumulate(&mut g.w[0], tape.x.as_ref().transpose(), tape.dh1.as_ref());
-        add_col_sums(&mut g.b[0], &tape.dh1);
+        // Each gradient buffer is written by one task in the same order as a serial pass, so
+        // the bits do not depend on how the tasks are scheduled.
+        let Params { w: [w0, w1, w2], b: [b0, b1, b2], gamma, beta } = g;
+        let q = self.kind == Kind::Q;
+        rayon::join(
+            || accumulate(w1, tape.h1.as_ref().transpose(), tape.dh2.as_ref()),
+            || {
+                rayon::join(
+                    || {
+                        accumulate(w2, tape.h2.as_ref().transpose(), tape.dy.as_ref());
+                        add_col_sums(b2, &tape.dy);
+                        add_col_sums(b1, &tape.dh2);
+                    },
+                    || {
+                        accumulate(w0, tape.x.as_ref().transpose(), tape.dh1.as_ref());
+                        add_col_sums(b0, &tape.dh1);
+                        if q {
+                            add_col_dots(gamma, &tape.dv, &tape.xhat);
+                            add_col_sums(beta, &tape.dv);
+                        }
+                    },
+                )
+            },
+        );
     }
 
     pub fn zero_grads(&self) -> Params {

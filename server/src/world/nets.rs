@@ -448,23 +448,37 @@ impl WorldModel {
 
         // Backpropagation through time of the dynamics.
         let [dx_r, dx_q1, dx_q2] = &w.dx_heads;
-        for t in (0..h).rev() {
-            // dL/dz_{t+1}: consistency at t, plus heads and dynamics at t+1 when t+1 < H.
-            let (z_next, dz) = w.dyn_tapes[t].output_and_grad();
+        // dL/dz_{t+1} into tape t's output gradient: consistency at t, plus heads and dynamics
+        // at t+1 when t+1 < H.
+        let bptt_dz = |t: usize, tapes: &mut [Tape], dx_dyn: &Mat<f32>| {
+            let (z_next, dz) = tapes[t].output_and_grad();
             for d in 0..ds {
                 for i in 0..n {
                     let mut g = g_cons[i] * rho_t[t] * 2.0 / ds as f32 * (z_next[(i, d)] - w.obs[t + 1][(i, d)]);
                     if t + 1 < h {
                         let r = (t + 1) * n + i;
                         g += dx_r[(r, d)] + dx_q1[(r, d)] + dx_q2[(r, d)];
-                        g += w.dx_dyn[(i, d)];
+                        g += dx_dyn[(i, d)];
                     }
                     dz[(i, d)] = g;
                 }
             }
-            let dx = if t > 0 { Some(&mut w.dx_dyn) } else { None };
-            self.dynamics.net.backward(&mut w.dyn_tapes[t], Some(&mut self.dynamics.grads), dx);
+        };
+        // Step t's weight gradients overlap step t − 1's input gradients, which need only
+        // step t's; the gradients still accumulate from t = H − 1 down to 0.
+        let (net, grads) = (&self.dynamics.net, &mut self.dynamics.grads);
+        let dx_dyn = &mut w.dx_dyn;
+        for t in (0..h).rev() {
+            let (now, later) = w.dyn_tapes.split_at_mut(t + 1);
+            bptt_dz(t, now, dx_dyn);
+            let tape = &mut now[t];
+            let dx = if t > 0 { Some(&mut *dx_dyn) } else { None };
+            match later.first() {
+                Some(next) => rayon::join(|| net.backward_inputs(tape, dx), || net.add_weight_grads(next, grads)).0,
+                None => net.backward_inputs(tape, dx),
+            }
         }
+        net.add_weight_grads(&w.dyn_tapes[0], grads);
         // The networks' optimiser steps are independent of each other.
         let clip = c.grad_clip_norm;
         let (dynamics, reward, q1, q2) = (&mut self.dynamics, &mut self.reward, &mut self.q1, &mut self.q2);
