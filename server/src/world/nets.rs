@@ -85,11 +85,7 @@ struct UpdateWork {
     /// `[t]`: observation t of every sequence (`batch × obs`), and action t.
     obs: Vec<Mat<f32>>,
     act: Vec<Mat<f32>>,
-    /// The TD targets: the policy at every next observation, its noisy actions, the target Qs.
-    target_pi: Tape,
-    target_a: Mat<f32>,
-    target_pass: Mat<f32>,
-    target_q: [Tape; 2],
+    target: TargetWork,
     /// `[t]`: the dynamics at step t of the latent rollout; its output is z_{t+1}.
     dyn_tapes: Vec<Tape>,
     /// Reward, Q1, Q2 over every step's (z_t, a_t); their output and input gradients.
@@ -105,16 +101,28 @@ struct UpdateWork {
     pi_dx: [Mat<f32>; 2],
 }
 
+/// The TD targets' buffers: the policy at every next observation, its noisy actions and clamp
+/// mask, the target Qs there.
+struct TargetWork {
+    pi: Tape,
+    a: Mat<f32>,
+    pass: Mat<f32>,
+    q: [Tape; 2],
+}
+
+impl Default for TargetWork {
+    fn default() -> Self {
+        Self { pi: Tape::default(), a: Mat::zeros(0, 0), pass: Mat::zeros(0, 0), q: Default::default() }
+    }
+}
+
 impl Default for UpdateWork {
     fn default() -> Self {
         let e = || Mat::zeros(0, 0);
         Self {
             obs: Vec::new(),
             act: Vec::new(),
-            target_pi: Tape::default(),
-            target_a: e(),
-            target_pass: e(),
-            target_q: Default::default(),
+            target: TargetWork::default(),
             dyn_tapes: Vec::new(),
             heads: Default::default(),
             dx_heads: [e(), e(), e()],
@@ -273,7 +281,7 @@ impl WorldModel {
 
     /// π(z) plus clipped Gaussian noise, clamped to [-1, 1], for the rows of `tape`'s input,
     /// into `a`; `pass` gets the clamp's pass-through mask (1 where the gradient flows).
-    fn noisy_policy(&self, tape: &mut Tape, a: &mut Mat<f32>, pass: &mut Mat<f32>, rng: &mut impl Rng) {
+    fn noisy_policy(&self, tape: &mut Tape, a: &mut Mat<f32>, pass: &mut Mat<f32>, rng: &mut (impl Rng + Send)) {
         self.policy.net.forward(tape);
         shape(a, tape.y.nrows(), tape.y.ncols());
         a.copy_from(&tape.y);
@@ -286,6 +294,20 @@ impl WorldModel {
                 pass[(i, j)] = if (-1.0..=1.0).contains(&raw) { 1.0 } else { 0.0 };
             }
         }
+    }
+
+    /// The TD targets r + γ·c·min(Q1', Q2')(s', π(s') + ε) from the true next observations,
+    /// batched over the horizon, no gradient.
+    fn td_targets(&self, b: &Batch, w: &mut TargetWork, rng: &mut (impl Rng + Send)) -> Vec<f32> {
+        let (hn, ds, da) = (b.horizon * b.batch, self.obs_dim, self.act_dim);
+        fill_rows(w.pi.input(hn, ds), &b.obs[b.batch * ds..]);
+        self.noisy_policy(&mut w.pi, &mut w.a, &mut w.pass, rng);
+        state_action_into(w.pi.x().as_ref(), w.a.as_ref(), w.q[0].input(hn, ds + da));
+        let [tq1, tq2] = &mut w.q;
+        tq2.set_input(tq1.x().as_ref());
+        rayon::join(|| self.q1_target.forward(tq1), || self.q2_target.forward(tq2));
+        let (t1, t2) = (&w.q[0].y, &w.q[1].y);
+        (0..hn).map(|r| b.rewards[r] + b.continues[r] * self.discount * t1[(r, 0)].min(t2[(r, 0)])).collect()
     }
 
     /// The products of one [`Self::update`] on `batch` sequences of `horizon` steps, in its
@@ -323,14 +345,14 @@ impl WorldModel {
 
     /// One TD-MPC gradient step on the world model, one on the policy, one Polyak step of the
     /// target Qs. Its products run on every thread of the calling rayon pool.
-    pub fn update(&mut self, b: &Batch, rng: &mut impl Rng) -> anyhow::Result<UpdateOutcome> {
+    pub fn update(&mut self, b: &Batch, rng: &mut (impl Rng + Send)) -> anyhow::Result<UpdateOutcome> {
         let mut w = std::mem::take(&mut self.work);
         let outcome = self.update_with(b, rng, &mut w);
         self.work = w;
         Ok(outcome)
     }
 
-    fn update_with(&mut self, b: &Batch, rng: &mut impl Rng, w: &mut UpdateWork) -> UpdateOutcome {
+    fn update_with(&mut self, b: &Batch, rng: &mut (impl Rng + Send), w: &mut UpdateWork) -> UpdateOutcome {
         let (h, n, ds, da) = (b.horizon, b.batch, self.obs_dim, self.act_dim);
         let c = self.training.clone();
         let rho = c.rho;
@@ -351,32 +373,32 @@ impl WorldModel {
             self.trained_mut().into_par_iter().for_each(|t| t.grads.fill_zero());
         }
 
-        // TD targets from the true next observations, batched over the horizon, no gradient.
-        fill_rows(w.target_pi.input(h * n, ds), &b.obs[n * ds..(h + 1) * n * ds]);
-        self.noisy_policy(&mut w.target_pi, &mut w.target_a, &mut w.target_pass, rng);
-        state_action_into(w.target_pi.x().as_ref(), w.target_a.as_ref(), w.target_q[0].input(h * n, ds + da));
-        let [tq1, tq2] = &mut w.target_q;
-        tq2.set_input(tq1.x().as_ref());
-        rayon::join(|| self.q1_target.forward(tq1), || self.q2_target.forward(tq2));
-        let (t1, t2) = (&w.target_q[0].y, &w.target_q[1].y);
-        let target: Vec<f32> = (0..h * n).map(|r| b.rewards[r] + b.continues[r] * self.discount * t1[(r, 0)].min(t2[(r, 0)])).collect();
-
-        // Latent rollout z_{t+1} = M(z_t, a_t) from z_0 = s_0, not teacher-forced.
+        // The TD targets and the latent rollout are independent of each other: they run side
+        // by side, so that the rollout's short steps (n rows each) fill the cores' gaps.
         let mut consistency = vec![0.0f32; n];
-        for t in 0..h {
-            let (done, rest) = w.dyn_tapes.split_at_mut(t);
-            let z = if t == 0 { &w.obs[0] } else { &done[t - 1].y };
-            let tape = &mut rest[0];
-            state_action_into(z.as_ref(), w.act[t].as_ref(), tape.input(n, ds + da));
-            self.dynamics.net.forward(tape);
-            for d in 0..ds {
-                let (zc, oc) = (tape.y.col_as_slice(d), w.obs[t + 1].col_as_slice(d));
-                for i in 0..n {
-                    let e = zc[i] - oc[i];
-                    consistency[i] += rho_t[t] * e * e / ds as f32;
+        let (targets, rollout) = (&mut w.target, &mut w.dyn_tapes);
+        let (obs, act) = (&w.obs, &w.act);
+        let target = rayon::join(
+            || self.td_targets(b, targets, rng),
+            || {
+                // Latent rollout z_{t+1} = M(z_t, a_t) from z_0 = s_0, not teacher-forced.
+                for t in 0..h {
+                    let (done, rest) = rollout.split_at_mut(t);
+                    let z = if t == 0 { &obs[0] } else { &done[t - 1].y };
+                    let tape = &mut rest[0];
+                    state_action_into(z.as_ref(), act[t].as_ref(), tape.input(n, ds + da));
+                    self.dynamics.net.forward(tape);
+                    for d in 0..ds {
+                        let (zc, oc) = (tape.y.col_as_slice(d), obs[t + 1].col_as_slice(d));
+                        for i in 0..n {
+                            let e = zc[i] - oc[i];
+                            consistency[i] += rho_t[t] * e * e / ds as f32;
+                        }
+                    }
                 }
-            }
-        }
+            },
+        )
+        .0;
         // The heads see every step's (z_t, a_t): the dynamics' own inputs, stacked.
         let sa = w.heads[0].input(h * n, ds + da);
         for (t, tape) in w.dyn_tapes.iter().enumerate() {
