@@ -136,6 +136,23 @@ impl Default for UpdateWork {
     }
 }
 
+/// π(z) plus clipped Gaussian noise, clamped to [-1, 1], for the rows of `tape`'s input,
+/// into `a`; `pass` gets the clamp's pass-through mask (1 where the gradient flows).
+fn noisy_policy(policy: &Net, noise_std: f32, tape: &mut Tape, a: &mut Mat<f32>, pass: &mut Mat<f32>, rng: &mut impl Rng) {
+    policy.forward(tape);
+    shape(a, tape.y.nrows(), tape.y.ncols());
+    a.copy_from(&tape.y);
+    shape(pass, a.nrows(), a.ncols());
+    for j in 0..a.ncols() {
+        for (i, v) in a.col_as_slice_mut(j).iter_mut().enumerate() {
+            let noise = (rng.sample::<f32, _>(StandardNormal) * noise_std).clamp(-POLICY_NOISE_CLIP, POLICY_NOISE_CLIP);
+            let raw = *v + noise;
+            *v = raw.clamp(-1.0, 1.0);
+            pass[(i, j)] = if (-1.0..=1.0).contains(&raw) { 1.0 } else { 0.0 };
+        }
+    }
+}
+
 /// Fills the `rows × cols` matrix `m` from row-major `data`.
 fn fill_rows(m: &mut Mat<f32>, data: &[f32]) {
     let cols = m.ncols();
@@ -279,29 +296,12 @@ impl WorldModel {
         [&mut self.dynamics, &mut self.reward, &mut self.q1, &mut self.q2, &mut self.policy]
     }
 
-    /// π(z) plus clipped Gaussian noise, clamped to [-1, 1], for the rows of `tape`'s input,
-    /// into `a`; `pass` gets the clamp's pass-through mask (1 where the gradient flows).
-    fn noisy_policy(&self, tape: &mut Tape, a: &mut Mat<f32>, pass: &mut Mat<f32>, rng: &mut (impl Rng + Send)) {
-        self.policy.net.forward(tape);
-        shape(a, tape.y.nrows(), tape.y.ncols());
-        a.copy_from(&tape.y);
-        shape(pass, a.nrows(), a.ncols());
-        for j in 0..a.ncols() {
-            for (i, v) in a.col_as_slice_mut(j).iter_mut().enumerate() {
-                let noise = (rng.sample::<f32, _>(StandardNormal) * self.policy_noise_std).clamp(-POLICY_NOISE_CLIP, POLICY_NOISE_CLIP);
-                let raw = *v + noise;
-                *v = raw.clamp(-1.0, 1.0);
-                pass[(i, j)] = if (-1.0..=1.0).contains(&raw) { 1.0 } else { 0.0 };
-            }
-        }
-    }
-
     /// The TD targets r + γ·c·min(Q1', Q2')(s', π(s') + ε) from the true next observations,
     /// batched over the horizon, no gradient.
     fn td_targets(&self, b: &Batch, w: &mut TargetWork, rng: &mut (impl Rng + Send)) -> Vec<f32> {
         let (hn, ds, da) = (b.horizon * b.batch, self.obs_dim, self.act_dim);
         fill_rows(w.pi.input(hn, ds), &b.obs[b.batch * ds..]);
-        self.noisy_policy(&mut w.pi, &mut w.a, &mut w.pass, rng);
+        noisy_policy(&self.policy.net, self.policy_noise_std, &mut w.pi, &mut w.a, &mut w.pass, rng);
         state_action_into(w.pi.x().as_ref(), w.a.as_ref(), w.q[0].input(hn, ds + da));
         let [tq1, tq2] = &mut w.q;
         tq2.set_input(tq1.x().as_ref());
@@ -489,31 +489,37 @@ impl WorldModel {
         // Step t's weight gradients overlap step t − 1's input gradients, which need only
         // step t's; the gradients still accumulate from t = H − 1 down to 0.
         let (net, grads) = (&self.dynamics.net, &mut self.dynamics.grads);
-        let dx_dyn = &mut w.dx_dyn;
-        for t in (0..h).rev() {
-            let (now, later) = w.dyn_tapes.split_at_mut(t + 1);
-            bptt_dz(t, now, dx_dyn);
-            let tape = &mut now[t];
-            let dx = if t > 0 { Some(&mut *dx_dyn) } else { None };
-            match later.first() {
-                Some(next) => rayon::join(|| net.backward_inputs(tape, dx), || net.add_weight_grads(next, grads)).0,
-                None => net.backward_inputs(tape, dx),
-            }
+        let (dx_dyn, tapes) = (&mut w.dx_dyn, &mut w.dyn_tapes);
+        // The policy's own forward pass over every z_t needs only the rollout and the policy,
+        // so it fills the gaps of the backpropagation's short steps.
+        let rows = (h + 1) * n;
+        let z_all = w.pi.input(rows, ds);
+        z_all.as_mut().subrows_mut(0, n).copy_from(&w.obs[0]);
+        for (t, tape) in tapes.iter().enumerate() {
+            z_all.as_mut().subrows_mut((t + 1) * n, n).copy_from(&tape.y);
         }
-        net.add_weight_grads(&w.dyn_tapes[0], grads);
+        let bptt = || {
+            for t in (0..h).rev() {
+                let (now, later) = tapes.split_at_mut(t + 1);
+                bptt_dz(t, now, dx_dyn);
+                let tape = &mut now[t];
+                let dx = if t > 0 { Some(&mut *dx_dyn) } else { None };
+                match later.first() {
+                    Some(next) => rayon::join(|| net.backward_inputs(tape, dx), || net.add_weight_grads(next, grads)).0,
+                    None => net.backward_inputs(tape, dx),
+                }
+            }
+            net.add_weight_grads(&tapes[0], grads);
+        };
+        let (policy, noise_std) = (&self.policy.net, self.policy_noise_std);
+        let (pi, pi_a, pi_pass) = (&mut w.pi, &mut w.pi_a, &mut w.pi_pass);
+        rayon::join(bptt, || noisy_policy(policy, noise_std, pi, pi_a, pi_pass, rng));
         // The networks' optimiser steps are independent of each other.
         let clip = c.grad_clip_norm;
         let (dynamics, reward, q1, q2) = (&mut self.dynamics, &mut self.reward, &mut self.q1, &mut self.q2);
         rayon::join(|| rayon::join(|| dynamics.step(clip), || reward.step(clip)), || rayon::join(|| q1.step(clip), || q2.step(clip)));
 
         // Policy: maximise the (updated, frozen) twin-Q minimum along the detached rollout.
-        let rows = (h + 1) * n;
-        let z_all = w.pi.input(rows, ds);
-        z_all.as_mut().subrows_mut(0, n).copy_from(&w.obs[0]);
-        for (t, tape) in w.dyn_tapes.iter().enumerate() {
-            z_all.as_mut().subrows_mut((t + 1) * n, n).copy_from(&tape.y);
-        }
-        self.noisy_policy(&mut w.pi, &mut w.pi_a, &mut w.pi_pass, rng);
         state_action_into(w.pi.x().as_ref(), w.pi_a.as_ref(), w.pi_q[0].input(rows, ds + da));
         let [p1, p2] = &mut w.pi_q;
         p2.set_input(p1.x().as_ref());
@@ -541,9 +547,16 @@ impl WorldModel {
                 d_a[(r, k)] = (dx1[(r, ds + k)] + dx2[(r, ds + k)]) * w.pi_pass[(r, k)];
             }
         }
-        self.policy.net.backward(&mut w.pi, Some(&mut self.policy.grads), None);
+        // The target Qs average in the updated Qs while the policy takes its step.
         let (policy, q1, q2, q1_target, q2_target) = (&mut self.policy, &self.q1, &self.q2, &mut self.q1_target, &mut self.q2_target);
-        rayon::join(|| policy.step(clip), || rayon::join(|| q1_target.p.polyak_from(&q1.net.p, c.tau), || q2_target.p.polyak_from(&q2.net.p, c.tau)));
+        let pi = &mut w.pi;
+        rayon::join(
+            || {
+                policy.net.backward(pi, Some(&mut policy.grads), None);
+                policy.step(clip)
+            },
+            || rayon::join(|| q1_target.p.polyak_from(&q1.net.p, c.tau), || q2_target.p.polyak_from(&q2.net.p, c.tau)),
+        );
 
         let mean = |v: &[f32]| v.iter().sum::<f32>() / v.len() as f32;
         let losses = Losses { reward: mean(&reward_loss), value: mean(&value_loss), dynamics: mean(&consistency), policy: policy_loss };
