@@ -486,18 +486,17 @@ impl WorldModel {
                 }
             }
         };
+        // The policy's inputs: every z_t of the rollout, detached.
+        let rows = (h + 1) * n;
+        let z_all = w.pi.input(rows, ds);
+        z_all.as_mut().subrows_mut(0, n).copy_from(&w.obs[0]);
+        for (t, tape) in w.dyn_tapes.iter().enumerate() {
+            z_all.as_mut().subrows_mut((t + 1) * n, n).copy_from(&tape.y);
+        }
         // Step t's weight gradients overlap step t − 1's input gradients, which need only
         // step t's; the gradients still accumulate from t = H − 1 down to 0.
         let (net, grads) = (&self.dynamics.net, &mut self.dynamics.grads);
         let (dx_dyn, tapes) = (&mut w.dx_dyn, &mut w.dyn_tapes);
-        // The policy's own forward pass over every z_t needs only the rollout and the policy,
-        // so it fills the gaps of the backpropagation's short steps.
-        let rows = (h + 1) * n;
-        let z_all = w.pi.input(rows, ds);
-        z_all.as_mut().subrows_mut(0, n).copy_from(&w.obs[0]);
-        for (t, tape) in tapes.iter().enumerate() {
-            z_all.as_mut().subrows_mut((t + 1) * n, n).copy_from(&tape.y);
-        }
         let bptt = || {
             for t in (0..h).rev() {
                 let (now, later) = tapes.split_at_mut(t + 1);
@@ -511,6 +510,8 @@ impl WorldModel {
             }
             net.add_weight_grads(&tapes[0], grads);
         };
+        // The policy's forward pass needs only the rollout and the policy, so it fills the
+        // gaps of the backpropagation's short steps.
         let (policy, noise_std) = (&self.policy.net, self.policy_noise_std);
         let (pi, pi_a, pi_pass) = (&mut w.pi, &mut w.pi_a, &mut w.pi_pass);
         rayon::join(bptt, || noisy_policy(policy, noise_std, pi, pi_a, pi_pass, rng));
