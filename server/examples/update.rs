@@ -10,7 +10,7 @@ static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 use gpmpc_server::config::AgentConfig;
 use gpmpc_server::world::mlp::run_products;
 use gpmpc_server::world::{Batch, WorldModel};
-use rand::{Rng, SeedableRng};
+use rand::SeedableRng;
 
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
@@ -25,16 +25,7 @@ fn main() {
     for (ds, da) in [(3usize, 1usize), (17, 6)] {
         let mut wm = WorldModel::new(ds, da, &cfg, &mut rng).unwrap();
         let (h, n) = (5usize, 256usize);
-        let mut r = |len: usize| (0..len).map(|_| rng.random_range(-1.0f32..1.0)).collect::<Vec<f32>>();
-        let batch = Batch {
-            horizon: h,
-            batch: n,
-            obs: r((h + 1) * n * ds),
-            actions: r(h * n * da),
-            rewards: r(h * n),
-            continues: vec![1.0; h * n],
-            weights: vec![1.0; n],
-        };
+        let batch = Batch::uniform(h, n, ds, da, &mut rng);
         let products = wm.update_products(h, n);
         let flops: f64 = products.iter().map(|p| p.flops()).sum();
         let mut rng2 = rand_pcg::Pcg64::seed_from_u64(2);

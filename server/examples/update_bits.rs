@@ -4,7 +4,13 @@
 //! `cargo run --release -p gpmpc-server --example update_bits`
 use gpmpc_server::config::AgentConfig;
 use gpmpc_server::world::{Batch, WorldModel};
-use rand::{Rng, SeedableRng};
+use rand::SeedableRng;
+
+/// Folds one value's bits into the hash.
+fn mix(acc: &mut u64, v: f32) {
+    *acc = acc.wrapping_mul(1_000_003).wrapping_add(v.to_bits() as u64);
+}
+
 fn main() {
     for threads in [1usize, 2] {
         for (ds, da) in [(3usize, 1usize), (17, 6)] {
@@ -17,26 +23,13 @@ fn main() {
             let mut rng2 = rand_pcg::Pcg64::seed_from_u64(2);
             pool.install(|| {
                 for _ in 0..10 {
-                    let mut r = |len: usize| (0..len).map(|_| rng.random_range(-1.0f32..1.0)).collect::<Vec<f32>>();
-                    let batch = Batch {
-                        horizon: h,
-                        batch: n,
-                        obs: r((h + 1) * n * ds),
-                        actions: r(h * n * da),
-                        rewards: r(h * n),
-                        continues: vec![1.0; h * n],
-                        weights: vec![1.0; n],
-                    };
+                    let batch = Batch::uniform(h, n, ds, da, &mut rng);
                     let o = wm.update(&batch, &mut rng2).unwrap();
-                    for p in o.priorities {
-                        acc = acc.wrapping_mul(1_000_003).wrapping_add(p.to_bits() as u64);
-                    }
+                    o.priorities.iter().for_each(|p| mix(&mut acc, *p));
                 }
             });
             for t in wm.export_state().tensors {
-                for v in t.data {
-                    acc = acc.wrapping_mul(1_000_003).wrapping_add(v.to_bits() as u64);
-                }
+                t.data.iter().for_each(|v| mix(&mut acc, *v));
             }
             println!("threads {threads} obs {ds}: hash {acc:016x}");
         }

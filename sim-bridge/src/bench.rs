@@ -496,9 +496,7 @@ fn update_figures(label: &str, ds: usize, da: usize, iters: usize, pool: &rayon:
     let mut rng = rand_pcg::Pcg64::seed_from_u64(1);
     let mut wm = WorldModel::new(ds, da, &cfg, &mut rng)?;
     let (h, n) = (cfg.planner.horizon as usize, cfg.training.batch_size as usize);
-    let mut r = |len: usize| (0..len).map(|_| rng.random_range(-1.0f32..1.0)).collect::<Vec<f32>>();
-    let batch =
-        Batch { horizon: h, batch: n, obs: r((h + 1) * n * ds), actions: r(h * n * da), rewards: r(h * n), continues: vec![1.0; h * n], weights: vec![1.0; n] };
+    let batch = Batch::uniform(h, n, ds, da, &mut rng);
     let products = wm.update_products(h, n);
     let flops: f64 = products.iter().map(|p| p.flops()).sum();
     // The hyperparameter step of an RBF correction on the default subsample.

@@ -32,6 +32,19 @@ pub struct Batch {
     pub weights: Vec<f32>,
 }
 
+impl Batch {
+    /// `batch` sequences of `horizon` steps with every observation, action and reward drawn
+    /// from U(-1, 1) (in that order), no terminations, unit weights: an update's cost and its
+    /// reproducibility do not depend on the data being a real task's, so the benches and the
+    /// bit check of the update use this.
+    pub fn uniform(horizon: usize, batch: usize, obs_dim: usize, act_dim: usize, rng: &mut impl Rng) -> Batch {
+        let (h, n) = (horizon, batch);
+        let mut r = |len: usize| (0..len).map(|_| rng.random_range(-1.0f32..1.0)).collect::<Vec<f32>>();
+        let (obs, actions, rewards) = (r((h + 1) * n * obs_dim), r(h * n * act_dim), r(h * n));
+        Batch { horizon, batch, obs, actions, rewards, continues: vec![1.0; h * n], weights: vec![1.0; n] }
+    }
+}
+
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct Losses {
     pub reward: f32,
