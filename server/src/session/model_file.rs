@@ -4,23 +4,22 @@
 //! `<net>.<layer>.weight` / `.bias`, LayerNorm as `.ln.weight` / `.ln.bias`) and its GP
 //! correction (the planner's f32 copy, [`Correction::to_tensors`]); in the file's metadata
 //! the session spec, the model's version and updates, the planning step it had reached, and
-//! a CRC-32 over the metadata and every tensor. A reader refuses any other format version.
+//! a CRC-32 over the metadata and every tensor ([`crate::store::signed_file`]). A reader
+//! refuses any other format version.
 
 use std::collections::{BTreeMap, HashMap};
 use std::sync::Arc;
 
-use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use serde::{Deserialize, Serialize};
 
 use super::SessionSpec;
-use crate::store::checkpoint::crc_of;
+use crate::store::signed_file;
 use crate::world::correction::Correction;
 use crate::world::infer::{DenseLayer, InferenceMlp, Post};
 use crate::world::{NamedTensor, Snapshot};
 
 pub const FORMAT: u32 = 1;
 const META_KEY: &str = "gpmpc.model";
-const CRC_KEY: &str = "gpmpc.crc32";
 const NETS: [&str; 5] = ["dynamics", "reward", "q1", "q2", "policy"];
 
 #[derive(Debug, Serialize, Deserialize)]
@@ -97,37 +96,19 @@ pub fn encode(spec: &SessionSpec, snapshot: &Snapshot, steps: u64) -> Result<Vec
     }
     let meta = Meta { format: FORMAT, spec: spec.clone(), model_version: snapshot.version, updates: snapshot.updates, steps, posts };
     let meta_json = serde_json::to_string(&meta).map_err(|e| e.to_string())?;
-    let bytes: Vec<(String, Vec<usize>, Vec<u8>)> =
-        tensors.iter().map(|t| (t.name.clone(), t.shape.clone(), t.data.iter().flat_map(|v| v.to_le_bytes()).collect())).collect();
-    let crc = crc_of(&meta_json, &bytes.iter().map(|(n, _, d)| (n.as_str(), d.as_slice())).collect::<Vec<_>>());
-    let views = bytes
-        .iter()
-        .map(|(n, s, d)| TensorView::new(Dtype::F32, s.clone(), d).map(|v| (n.clone(), v)))
-        .collect::<Result<Vec<_>, _>>()
-        .map_err(|e| e.to_string())?;
-    let metadata: HashMap<String, String> = [(META_KEY.to_string(), meta_json), (CRC_KEY.to_string(), format!("{crc:08x}"))].into();
-    safetensors::serialize(views, Some(metadata)).map_err(|e| e.to_string())
+    signed_file::encode(META_KEY, meta_json, &tensors)
 }
 
 /// Reads and checks a model file: the checksum, the format, the spec, and that every network
 /// has the shapes the spec's dimensions make.
 pub fn decode(bytes: &[u8]) -> Result<ModelFile, ModelFileError> {
     let bad = |m: String| ModelFileError::Invalid(m);
-    let (_, header) = SafeTensors::read_metadata(bytes).map_err(|e| bad(format!("not a model file (truncated or not safetensors): {e}")))?;
-    let st = SafeTensors::deserialize(bytes).map_err(|e| bad(format!("not a model file (truncated or not safetensors): {e}")))?;
-    let md = header.metadata().as_ref().ok_or_else(|| bad("not a model file: no metadata".into()))?;
-    let meta_json = md.get(META_KEY).ok_or_else(|| bad(format!("not a model file: no {META_KEY} metadata")))?;
-    let want = md.get(CRC_KEY).and_then(|h| u32::from_str_radix(h, 16).ok()).ok_or_else(|| bad(format!("not a model file: no {CRC_KEY}")))?;
-    let views = st.tensors();
-    let got = crc_of(meta_json, &views.iter().map(|(n, v)| (n.as_str(), v.data())).collect::<Vec<_>>());
-    if got != want {
-        return Err(bad(format!("the model file is corrupt: checksum {got:08x}, the file says {want:08x}")));
-    }
-    let format = serde_json::from_str::<serde_json::Value>(meta_json).ok().and_then(|v| v.get("format")?.as_u64()).unwrap_or(0);
+    let (meta_json, tensors) = signed_file::decode(bytes, META_KEY).map_err(|e| bad(format!("not a model file: {e}")))?;
+    let format = serde_json::from_str::<serde_json::Value>(&meta_json).ok().and_then(|v| v.get("format")?.as_u64()).unwrap_or(0);
     if format != FORMAT as u64 {
         return Err(ModelFileError::Format(format as u32));
     }
-    let meta: Meta = serde_json::from_str(meta_json).map_err(|e| bad(format!("{META_KEY}: {e}")))?;
+    let meta: Meta = serde_json::from_str(&meta_json).map_err(|e| bad(format!("{META_KEY}: {e}")))?;
     let spec = meta.spec;
     spec.config.validate().map_err(|e| bad(format!("the file's config.{e}")))?;
     if spec.obs_dim == 0 || spec.act_dim == 0 || spec.action_low.len() != spec.act_dim || spec.action_high.len() != spec.act_dim {
@@ -139,14 +120,7 @@ pub fn decode(bytes: &[u8]) -> Result<ModelFile, ModelFileError> {
             spec.action_high.len()
         )));
     }
-    let mut by_name = HashMap::new();
-    for (name, v) in views {
-        if v.dtype() != Dtype::F32 {
-            return Err(bad(format!("tensor {name}: dtype {:?}, expected F32", v.dtype())));
-        }
-        let data = v.data().chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes"))).collect();
-        by_name.insert(name.clone(), NamedTensor { name, shape: v.shape().to_vec(), data });
-    }
+    let by_name: HashMap<String, NamedTensor> = tensors.into_iter().map(|t| (t.name.clone(), t)).collect();
     let (ds, da) = (spec.obs_dim, spec.act_dim);
     let mut nets = HashMap::new();
     for (name, (inp, out)) in NETS.iter().zip([(ds + da, ds), (ds + da, 1), (ds + da, 1), (ds + da, 1), (ds, da)]) {
@@ -256,7 +230,7 @@ mod tests {
         let again = encode(&spec, &back.snapshot, 700).unwrap();
         let tensors = |b: &[u8]| {
             let mut v: Vec<(String, Vec<usize>, Vec<u8>)> =
-                SafeTensors::deserialize(b).unwrap().tensors().into_iter().map(|(n, t)| (n, t.shape().to_vec(), t.data().to_vec())).collect();
+                safetensors::SafeTensors::deserialize(b).unwrap().tensors().into_iter().map(|(n, t)| (n, t.shape().to_vec(), t.data().to_vec())).collect();
             v.sort();
             v
         };
@@ -277,19 +251,12 @@ mod tests {
         let (spec, snap) = (spec(), snapshot(&spec()));
         let bytes = encode(&spec, &snap, 0).unwrap();
         // Re-sign the metadata with another format: refused as a format, not as corruption.
-        let (_, header) = SafeTensors::read_metadata(&bytes).unwrap();
-        let meta = header.metadata().as_ref().unwrap()[META_KEY].replace("\"format\":1", "\"format\":2");
-        let st = SafeTensors::deserialize(&bytes).unwrap();
-        let resign = |meta: String| {
-            let views: Vec<(String, TensorView)> = st.tensors();
-            let crc = crc_of(&meta, &views.iter().map(|(n, v)| (n.as_str(), v.data())).collect::<Vec<_>>());
-            let md: HashMap<String, String> = [(META_KEY.to_string(), meta), (CRC_KEY.to_string(), format!("{crc:08x}"))].into();
-            safetensors::serialize(views, Some(md)).unwrap()
-        };
+        let (meta0, tensors) = signed_file::decode(&bytes, META_KEY).unwrap();
+        let resign = |meta: String| signed_file::encode(META_KEY, meta, &tensors).unwrap();
+        let meta = meta0.replace("\"format\":1", "\"format\":2");
         assert!(matches!(decode(&resign(meta)), Err(ModelFileError::Format(2))));
         // A spec whose dimensions the networks do not have: inputs, or a narrower hidden layer
         // than the networks carry (which would plan at a cost the spec was not admitted for).
-        let meta0 = header.metadata().as_ref().unwrap()[META_KEY].clone();
         for (spec_text, names) in
             [(meta0.replace("\"obs_dim\":3", "\"obs_dim\":4"), "dynamics.0"), (meta0.replace("\"hidden_dim\":16", "\"hidden_dim\":8"), "model.hidden_dim")]
         {

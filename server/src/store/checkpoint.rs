@@ -1,7 +1,7 @@
 //! Model checkpoints: one safetensors file per checkpoint, holding every tensor training
 //! continues from (see [`crate::world::WorldModel::export_state`]) and, in the file's
 //! `__metadata__`, a JSON [`CheckpointMeta`] (trainer position, optimiser steps, RNG state)
-//! and a CRC-32 over that JSON and every tensor.
+//! and a CRC-32 over that JSON and every tensor ([`super::signed_file`]).
 //!
 //! Extending it: a new part of the model adds its tensors under its own name prefix and its
 //! scalars as one entry of [`CheckpointMeta::extra`]; both are covered by the CRC and are
@@ -9,18 +9,17 @@
 //! `"gp"` (its fitter's state, `crate::session::durable` reads and writes it; the caches are
 //! rebuilt from it, not stored). Bump [`FORMAT`] only for a change old readers must refuse.
 
-use std::collections::{BTreeMap, HashMap};
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use rand_pcg::Pcg64;
-use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use serde::{Deserialize, Serialize};
 
+use super::signed_file;
 use crate::world::NamedTensor;
 
 pub const FORMAT: u32 = 1;
 const META_KEY: &str = "gpmpc.checkpoint";
-const CRC_KEY: &str = "gpmpc.crc32";
 
 /// Where training stood when the checkpoint was taken.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -48,57 +47,19 @@ pub struct Checkpoint {
     pub tensors: Vec<NamedTensor>,
 }
 
-pub(crate) fn crc_of(meta_json: &str, tensors: &[(&str, &[u8])]) -> u32 {
-    let mut sorted: Vec<_> = tensors.to_vec();
-    sorted.sort_by(|a, b| a.0.cmp(b.0));
-    let mut h = crc32fast::Hasher::new();
-    h.update(meta_json.as_bytes());
-    for (name, data) in sorted {
-        h.update(name.as_bytes());
-        h.update(&(data.len() as u64).to_le_bytes());
-        h.update(data);
-    }
-    h.finalize()
-}
-
 /// The checkpoint as safetensors bytes.
 pub fn encode(ck: &Checkpoint) -> anyhow::Result<Vec<u8>> {
     let meta_json = serde_json::to_string(&ck.meta)?;
-    let bytes: Vec<(String, Vec<usize>, Vec<u8>)> =
-        ck.tensors.iter().map(|t| (t.name.clone(), t.shape.clone(), t.data.iter().flat_map(|v| v.to_le_bytes()).collect())).collect();
-    let crc = crc_of(&meta_json, &bytes.iter().map(|(n, _, d)| (n.as_str(), d.as_slice())).collect::<Vec<_>>());
-    let views =
-        bytes.iter().map(|(n, s, d)| Ok((n.clone(), TensorView::new(Dtype::F32, s.clone(), d)?))).collect::<Result<Vec<_>, safetensors::SafeTensorError>>()?;
-    let metadata: HashMap<String, String> = [(META_KEY.to_string(), meta_json), (CRC_KEY.to_string(), format!("{crc:08x}"))].into();
-    Ok(safetensors::serialize(views, Some(metadata))?)
+    signed_file::encode(META_KEY, meta_json, &ck.tensors).map_err(anyhow::Error::msg)
 }
 
 /// Reads and verifies a checkpoint; the error says what is wrong with it.
 pub fn decode(bytes: &[u8]) -> Result<Checkpoint, String> {
-    let (_, header) = SafeTensors::read_metadata(bytes).map_err(|e| format!("not a safetensors file: {e}"))?;
-    let st = SafeTensors::deserialize(bytes).map_err(|e| format!("not a safetensors file: {e}"))?;
-    let md = header.metadata().as_ref().ok_or("no metadata")?;
-    let meta_json = md.get(META_KEY).ok_or_else(|| format!("metadata has no {META_KEY}"))?;
-    let crc_hex = md.get(CRC_KEY).ok_or_else(|| format!("metadata has no {CRC_KEY}"))?;
-    let want = u32::from_str_radix(crc_hex, 16).map_err(|_| format!("{CRC_KEY} is not hex: {crc_hex:?}"))?;
-    let views = st.tensors();
-    let got = crc_of(meta_json, &views.iter().map(|(n, v)| (n.as_str(), v.data())).collect::<Vec<_>>());
-    if got != want {
-        return Err(format!("checksum mismatch (stored {want:08x}, computed {got:08x})"));
-    }
-    let meta: CheckpointMeta = serde_json::from_str(meta_json).map_err(|e| format!("{META_KEY}: {e}"))?;
+    let (meta_json, tensors) = signed_file::decode(bytes, META_KEY)?;
+    let meta: CheckpointMeta = serde_json::from_str(&meta_json).map_err(|e| format!("{META_KEY}: {e}"))?;
     if meta.format != FORMAT {
         return Err(format!("format {} (this server reads {FORMAT})", meta.format));
     }
-    let mut tensors = Vec::with_capacity(views.len());
-    for (name, v) in views {
-        if v.dtype() != Dtype::F32 {
-            return Err(format!("tensor {name}: dtype {:?}, expected F32", v.dtype()));
-        }
-        let data = v.data().chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes"))).collect();
-        tensors.push(NamedTensor { name, shape: v.shape().to_vec(), data });
-    }
-    tensors.sort_by(|a, b| a.name.cmp(&b.name));
     Ok(Checkpoint { meta, tensors })
 }
 
@@ -207,10 +168,6 @@ mod tests {
         assert_eq!(back, ck);
         let (mut a, mut b) = (ck.meta.trainer_rng.clone().unwrap(), back.meta.trainer_rng.unwrap());
         assert_eq!(a.next_u64(), b.next_u64());
-        // Readable as plain safetensors, with PyTorch's layout.
-        let bytes = encode(&ck).unwrap();
-        let st = SafeTensors::deserialize(&bytes).unwrap();
-        assert_eq!(st.tensor("dynamics.0.weight").unwrap().shape(), &[2, 3]);
     }
 
     #[test]

@@ -15,6 +15,7 @@
 
 pub mod checkpoint;
 pub mod log;
+pub mod signed_file;
 
 use std::fs::File;
 use std::io::Write;
